@@ -1,0 +1,71 @@
+"""``ascent.load(run_dir)``: a trained policy with a NumPy-friendly ``act`` and ``value``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ascent.checkpoint import load_tensors
+from ascent.config import make_config
+from ascent.distributions import ActionSpec
+from ascent.errors import AscentError
+from ascent.policy import ActorCritic
+
+__all__ = ["Agent", "load"]
+
+
+class Agent:
+    """A loaded policy. Observations are raw env observations, one ``[obs_dim]`` or a batch."""
+
+    def __init__(self, policy: ActorCritic, meta: dict[str, Any], run_dir: Path) -> None:
+        self.policy = policy.eval()
+        self.meta = meta
+        self.run_dir = run_dir
+        self.algo: str = meta["algo"]
+        self.env_id: str = meta["env_id"]
+        self.config = make_config(self.algo, self.env_id, {k: v for k, v in meta["config"].items()
+                                                           if k not in ("algo", "env_id")}, preset=None)
+
+    def _obs(self, obs: Any) -> tuple[torch.Tensor, bool]:
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        single = x.ndim == 1
+        return (x[None] if single else x.reshape(x.shape[0], -1)), single
+
+    def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
+        """Actions for raw observations (unclipped; envs clip Box actions to their bounds)."""
+        x, single = self._obs(obs)
+        a = self.policy.act(x, deterministic=deterministic).numpy()
+        return a[0] if single else a
+
+    def value(self, obs: Any) -> np.ndarray:
+        if not self.policy.has_critic:
+            raise AscentError(f"this {self.algo} agent was trained without a critic (baseline='none')")
+        x, single = self._obs(obs)
+        with torch.no_grad():
+            v = self.policy.value(self.policy.obs_norm.normalize(x)).numpy()
+        return v[0] if single else v
+
+    def __repr__(self) -> str:
+        return f"Agent({self.algo} on {self.env_id}, from {self.run_dir})"
+
+
+def load(run_dir: str | Path) -> Agent:
+    """Load ``run_dir/model.{json,safetensors}`` (or a path to the model files themselves)."""
+    path = Path(run_dir)
+    stem = path / "model" if path.is_dir() else path.with_suffix("")
+    tensors, meta = load_tensors(stem, "model")
+    try:
+        cfg = meta["config"]
+        action = ActionSpec.from_dict(meta["action"])
+        policy = ActorCritic(
+            int(meta["obs_dim"]), action, hidden=cfg["hidden_sizes"], activation=cfg["activation"],
+            critic=cfg.get("baseline", "value") != "none", log_std_init=cfg["log_std_init"],
+            normalize_obs=cfg["normalize_obs"],
+        )
+        policy.load_state_dict(tensors)
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise AscentError(f"model in {path} is inconsistent with its metadata ({str(e).splitlines()[0]})") from None
+    return Agent(policy, meta, stem.parent)

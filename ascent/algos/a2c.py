@@ -1,0 +1,55 @@
+"""A2C (Mnih et al., 2016, synchronous): one step on pg + vf_coef * value - ent_coef * entropy.
+
+Advantages are GAE(lambda) over short n-step rollouts from many envs; lambda = 1 gives the
+n-step return minus V(s), bootstrapped from the critic at the rollout's end and at time limits.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ascent.algos.common import Batch, clip_grad, explained_variance, gae_estimate, make_batch, normalize
+from ascent.config import A2CConfig
+from ascent.losses import policy_gradient_loss, value_loss
+from ascent.policy import ActorCritic
+from ascent.rollout import Rollout
+
+Config = A2CConfig
+
+
+def make_optimizers(policy: ActorCritic, cfg: A2CConfig) -> dict[str, torch.optim.Optimizer]:
+    if cfg.optimizer == "rmsprop":
+        return {"all": torch.optim.RMSprop(policy.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)}
+    return {"all": torch.optim.Adam(policy.parameters(), lr=cfg.lr, eps=1e-5)}
+
+
+def estimate(rollout: Rollout, cfg: A2CConfig) -> Batch:
+    adv, returns = gae_estimate(rollout, cfg.gamma, cfg.gae_lambda)
+    batch = make_batch(rollout, adv, returns)
+    if cfg.normalize_advantages:
+        batch.advantages = normalize(batch.advantages)
+    return batch
+
+
+def update(
+    policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: A2CConfig, progress: float
+) -> dict[str, float]:
+    opt = optimizers["all"]
+    dist = policy.dist(batch.obs)
+    values = policy.value(batch.obs)
+    pg = policy_gradient_loss(dist.log_prob(batch.actions), batch.advantages)
+    vf = value_loss(values, batch.returns)
+    entropy = dist.entropy().mean()
+    total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
+    opt.zero_grad(set_to_none=True)
+    total.backward()
+    grad_norm = clip_grad(list(policy.parameters()), cfg.max_grad_norm)
+    opt.step()
+    return {
+        "loss/total": float(total),
+        "loss/policy": float(pg),
+        "loss/value": float(vf),
+        "policy/entropy": float(entropy),
+        "value/explained_variance": explained_variance(batch.values, batch.returns),
+        "grad/norm": grad_norm,
+    }

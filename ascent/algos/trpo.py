@@ -1,0 +1,122 @@
+"""TRPO (Schulman et al., 2015): maximise the surrogate E[r A] subject to mean KL <= max_kl.
+
+The step direction is F^-1 g (F the Fisher matrix, as the Hessian of the KL; g the surrogate's
+gradient), found by conjugate gradient on Fisher-vector products; its length makes the
+quadratic KL model equal max_kl; a backtracking line search accepts the first shrunken step
+that improves the surrogate and keeps the true KL within the bound. The critic is fitted apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch.distributions import kl_divergence
+from torch.nn.utils import parameters_to_vector, vector_to_parameters
+
+from ascent.algos.common import Batch, explained_variance, gae_estimate, make_batch, minibatches, normalize
+from ascent.config import TRPOConfig
+from ascent.losses import value_loss
+from ascent.policy import ActorCritic
+from ascent.rollout import Rollout
+
+Config = TRPOConfig
+
+
+def conjugate_gradient(
+    matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iters: int, tol: float = 1e-10
+) -> torch.Tensor:
+    """Solve A x = b for symmetric positive-definite A given only x -> A x."""
+    x = torch.zeros_like(b)
+    r = b.clone()
+    p = b.clone()
+    rr = r @ r
+    for _ in range(iters):
+        if rr < tol:
+            break
+        Ap = matvec(p)
+        alpha = rr / (p @ Ap)
+        x += alpha * p
+        r -= alpha * Ap
+        rr_new = r @ r
+        p = r + (rr_new / rr) * p
+        rr = rr_new
+    return x
+
+
+def make_optimizers(policy: ActorCritic, cfg: TRPOConfig) -> dict[str, torch.optim.Optimizer]:
+    return {"critic": torch.optim.Adam(policy.critic_parameters(), lr=cfg.lr)}
+
+
+def estimate(rollout: Rollout, cfg: TRPOConfig) -> Batch:
+    adv, returns = gae_estimate(rollout, cfg.gamma, cfg.gae_lambda)
+    batch = make_batch(rollout, adv, returns)
+    if cfg.normalize_advantages:
+        batch.advantages = normalize(batch.advantages)
+    return batch
+
+
+def update(
+    policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: TRPOConfig, progress: float
+) -> dict[str, float]:
+    params = policy.actor_parameters()
+    with torch.no_grad():
+        old_dist = policy.dist(batch.obs)
+
+    def surrogate() -> torch.Tensor:
+        ratio = torch.exp(policy.dist(batch.obs).log_prob(batch.actions) - batch.log_probs)
+        return (ratio * batch.advantages).mean()
+
+    def mean_kl() -> torch.Tensor:
+        return kl_divergence(old_dist, policy.dist(batch.obs)).mean()
+
+    surr = surrogate()
+    g = parameters_to_vector(torch.autograd.grad(surr, params))
+
+    def fisher_vector(v: torch.Tensor) -> torch.Tensor:
+        kl_grad = parameters_to_vector(torch.autograd.grad(mean_kl(), params, create_graph=True))
+        return parameters_to_vector(torch.autograd.grad(kl_grad @ v, params)).detach() + cfg.cg_damping * v
+
+    direction = conjugate_gradient(fisher_vector, g, cfg.cg_iters)
+    quad = direction @ fisher_vector(direction)
+    step_size = torch.sqrt(2.0 * cfg.max_kl / quad.clamp_min(1e-12))
+    full_step = step_size * direction
+    old_params = parameters_to_vector(params).detach().clone()
+    old_surr = float(surr)
+
+    accepted, kl_after, improvement, fraction = False, 0.0, 0.0, 1.0
+    with torch.no_grad():
+        for i in range(cfg.line_search_steps):
+            fraction = cfg.line_search_shrink**i
+            vector_to_parameters(old_params + fraction * full_step, params)
+            kl_after = float(mean_kl())
+            improvement = float(surrogate()) - old_surr
+            if kl_after <= cfg.max_kl and improvement > 0:
+                accepted = True
+                break
+        if not accepted:
+            vector_to_parameters(old_params, params)
+            kl_after, improvement = 0.0, 0.0
+
+    critic_opt = optimizers["critic"]
+    vf_sum, n = 0.0, 0
+    for _ in range(cfg.critic_epochs):
+        for idx in minibatches(len(batch), cfg.minibatch_size, batch.obs.device):
+            vf = value_loss(policy.value(batch.obs[idx]), batch.returns[idx])
+            critic_opt.zero_grad(set_to_none=True)
+            vf.backward()
+            critic_opt.step()
+            vf_sum += float(vf)
+            n += 1
+    with torch.no_grad():
+        entropy = float(policy.dist(batch.obs).entropy().mean())
+    return {
+        "loss/policy": -old_surr - improvement,
+        "loss/value": vf_sum / max(n, 1),
+        "policy/entropy": entropy,
+        "policy/kl": kl_after,
+        "policy/step_accepted": float(accepted),
+        "policy/step_fraction": fraction if accepted else 0.0,
+        "policy/surrogate_improvement": improvement,
+        "value/explained_variance": explained_variance(batch.values, batch.returns),
+    }

@@ -1,0 +1,149 @@
+"""``ascent train|eval|plot|config``: a thin layer over the Python API.
+
+User mistakes print one line (``error: ...``) and exit with status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from ascent.errors import AscentError
+
+__all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise AscentError(f"{message} (see: {self.prog} --help)")
+
+
+def _parse_sets(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise AscentError(f"--set expects key=value, got {item!r} (e.g. --set lr=3e-4)")
+        key, value = item.split("=", 1)
+        out[key.strip()] = value.strip()
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="ascent", description="Policy-gradient RL: REINFORCE, A2C, PPO, TRPO on Gymnasium envs.")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser)
+
+    t = sub.add_parser("train", help="train an agent; writes a run directory")
+    t.add_argument("algo", nargs="?", help="reinforce | a2c | ppo | trpo")
+    t.add_argument("env_id", nargs="?", help="Gymnasium id, e.g. CartPole-v1, or 'module:EnvName-v0'")
+    t.add_argument("--seed", type=int)
+    budget = t.add_mutually_exclusive_group()
+    budget.add_argument("--steps", type=int, help="env-step budget")
+    budget.add_argument("--episodes", type=int, help="episode budget")
+    t.add_argument("--target", type=float, help="stop when the 100-episode average reaches it (default: env threshold)")
+    t.add_argument("--out", help="run directory (default: runs/ALGO-ENV-sSEED-TIME)")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config field; repeatable")
+    t.add_argument("--config", help="TOML file of config fields (a run's config.toml reruns it)")
+    t.add_argument("--preset", default="auto", help="'auto' (the preset for ALGO-ENV if any), 'none', or a TOML path")
+    t.add_argument("--device", choices=["cpu", "cuda", "auto"])
+    t.add_argument("--force", action="store_true", help="replace a non-empty run directory")
+    t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
+    t.add_argument("--quiet", action="store_true", help="no progress line")
+
+    e = sub.add_parser("eval", help="evaluate a trained run")
+    e.add_argument("run_dir")
+    e.add_argument("--episodes", type=int, default=20)
+    e.add_argument("--deterministic", action="store_true", help="take the mode, not a sample")
+    e.add_argument("--seed", type=int, default=10_000)
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+
+    pl = sub.add_parser("plot", help="plot and overlay runs")
+    pl.add_argument("run_dirs", nargs="+")
+    pl.add_argument("-o", "--output", help="image file (default: RUN_DIR/curves.png for one run, else curves.png)")
+
+    c = sub.add_parser("config", help="list an algorithm's config fields and defaults")
+    c.add_argument("algo")
+    return p
+
+
+def _train(args: argparse.Namespace) -> int:
+    import ascent
+
+    if args.resume is None and (args.algo is None or args.env_id is None):
+        raise AscentError("train needs ALGO and ENV_ID, e.g. ascent train ppo CartPole-v1 (or --resume RUN_DIR)")
+    preset: Any = None if args.preset == "none" else args.preset
+    if preset not in (None, "auto") and not Path(preset).is_file():
+        raise AscentError(f"preset file {preset} not found; give a TOML path, 'auto' or 'none'")
+    result = ascent.train(
+        args.algo or "", args.env_id, seed=args.seed, steps=args.steps, episodes=args.episodes,
+        target=args.target, out=args.out, overrides=_parse_sets(args.set), config=args.config,
+        preset=preset, device=args.device, force=args.force, resume=args.resume, progress=not args.quiet,
+    )
+    print(result)
+    print(f"curves: {result.run_dir / 'curves.png'}")
+    return 0 if not result.stop_reason.startswith("stopped by") else 130
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from ascent.evaluate import evaluate
+
+    if args.episodes < 1:
+        raise AscentError(f"--episodes {args.episodes} must be at least 1")
+    report = evaluate(args.run_dir, episodes=args.episodes, deterministic=args.deterministic, seed=args.seed)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        kind = "deterministic" if args.deterministic else "stochastic"
+        print(f"{report['env_id']}: mean return {report['mean_return']:.2f} ± {report['std_return']:.2f} "
+              f"over {report['episodes']} {kind} episodes")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ascent.plots import plot_runs
+
+    fig = plot_runs(args.run_dirs)
+    out = Path(args.output) if args.output else (
+        Path(args.run_dirs[0]) / "curves.png" if len(args.run_dirs) == 1 else Path("curves.png"))
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    print(out)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        if args.command == "train":
+            return _train(args)
+        if args.command == "eval":
+            return _eval(args)
+        if args.command == "plot":
+            return _plot(args)
+        if args.command == "config":
+            from ascent.config import describe
+
+            print(describe(args.algo))
+            return 0
+    except AscentError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

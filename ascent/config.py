@@ -1,0 +1,363 @@
+"""Training configurations: one dataclass per algorithm, presets as TOML files of field values.
+
+Resolution order, later wins: the algorithm's defaults, the preset for (algorithm, env) when
+one exists, ``--set key=value`` overrides, then explicit arguments (seed, steps, ...). Every run
+writes the resolved config as ``config.toml``; ``ascent train --config config.toml`` reruns it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, ClassVar
+
+from ascent.errors import AscentError, suggest
+
+__all__ = [
+    "Config",
+    "ReinforceConfig",
+    "A2CConfig",
+    "PPOConfig",
+    "TRPOConfig",
+    "CONFIGS",
+    "make_config",
+    "load_preset",
+    "to_toml",
+]
+
+
+def _doc(text: str) -> dict[str, str]:
+    return {"doc": text}
+
+
+@dataclass
+class Config:
+    """Fields shared by every algorithm. Numbers that switch a feature use 0 for "off"."""
+
+    algo: ClassVar[str] = ""
+    rollout: ClassVar[str] = "steps"  # "steps": fixed [T, N] chunks; "episodes": complete episodes
+
+    env_id: str = field(default="CartPole-v1", metadata=_doc("Gymnasium id, or 'module:EnvName-vN'"))
+    seed: int = field(default=0, metadata=_doc("seeds torch, numpy, Python and the environments"))
+    total_steps: int = field(default=1_000_000, metadata=_doc("stop after this many env steps"))
+    total_episodes: int = field(default=0, metadata=_doc("stop after this many episodes (0: no limit)"))
+    target_return: float | None = field(
+        default=None, metadata=_doc("stop when the 100-episode average reaches it (None: env threshold)")
+    )
+    num_envs: int = field(default=1, metadata=_doc("parallel environments"))
+    num_steps: int = field(default=2048, metadata=_doc("steps per env per update (rollout length T)"))
+    vector_mode: str = field(default="sync", metadata=_doc("'sync' or 'async' (a process per env)"))
+    env_backend: str = field(
+        default="gymnasium", metadata=_doc("'gymnasium', or 'torch' for ascent's native batched envs")
+    )
+    gamma: float = field(default=0.99, metadata=_doc("discount factor"))
+    lr: float = field(default=3e-4, metadata=_doc("learning rate (Adam unless the algorithm says)"))
+    hidden_sizes: list[int] = field(default_factory=lambda: [64, 64], metadata=_doc("MLP widths"))
+    activation: str = field(default="tanh", metadata=_doc("'tanh', 'relu' or 'elu'"))
+    normalize_obs: bool = field(default=False, metadata=_doc("running mean/std observation normalisation"))
+    scale_rewards: bool = field(default=False, metadata=_doc("divide rewards by running std of the return"))
+    ent_coef: float = field(default=0.0, metadata=_doc("entropy bonus coefficient"))
+    vf_coef: float = field(default=0.5, metadata=_doc("value-loss coefficient"))
+    max_grad_norm: float = field(default=0.5, metadata=_doc("gradient-norm clip (0: off)"))
+    log_std_init: float = field(default=0.0, metadata=_doc("initial log-std of a Gaussian policy"))
+    checkpoint_every: int = field(default=0, metadata=_doc("checkpoint every N updates (0: only at the end)"))
+    torch_threads: int = field(default=1, metadata=_doc("torch intra-op threads; 1 is fastest for small nets"))
+    device: str = field(default="cpu", metadata=_doc("'cpu', 'cuda' or 'auto'"))
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions per update for fixed-length rollouts."""
+        return self.num_envs * self.num_steps
+
+    def checks(self) -> list[tuple[bool, str]]:
+        """(ok, message) pairs; a failed one becomes a one-line AscentError."""
+        return [
+            (0.0 <= self.gamma <= 1.0, f"gamma={self.gamma} must be in [0, 1]"),
+            (self.lr > 0 and math.isfinite(self.lr), f"lr={self.lr} must be a positive number"),
+            (self.num_envs >= 1, f"num_envs={self.num_envs} must be at least 1"),
+            (self.num_steps >= 1, f"num_steps={self.num_steps} must be at least 1"),
+            (self.total_steps >= 1, f"total_steps={self.total_steps} must be at least 1"),
+            (self.total_episodes >= 0, f"total_episodes={self.total_episodes} must be >= 0"),
+            (self.vector_mode in ("sync", "async"), f"vector_mode={self.vector_mode!r}: use 'sync' or 'async'"),
+            (
+                self.env_backend in ("gymnasium", "torch"),
+                f"env_backend={self.env_backend!r}: use 'gymnasium' or 'torch'",
+            ),
+            (self.activation in ("tanh", "relu", "elu"), f"activation={self.activation!r}: use tanh, relu or elu"),
+            (len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),
+             f"hidden_sizes={self.hidden_sizes} must be a non-empty list of positive widths"),
+            (self.ent_coef >= 0, f"ent_coef={self.ent_coef} must be >= 0"),
+            (self.vf_coef >= 0, f"vf_coef={self.vf_coef} must be >= 0"),
+            (self.max_grad_norm >= 0, f"max_grad_norm={self.max_grad_norm} must be >= 0 (0 turns it off)"),
+            (self.checkpoint_every >= 0, f"checkpoint_every={self.checkpoint_every} must be >= 0"),
+            (self.torch_threads >= 1, f"torch_threads={self.torch_threads} must be at least 1"),
+            (self.device in ("cpu", "cuda", "auto") or self.device.startswith("cuda:"),
+             f"device={self.device!r}: use cpu, cuda or auto"),
+        ]
+
+    def validate(self) -> None:
+        for ok, message in self.checks():
+            if not ok:
+                raise AscentError(f"bad config: {message}")
+
+
+@dataclass
+class ReinforceConfig(Config):
+    """REINFORCE: Monte Carlo reward-to-go over complete episodes, optional learned baseline."""
+
+    algo: ClassVar[str] = "reinforce"
+    rollout: ClassVar[str] = "episodes"
+
+    episodes_per_update: int = field(default=1, metadata=_doc("complete episodes per gradient step"))
+    baseline: str = field(default="value", metadata=_doc("'value' (learned V(s)) or 'none'"))
+    normalize: str = field(
+        default="advantages", metadata=_doc("'advantages', 'returns' (the seed's choice) or 'none'")
+    )
+    bootstrap_truncated: bool = field(
+        default=False, metadata=_doc("at a time limit, add gamma*V(final obs) to the last reward")
+    )
+    lr: float = 1e-3
+    hidden_sizes: list[int] = field(default_factory=lambda: [128])
+    activation: str = "relu"
+    max_grad_norm: float = 0.0
+    total_episodes: int = 1000
+
+    def __post_init__(self) -> None:
+        # One env per episode of the batch: the batch is their first complete episodes.
+        self.num_envs = self.episodes_per_update
+
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (self.episodes_per_update >= 1, f"episodes_per_update={self.episodes_per_update} must be >= 1"),
+            (self.baseline in ("value", "none"), f"baseline={self.baseline!r}: use 'value' or 'none'"),
+            (self.normalize in ("advantages", "returns", "none"),
+             f"normalize={self.normalize!r}: use 'advantages', 'returns' or 'none'"),
+            (not (self.bootstrap_truncated and self.baseline == "none"),
+             "bootstrap_truncated needs baseline='value'"),
+        ]
+
+
+@dataclass
+class A2CConfig(Config):
+    """Synchronous advantage actor-critic: one gradient step per n-step rollout."""
+
+    algo: ClassVar[str] = "a2c"
+
+    num_envs: int = 8
+    num_steps: int = 5
+    gae_lambda: float = field(default=1.0, metadata=_doc("GAE lambda; 1.0 gives n-step returns"))
+    lr: float = 7e-4
+    optimizer: str = field(default="rmsprop", metadata=_doc("'rmsprop' (as A2C's paper) or 'adam'"))
+    normalize_advantages: bool = field(default=False, metadata=_doc("standardise advantages per batch"))
+
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (0.0 <= self.gae_lambda <= 1.0, f"gae_lambda={self.gae_lambda} must be in [0, 1]"),
+            (self.optimizer in ("rmsprop", "adam"), f"optimizer={self.optimizer!r}: use 'rmsprop' or 'adam'"),
+        ]
+
+
+@dataclass
+class PPOConfig(Config):
+    """PPO with the clipped surrogate objective."""
+
+    algo: ClassVar[str] = "ppo"
+
+    minibatch_size: int = field(default=64, metadata=_doc("transitions per minibatch"))
+    epochs: int = field(default=10, metadata=_doc("passes over each batch"))
+    clip_range: float = field(default=0.2, metadata=_doc("epsilon of the clipped ratio"))
+    clip_range_vf: float = field(default=0.0, metadata=_doc("value clipping range (0: off)"))
+    target_kl: float = field(default=0.0, metadata=_doc("stop the epochs once approx KL exceeds it (0: off)"))
+    gae_lambda: float = 0.95
+    normalize_advantages: bool = True
+    anneal_lr: bool = field(default=False, metadata=_doc("decay lr linearly to 0 over total_steps"))
+    anneal_clip: bool = field(default=False, metadata=_doc("decay clip_range linearly to 0"))
+
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (self.minibatch_size >= 1, f"minibatch_size={self.minibatch_size} must be >= 1"),
+            (self.batch_size % self.minibatch_size == 0,
+             f"batch num_envs*num_steps={self.batch_size} does not divide into minibatch_size="
+             f"{self.minibatch_size}; pick a minibatch_size that divides it"),
+            (self.epochs >= 1, f"epochs={self.epochs} must be >= 1"),
+            (self.clip_range > 0, f"clip_range={self.clip_range} must be > 0"),
+            (self.clip_range_vf >= 0, f"clip_range_vf={self.clip_range_vf} must be >= 0"),
+            (self.target_kl >= 0, f"target_kl={self.target_kl} must be >= 0"),
+            (0.0 <= self.gae_lambda <= 1.0, f"gae_lambda={self.gae_lambda} must be in [0, 1]"),
+        ]
+
+
+@dataclass
+class TRPOConfig(Config):
+    """TRPO: natural-gradient step within a KL trust region, critic fitted separately."""
+
+    algo: ClassVar[str] = "trpo"
+
+    lr: float = field(default=1e-3, metadata=_doc("critic learning rate (the policy step is set by max_kl)"))
+    max_kl: float = field(default=0.01, metadata=_doc("trust-region radius on the mean KL"))
+    cg_iters: int = field(default=15, metadata=_doc("conjugate-gradient iterations"))
+    cg_damping: float = field(default=0.1, metadata=_doc("damping added to the Fisher-vector product"))
+    line_search_steps: int = field(default=10, metadata=_doc("backtracking steps"))
+    line_search_shrink: float = field(default=0.8, metadata=_doc("step shrink factor per backtrack"))
+    critic_epochs: int = field(default=10, metadata=_doc("critic passes per batch"))
+    minibatch_size: int = field(default=128, metadata=_doc("critic minibatch size"))
+    gae_lambda: float = 0.95
+    normalize_advantages: bool = True
+
+    def checks(self) -> list[tuple[bool, str]]:
+        return super().checks() + [
+            (self.max_kl > 0, f"max_kl={self.max_kl} must be > 0"),
+            (self.cg_iters >= 1, f"cg_iters={self.cg_iters} must be >= 1"),
+            (self.cg_damping >= 0, f"cg_damping={self.cg_damping} must be >= 0"),
+            (0 < self.line_search_shrink < 1, f"line_search_shrink={self.line_search_shrink} must be in (0, 1)"),
+            (self.line_search_steps >= 1, f"line_search_steps={self.line_search_steps} must be >= 1"),
+            (self.critic_epochs >= 1, f"critic_epochs={self.critic_epochs} must be >= 1"),
+            (self.batch_size % self.minibatch_size == 0,
+             f"batch num_envs*num_steps={self.batch_size} does not divide into minibatch_size="
+             f"{self.minibatch_size}; pick a minibatch_size that divides it"),
+            (0.0 <= self.gae_lambda <= 1.0, f"gae_lambda={self.gae_lambda} must be in [0, 1]"),
+        ]
+
+
+CONFIGS: dict[str, type[Config]] = {
+    c.algo: c for c in (ReinforceConfig, A2CConfig, PPOConfig, TRPOConfig)
+}
+
+
+def config_class(algo: str) -> type[Config]:
+    if algo not in CONFIGS:
+        raise AscentError(f"unknown algorithm {algo!r}{suggest(algo, CONFIGS)}; choose one of {', '.join(CONFIGS)}")
+    return CONFIGS[algo]
+
+
+def _field_types(cls: type[Config]) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _coerce(cls: type[Config], key: str, value: Any) -> Any:
+    """Check ``value`` against the field's type; strings from the command line are parsed as TOML."""
+    types = _field_types(cls)
+    if key not in types:
+        raise AscentError(f"unknown config key {key!r} for {cls.algo}{suggest(key, types)}")
+    kind = types[key]
+    if isinstance(value, str) and kind is not str:
+        try:
+            value = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            if value.lower() in ("none", "null") and type(None) in typing.get_args(kind):
+                return None
+            raise AscentError(f"bad value for {key}: {value!r} is not a {_type_name(kind)}") from None
+    if kind is float or float in typing.get_args(kind):
+        if value is None and type(None) in typing.get_args(kind):
+            return None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise AscentError(f"bad value for {key}: {value!r} is not a number")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
+            raise AscentError(f"bad value for {key}: {value!r} is not an integer")
+        return int(value)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise AscentError(f"bad value for {key}: {value!r} is not true or false")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise AscentError(f"bad value for {key}: {value!r} is not a string")
+        return value
+    if typing.get_origin(kind) is list:
+        if isinstance(value, int) and not isinstance(value, bool):
+            value = [value]
+        if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            raise AscentError(f"bad value for {key}: {value!r} is not a list of integers like [64, 64]")
+        return list(value)
+    return value
+
+
+def _type_name(kind: Any) -> str:
+    return getattr(kind, "__name__", str(kind))
+
+
+def preset_path(algo: str, env_id: str) -> Path | None:
+    name = f"{algo}-{env_id.split(':')[-1]}.toml"
+    path = resources.files("ascent") / "presets" / name
+    return Path(str(path)) if path.is_file() else None
+
+
+def load_preset(path: str | Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise AscentError(f"config file {path} not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise AscentError(f"config file {path} is not valid TOML: {e}") from None
+    data.pop("source", None)
+    return data
+
+
+def make_config(
+    algo: str,
+    env_id: str,
+    overrides: dict[str, Any] | None = None,
+    preset: str | Path | None = "auto",
+) -> Config:
+    """Resolve a config: defaults < preset < overrides. Raises AscentError on any bad key or value."""
+    cls = config_class(algo)
+    values: dict[str, Any] = {}
+    path = preset_path(algo, env_id) if preset == "auto" else preset
+    if path is not None:
+        values.update(load_preset(path))
+    values.update(overrides or {})
+    values["env_id"] = env_id
+    if cls is ReinforceConfig and "num_envs" in values:
+        raise AscentError("reinforce sets num_envs from episodes_per_update; set episodes_per_update instead")
+    init = {k: _coerce(cls, k, v) for k, v in values.items() if k != "algo"}
+    if values.get("algo", algo) != algo:
+        raise AscentError(f"config is for algorithm {values['algo']!r}, not {algo!r}")
+    cfg = cls(**init)
+    cfg.validate()
+    return cfg
+
+
+def to_dict(cfg: Config) -> dict[str, Any]:
+    data = {"algo": cfg.algo, **dataclasses.asdict(cfg)}
+    if isinstance(cfg, ReinforceConfig):
+        data.pop("num_envs")
+    return data
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def to_toml(cfg: Config) -> str:
+    """The resolved config as TOML (None fields are left out and come back as their default)."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in to_dict(cfg).items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def describe(algo: str) -> str:
+    """A table of every field with its default and meaning, for ``ascent config ALGO``."""
+    cls = config_class(algo)
+    default = cls()
+    base_docs = {f.name: f.metadata.get("doc", "") for f in dataclasses.fields(Config)}
+    rows = []
+    for f in dataclasses.fields(cls):
+        doc = f.metadata.get("doc") or base_docs.get(f.name, "")
+        rows.append(f"  {f.name:<22} {_toml_value(getattr(default, f.name)) if getattr(default, f.name) is not None else 'none':<14} {doc}")
+    return f"{algo} config fields (name, default, meaning):\n" + "\n".join(rows)

@@ -1,0 +1,65 @@
+"""Batched environments: the protocol the collector steps, and the factory that builds one.
+
+Every batched env here autoresets in the *same* step: ``step`` returns the first observation of
+the new episode in ``obs`` and the observation that truly followed the action in ``next_obs``
+(the final observation where an episode ended). No dummy reset step ever reaches the collector.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import torch
+
+from ascent.distributions import ActionSpec
+
+__all__ = ["BatchedEnv", "Step", "make_env"]
+
+
+@dataclass
+class Step:
+    """One batched step; every field is ``[N, ...]``."""
+
+    obs: torch.Tensor  # observation to act on next (already reset where the episode ended)
+    next_obs: torch.Tensor  # observation that followed the action (final obs at an episode end)
+    reward: torch.Tensor  # float32
+    terminated: torch.Tensor  # bool
+    truncated: torch.Tensor  # bool
+
+
+class BatchedEnv(Protocol):
+    num_envs: int
+    obs_dim: int
+    action: ActionSpec
+    env_id: str
+    reward_threshold: float | None
+
+    def reset(self, seed: int | None = None) -> torch.Tensor: ...
+
+    def step(self, actions: torch.Tensor) -> Step: ...
+
+    def get_state(self) -> dict[str, Any] | None: ...
+
+    def set_state(self, state: dict[str, Any]) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def make_env(
+    env_id: str,
+    num_envs: int,
+    *,
+    backend: str = "gymnasium",
+    vector_mode: str = "sync",
+    device: torch.device | str = "cpu",
+    render_mode: str | None = None,
+) -> BatchedEnv:
+    """A batched env of ``num_envs`` copies of ``env_id``; raises AscentError for bad ids or spaces."""
+    if backend == "torch":
+        from ascent.envs.native import make_native
+
+        return make_native(env_id, num_envs, device=device)
+    from ascent.envs.gym_adapter import GymnasiumVecEnv
+
+    return GymnasiumVecEnv(env_id, num_envs, vector_mode=vector_mode, device=device, render_mode=render_mode)

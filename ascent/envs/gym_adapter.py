@@ -1,0 +1,199 @@
+"""Gymnasium vector envs behind the BatchedEnv protocol (same-step autoreset, final observations)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AutoresetMode
+
+from ascent.distributions import ActionSpec
+from ascent.envs import Step
+from ascent.errors import AscentError, suggest
+
+__all__ = ["GymnasiumVecEnv", "action_spec", "check_env_id"]
+
+
+def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
+    """The registered spec, importing ``module:`` first; AscentError with suggestions otherwise."""
+    try:
+        return gym.spec(env_id)
+    except ModuleNotFoundError as e:
+        raise AscentError(f"cannot import the module of env {env_id!r}: {e}; check the 'module:Env-vN' form") from None
+    except gym.error.Error:
+        name = env_id.split(":")[-1]
+        raise AscentError(
+            f"unknown env id {env_id!r}{suggest(name, gym.registry.keys())}; "
+            "give a registered Gymnasium id or 'module:EnvName-vN'"
+        ) from None
+
+
+def action_spec(space: gym.Space) -> ActionSpec:
+    if isinstance(space, gym.spaces.Discrete):
+        return ActionSpec("discrete", n=int(space.n))
+    if isinstance(space, gym.spaces.Box) and np.issubdtype(space.dtype, np.floating):
+        return ActionSpec(
+            "box",
+            shape=tuple(space.shape),
+            low=[float(x) for x in space.low.reshape(-1)],
+            high=[float(x) for x in space.high.reshape(-1)],
+        )
+    raise AscentError(
+        f"unsupported action space {space}; ascent supports Discrete and float Box actions"
+    )
+
+
+def obs_dim(space: gym.Space) -> int:
+    if isinstance(space, gym.spaces.Box):
+        return int(np.prod(space.shape))
+    raise AscentError(
+        f"unsupported observation space {space}; ascent supports Box observations (flattened)"
+    )
+
+
+# Attributes of an unwrapped classic-control env that, with its RNG, make up its whole state.
+_STATE_TYPES = (np.ndarray, float, int, bool, np.floating, np.integer, type(None), tuple)
+
+
+class GymnasiumVecEnv:
+    """``gym.make_vec`` in SAME_STEP autoreset mode, with tensors in and out."""
+
+    def __init__(
+        self,
+        env_id: str,
+        num_envs: int,
+        vector_mode: str = "sync",
+        device: torch.device | str = "cpu",
+        render_mode: str | None = None,
+    ) -> None:
+        spec = check_env_id(env_id)
+        self.env_id = env_id
+        self.num_envs = num_envs
+        self.device = torch.device(device)
+        self.reward_threshold = spec.reward_threshold
+        self.max_episode_steps = spec.max_episode_steps
+        # Check spaces on one env first, so a bad space fails before any subprocess starts.
+        probe = gym.make(env_id)
+        try:
+            self.obs_dim = obs_dim(probe.observation_space)
+            self.action = action_spec(probe.action_space)
+        finally:
+            probe.close()
+        kwargs: dict[str, Any] = {"render_mode": render_mode} if render_mode else {}
+        self.vec = gym.make_vec(
+            env_id,
+            num_envs=num_envs,
+            vectorization_mode=vector_mode,
+            vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+            **kwargs,
+        )
+        self.vector_mode = vector_mode
+        if self.action.kind == "box":
+            self._low = np.asarray(self.action.low, dtype=np.float32).reshape(self.action.shape)
+            self._high = np.asarray(self.action.high, dtype=np.float32).reshape(self.action.shape)
+        self._steps = 0
+
+    def _obs(self, obs: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(obs, dtype=np.float32).reshape(self.num_envs, -1)).to(self.device)
+
+    def reset(self, seed: int | None = None) -> torch.Tensor:
+        obs, _ = self.vec.reset(seed=seed)
+        self._check_finite(obs, None)
+        return self._obs(obs)
+
+    def step(self, actions: torch.Tensor) -> Step:
+        a = actions.detach().cpu().numpy()
+        if self.action.kind == "box":
+            # The sampled action keeps its log-prob; only what the env receives is clipped.
+            a = np.clip(a.reshape(self.num_envs, *self.action.shape), self._low, self._high)
+        obs, reward, terminated, truncated, info = self.vec.step(a)
+        self._steps += 1
+        next_obs = obs
+        if "_final_obs" in info:
+            mask = info["_final_obs"]
+            if mask.any():
+                next_obs = np.array(obs, dtype=np.float32, copy=True)
+                for i in np.flatnonzero(mask):
+                    next_obs[i] = info["final_obs"][i]
+        self._check_finite(next_obs, reward)
+        return Step(
+            obs=self._obs(obs),
+            next_obs=self._obs(next_obs),
+            reward=torch.from_numpy(np.asarray(reward, dtype=np.float32)).to(self.device),
+            terminated=torch.from_numpy(np.asarray(terminated, dtype=bool)).to(self.device),
+            truncated=torch.from_numpy(np.asarray(truncated, dtype=bool)).to(self.device),
+        )
+
+    def _check_finite(self, obs: np.ndarray, reward: np.ndarray | None) -> None:
+        if not np.isfinite(obs).all():
+            env = int(np.flatnonzero(~np.isfinite(np.asarray(obs).reshape(self.num_envs, -1)).all(1))[0])
+            raise AscentError(f"env {self.env_id} returned a non-finite observation at step {self._steps}, env index {env}")
+        if reward is not None and not np.isfinite(reward).all():
+            env = int(np.flatnonzero(~np.isfinite(reward))[0])
+            raise AscentError(f"env {self.env_id} returned a non-finite reward at step {self._steps}, env index {env}")
+
+    # --- exact state, for resume -------------------------------------------------------------
+    def get_state(self) -> dict[str, Any] | None:
+        """JSON-able state of every sub-env, or None when it cannot be copied exactly."""
+        if self.vector_mode != "sync":
+            return None
+        states = []
+        for env in self.vec.envs:
+            s = _env_state(env)
+            if s is None:
+                return None
+            states.append(s)
+        return {"envs": states, "steps": self._steps}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        for env, s in zip(self.vec.envs, state["envs"]):
+            _set_env_state(env, s)
+        self._steps = state["steps"]
+
+    def close(self) -> None:
+        self.vec.close()
+
+
+def _encode(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return {"ndarray": v.tolist(), "dtype": str(v.dtype)}
+    if isinstance(v, tuple):
+        return {"tuple": [_encode(x) for x in v]}
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
+
+
+def _decode(v: Any) -> Any:
+    if isinstance(v, dict) and "ndarray" in v:
+        return np.asarray(v["ndarray"], dtype=v["dtype"])
+    if isinstance(v, dict) and "tuple" in v:
+        return tuple(_decode(x) for x in v["tuple"])
+    return v
+
+
+def _env_state(env: gym.Env) -> dict[str, Any] | None:
+    base = env.unwrapped
+    if not base.__class__.__module__.startswith("gymnasium.envs.classic_control"):
+        return None
+    wrappers = []
+    e = env
+    while isinstance(e, gym.Wrapper):
+        wrappers.append({k: _encode(v) for k, v in vars(e).items() if k.startswith("_") and isinstance(v, (bool, int, float)) and not k.startswith("__")})
+        e = e.env
+    fields = {k: _encode(v) for k, v in vars(base).items() if isinstance(v, _STATE_TYPES) and not k.startswith("_")}
+    return {"wrappers": wrappers, "fields": fields, "rng": base.np_random.bit_generator.state}
+
+
+def _set_env_state(env: gym.Env, state: dict[str, Any]) -> None:
+    e = env
+    for w in state["wrappers"]:
+        for k, v in w.items():
+            setattr(e, k, _decode(v))
+        e = e.env
+    base = env.unwrapped
+    for k, v in state["fields"].items():
+        setattr(base, k, _decode(v))
+    base.np_random.bit_generator.state = state["rng"]

@@ -1,0 +1,58 @@
+"""Tensor-level helpers around a batched env: episode statistics and reward scaling."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from ascent.networks import RunningNorm
+
+__all__ = ["EpisodeTracker", "RewardScaler"]
+
+
+class EpisodeTracker:
+    """Accumulates raw returns and lengths per env and reports each finished episode."""
+
+    def __init__(self, num_envs: int, device: torch.device) -> None:
+        self.returns = torch.zeros(num_envs, dtype=torch.float64, device=device)
+        self.lengths = torch.zeros(num_envs, dtype=torch.int64, device=device)
+
+    def step(self, reward: torch.Tensor, done: torch.Tensor) -> list[tuple[float, int]]:
+        self.returns += reward
+        self.lengths += 1
+        if not bool(done.any()):
+            return []
+        idx = torch.nonzero(done).squeeze(-1)
+        finished = list(zip(self.returns[idx].tolist(), self.lengths[idx].tolist()))
+        self.returns[idx] = 0.0
+        self.lengths[idx] = 0
+        return finished
+
+    def clear(self) -> None:
+        self.returns.zero_()
+        self.lengths.zero_()
+
+    def state(self) -> dict[str, Any]:
+        return {"returns": self.returns.tolist(), "lengths": self.lengths.tolist()}
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.returns.copy_(torch.tensor(state["returns"], dtype=torch.float64))
+        self.lengths.copy_(torch.tensor(state["lengths"], dtype=torch.int64))
+
+
+class RewardScaler:
+    """Divides rewards by the running std of the discounted return (as SB3's VecNormalize)."""
+
+    def __init__(self, num_envs: int, gamma: float, device: torch.device, clip: float = 10.0) -> None:
+        self.gamma = gamma
+        self.clip = clip
+        self.ret = torch.zeros(num_envs, dtype=torch.float64, device=device)
+        self.norm = RunningNorm((), clip=clip).to(device)
+
+    def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        self.ret = self.ret * self.gamma + reward
+        self.norm.update(self.ret)
+        self.ret[done] = 0.0
+        std = torch.sqrt(self.norm.var + 1e-8).to(reward.dtype)
+        return (reward / std).clamp(-self.clip, self.clip)

@@ -1,0 +1,121 @@
+"""Run files (episodes.csv, updates.csv, always) and the console progress line."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+__all__ = ["CsvLog", "Progress", "read_csv", "truncate_csv"]
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header, flushed after every write so a crash loses nothing
+    already reported. Columns come from the first row unless the file already has a header."""
+
+    def __init__(self, path: Path, columns: list[str] | None = None) -> None:
+        self.path = path
+        self.columns = columns
+        if path.exists() and path.stat().st_size > 0:
+            with open(path, newline="") as f:
+                self.columns = next(csv.reader(f))
+        self._file: TextIO = open(path, "a", newline="")
+        self._writer: csv.writer | None = None  # type: ignore[valid-type]
+        if self.columns is not None and path.stat().st_size == 0:
+            self._write_line(self.columns)
+
+    def _write_line(self, values: list[Any]) -> None:
+        buf = io.StringIO()
+        csv.writer(buf).writerow(values)
+        self._file.write(buf.getvalue())
+
+    def write(self, rows: list[dict[str, Any]]) -> None:
+        if not rows:
+            return
+        if self.columns is None:
+            self.columns = list(rows[0])
+            self._write_line(self.columns)
+        for row in rows:
+            self._write_line([_fmt(row.get(c, "")) for c in self.columns])
+        self._file.flush()
+
+    def sync(self) -> None:
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _fmt(v: Any) -> Any:
+    return repr(v) if isinstance(v, float) else v
+
+
+def read_csv(path: Path) -> dict[str, list[float]]:
+    """Columns of a numeric CSV as lists of floats (empty cells become nan)."""
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None:
+            return {}
+        cols: dict[str, list[float]] = {h: [] for h in header}
+        for row in reader:
+            if len(row) != len(header):
+                continue  # a row cut short by a crash
+            for h, v in zip(header, row):
+                cols[h].append(float(v) if v not in ("", None) else float("nan"))
+    return cols
+
+
+def truncate_csv(path: Path, rows: int) -> None:
+    """Keep the header and the first ``rows`` data rows (resume drops rows after the checkpoint)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        lines = f.readlines()
+    keep = lines[: rows + 1]
+    if keep and not keep[-1].endswith("\n"):
+        keep = keep[:-1]
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        f.writelines(keep)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Progress:
+    """One status line: rewritten in place on a terminal, a line every few seconds elsewhere."""
+
+    def __init__(self, enabled: bool = True, stream: TextIO | None = None) -> None:
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = self.stream.isatty()
+        self._last = 0.0
+        self._every = 0.2 if self.tty else 5.0
+
+    def update(self, steps: int, total: int, episodes: int, avg100: float | None, sps: float, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not force and now - self._last < self._every:
+            return
+        self._last = now
+        frac = min(steps / max(total, 1), 1.0)
+        bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))
+        avg = "  n/a" if avg100 is None else f"{avg100:7.1f}"
+        line = f"[{bar}] steps {steps:>9,d}  episodes {episodes:>6,d}  avg100 {avg}  {sps:>9,.0f} steps/s"
+        if self.tty:
+            self.stream.write("\r" + line)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()

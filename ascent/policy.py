@@ -1,0 +1,71 @@
+"""ActorCritic: a policy pi(a|s) and an optional value V(s). No knowledge of environments."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+from torch.distributions import Distribution
+
+from ascent.distributions import ActionSpec, make_head
+from ascent.networks import RunningNorm, mlp
+
+__all__ = ["ActorCritic"]
+
+
+class ActorCritic(nn.Module):
+    """Separate actor and critic MLPs over a shared observation normaliser.
+
+    ``dist`` and ``value`` take *normalised* observations (what the rollout stores); ``act``
+    takes raw observations and normalises them itself, for evaluation and deployment.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action: ActionSpec,
+        hidden: Sequence[int] = (64, 64),
+        activation: str = "tanh",
+        critic: bool = True,
+        log_std_init: float = 0.0,
+        normalize_obs: bool = False,
+    ) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.action = action
+        self.obs_norm = RunningNorm((obs_dim,), enabled=normalize_obs)
+        self.actor = mlp(obs_dim, hidden, action.param_dim, activation, out_gain=0.01)
+        self.head = make_head(action, log_std_init)
+        self.critic = mlp(obs_dim, hidden, 1, activation, out_gain=1.0) if critic else None
+
+    @property
+    def has_critic(self) -> bool:
+        return self.critic is not None
+
+    def dist(self, obs: torch.Tensor) -> Distribution:
+        """pi(.|s) for normalised observations ``[B, obs_dim]``."""
+        return self.head(self.actor(obs))
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(action, log pi(action|s)) for normalised observations: the collector's fast path,
+        equal in law to ``dist(obs).sample()`` and its ``log_prob``."""
+        return self.head.sample(self.actor(obs))
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        """V(s) ``[B]`` for normalised observations."""
+        if self.critic is None:
+            raise RuntimeError("this policy has no critic (baseline='none')")
+        return self.critic(obs).squeeze(-1)
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        return [*self.actor.parameters(), *self.head.parameters()]
+
+    def critic_parameters(self) -> list[nn.Parameter]:
+        return [] if self.critic is None else list(self.critic.parameters())
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """Actions for raw observations ``[B, obs_dim]``: the mode, or a sample."""
+        dist = self.dist(self.obs_norm.normalize(obs))
+        return dist.mode if deterministic else dist.sample()

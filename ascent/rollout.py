@@ -1,0 +1,185 @@
+"""Collecting experience: ``Collector.collect()`` steps a batched env under the current policy.
+
+Rollout tensors are time-major:
+
+=================  =================  ==============================================
+field              shape              meaning
+=================  =================  ==============================================
+``obs``            [T, N, obs_dim]    normalised observation acted on at step t
+``actions``        [T, N, *act]       sampled action (unclipped)
+``log_probs``      [T, N]             log pi(a_t | s_t) at collection time
+``rewards``        [T, N]             reward after step t (scaled if configured)
+``terminated``     [T, N]             step t reached a terminal state
+``truncated``      [T, N]             step t hit a time limit
+``values``         [T, N]             V(s_t) (zeros without a critic)
+``next_values``    [T, N]             V of the observation that followed step t
+``valid``          [T, N]             step belongs to the batch (episode rollouts
+                                      keep each env's first complete episode only)
+=================  =================  ==============================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from ascent.envs import BatchedEnv
+from ascent.envs.wrappers import EpisodeTracker, RewardScaler
+from ascent.policy import ActorCritic
+
+__all__ = ["Rollout", "Collector"]
+
+
+@dataclass
+class Rollout:
+    obs: torch.Tensor
+    actions: torch.Tensor
+    log_probs: torch.Tensor
+    rewards: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    next_obs: torch.Tensor
+    valid: torch.Tensor
+    values: torch.Tensor | None = None
+    next_values: torch.Tensor | None = None
+    episodes: list[tuple[float, int]] = field(default_factory=list)  # (return, length), in finish order
+
+    @property
+    def dones(self) -> torch.Tensor:
+        return self.terminated | self.truncated
+
+    @property
+    def num_steps(self) -> int:
+        """Env steps that entered the batch."""
+        return int(self.valid.sum())
+
+
+class Collector:
+    """Owns the env's current observation, episode statistics and reward scaler between calls."""
+
+    def __init__(
+        self,
+        env: BatchedEnv,
+        policy: ActorCritic,
+        *,
+        seed: int,
+        gamma: float,
+        scale_rewards: bool = False,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        self.env = env
+        self.policy = policy
+        self.device = torch.device(device)
+        self.tracker = EpisodeTracker(env.num_envs, self.device)
+        self.scaler = RewardScaler(env.num_envs, gamma, self.device) if scale_rewards else None
+        self._seed: int | None = seed
+        self._obs: torch.Tensor | None = None  # normalised observation to act on next
+
+    def _reset(self) -> torch.Tensor:
+        raw = self.env.reset(seed=self._seed)
+        self._seed = None  # seed once; later resets continue the env's own RNG stream
+        self.tracker.clear()
+        self.policy.obs_norm.update(raw)
+        return self.policy.obs_norm.normalize(raw)
+
+    @torch.no_grad()
+    def collect(self, num_steps: int) -> Rollout:
+        """``num_steps`` steps of every env, continuing the episodes in progress."""
+        if self._obs is None:
+            self._obs = self._reset()
+        return self._run(num_steps, until_done=False)
+
+    @torch.no_grad()
+    def collect_episodes(self) -> Rollout:
+        """One complete episode from every env, all started afresh for this batch."""
+        self._obs = self._reset()
+        return self._run(None, until_done=True)
+
+    def _run(self, num_steps: int | None, until_done: bool) -> Rollout:
+        env, policy, n = self.env, self.policy, self.env.num_envs
+        cols: dict[str, list[torch.Tensor]] = {k: [] for k in ("obs", "act", "logp", "rew", "term", "trunc", "next", "valid")}
+        episodes: list[tuple[float, int]] = []
+        open_ = torch.ones(n, dtype=torch.bool, device=self.device)  # for episode mode: first episode running
+        obs = self._obs
+        assert obs is not None
+        t = 0
+        while True:
+            action, log_prob = policy.sample(obs)
+            step = env.step(action)
+            done = step.terminated | step.truncated
+            policy.obs_norm.update(step.obs)
+            next_obs = policy.obs_norm.normalize(step.next_obs)
+            new_obs = policy.obs_norm.normalize(step.obs)
+            reward = self.scaler(step.reward, done) if self.scaler is not None else step.reward
+            cols["obs"].append(obs)
+            cols["act"].append(action)
+            cols["logp"].append(log_prob)
+            cols["rew"].append(reward)
+            cols["term"].append(step.terminated)
+            cols["trunc"].append(step.truncated)
+            cols["next"].append(next_obs)
+            cols["valid"].append(open_.clone() if until_done else open_)
+            finished = self.tracker.step(step.reward, done)
+            if until_done:
+                # Episodes after an env's first one are not part of this batch.
+                kept = done & open_
+                if finished:
+                    idx = torch.nonzero(done).squeeze(-1).tolist()
+                    episodes.extend(e for i, e in zip(idx, finished) if bool(kept[i]))
+                open_ = open_ & ~done
+            else:
+                episodes.extend(finished)
+            obs = new_obs
+            t += 1
+            if until_done and not bool(open_.any()):
+                break
+            if not until_done and t >= num_steps:  # type: ignore[operator]
+                break
+        self._obs = obs
+        return Rollout(
+            obs=torch.stack(cols["obs"]),
+            actions=torch.stack(cols["act"]),
+            log_probs=torch.stack(cols["logp"]),
+            rewards=torch.stack(cols["rew"]),
+            terminated=torch.stack(cols["term"]),
+            truncated=torch.stack(cols["trunc"]),
+            next_obs=torch.stack(cols["next"]),
+            valid=torch.stack(cols["valid"]),
+            episodes=episodes,
+        )
+
+    # --- resume --------------------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        s: dict[str, Any] = {"tracker": self.tracker.state(), "seed": self._seed}
+        if self.scaler is not None:
+            s["scaler_ret"] = self.scaler.ret.tolist()
+        return s
+
+    def load(self, state: dict[str, Any], obs: torch.Tensor | None) -> None:
+        self.tracker.load(state["tracker"])
+        self._seed = state["seed"]
+        if self.scaler is not None and "scaler_ret" in state:
+            self.scaler.ret.copy_(torch.tensor(state["scaler_ret"], dtype=torch.float64))
+        self._obs = obs
+
+
+@torch.no_grad()
+def add_values(policy: ActorCritic, rollout: Rollout) -> Rollout:
+    """Fill ``values`` and ``next_values`` with one batched critic pass (zeros without a critic)."""
+    T, N = rollout.rewards.shape
+    if not policy.has_critic:
+        rollout.values = torch.zeros(T, N, device=rollout.rewards.device)
+        rollout.next_values = torch.zeros(T, N, device=rollout.rewards.device)
+        return rollout
+    values = policy.value(rollout.obs.reshape(T * N, -1)).reshape(T, N)
+    last = policy.value(rollout.next_obs[-1])
+    next_values = torch.cat([values[1:], last[None]], 0)
+    dones = rollout.dones
+    if bool(dones.any()):
+        # After an episode end obs[t + 1] is a reset observation; use the true final one.
+        next_values = next_values.clone()
+        next_values[dones] = policy.value(rollout.next_obs[dones])
+    rollout.values, rollout.next_values = values, next_values
+    return rollout
