@@ -46,10 +46,10 @@ def update(
     grad_norm = clip_grad(list(policy.parameters()), cfg.max_grad_norm)
     opt.step()
     return {
-        "loss/total": float(total),
-        "loss/policy": float(pg),
-        "loss/value": float(vf),
-        "policy/entropy": float(entropy),
+        "loss/total": total.item(),
+        "loss/policy": pg.item(),
+        "loss/value": vf.item(),
+        "policy/entropy": entropy.item(),
         "value/explained_variance": explained_variance(batch.values, batch.returns),
         "grad/norm": grad_norm,
     }

@@ -57,9 +57,9 @@ def update(
             sums["grad"] += clip_grad(params, cfg.max_grad_norm)
             opt.step()
             steps += 1
-            sums["pg"] += float(pg)
-            sums["vf"] += float(vf)
-            sums["ent"] += float(entropy)
+            sums["pg"] += pg.item()
+            sums["vf"] += vf.item()
+            sums["ent"] += entropy.item()
             sums["kl"] += kl
             sums["clip"] += float(((ratio - 1.0).abs() > clip).float().mean())
         if stopped:

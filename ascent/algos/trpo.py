@@ -106,7 +106,7 @@ def update(
             critic_opt.zero_grad(set_to_none=True)
             vf.backward()
             critic_opt.step()
-            vf_sum += float(vf)
+            vf_sum += vf.item()
             n += 1
     with torch.no_grad():
         entropy = float(policy.dist(batch.obs).entropy().mean())

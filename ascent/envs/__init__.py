@@ -63,3 +63,12 @@ def make_env(
     from ascent.envs.gym_adapter import GymnasiumVecEnv
 
     return GymnasiumVecEnv(env_id, num_envs, vector_mode=vector_mode, device=device, render_mode=render_mode)
+
+
+def _register_toys() -> None:
+    from ascent.envs.toy import register
+
+    register()
+
+
+_register_toys()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 import gymnasium as gym
@@ -18,12 +19,15 @@ __all__ = ["GymnasiumVecEnv", "action_spec", "check_env_id"]
 
 def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     """The registered spec, importing ``module:`` first; AscentError with suggestions otherwise."""
+    name = env_id
     try:
-        return gym.spec(env_id)
+        if ":" in env_id:
+            module, name = env_id.split(":", 1)
+            importlib.import_module(module)
+        return gym.spec(name)
     except ModuleNotFoundError as e:
         raise AscentError(f"cannot import the module of env {env_id!r}: {e}; check the 'module:Env-vN' form") from None
     except gym.error.Error:
-        name = env_id.split(":")[-1]
         raise AscentError(
             f"unknown env id {env_id!r}{suggest(name, gym.registry.keys())}; "
             "give a registered Gymnasium id or 'module:EnvName-vN'"

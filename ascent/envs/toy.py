@@ -1,0 +1,107 @@
+"""Small environments with known answers, registered with Gymnasium under the ``ascent/`` namespace.
+
+- ``ascent/TabularMDP-v0``: a few states and actions, one-hot observations, a fixed horizon;
+  ``exact_objective`` computes J(theta) by dynamic programming, so autograd gives the exact
+  policy gradient to test estimators against.
+- ``ascent/Target1D-v0``: one-step continuous control; observe s ~ U(-1, 1), reward -(a - s)^2.
+- ``ascent/Endless-v0``: reward 1 every step, never terminates, cut by a time limit; the true
+  value is 1 / (1 - gamma) everywhere, which a critic only learns if truncation bootstraps.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+__all__ = ["TabularMDP", "Target1D", "Endless", "exact_objective"]
+
+
+class TabularMDP(gym.Env):
+    """Random but fixed (by ``mdp_seed``) transitions P[s, a, s'] and rewards R[s, a]."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, num_states: int = 3, num_actions: int = 2, horizon: int = 3, mdp_seed: int = 0) -> None:
+        rng = np.random.default_rng(mdp_seed)
+        self.P = rng.dirichlet(np.ones(num_states), size=(num_states, num_actions))
+        self.R = rng.uniform(-1.0, 1.0, size=(num_states, num_actions))
+        self.init = np.full(num_states, 1.0 / num_states)
+        self.horizon = horizon
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (num_states,), np.float32)
+        self.action_space = gym.spaces.Discrete(num_actions)
+        self._s = 0
+
+    def _obs(self) -> np.ndarray:
+        o = np.zeros(self.observation_space.shape, np.float32)
+        o[self._s] = 1.0
+        return o
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self._s = int(self.np_random.choice(len(self.init), p=self.init))
+        return self._obs(), {}
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        r = float(self.R[self._s, int(action)])
+        self._s = int(self.np_random.choice(self.P.shape[2], p=self.P[self._s, int(action)]))
+        return self._obs(), r, False, False, {}
+
+
+def exact_objective(env: TabularMDP, probs: torch.Tensor, gamma: float = 1.0) -> torch.Tensor:
+    """J = E[sum_t gamma^t r_t] over the horizon, for action probabilities ``probs[s, a]``
+    (differentiable: its autograd gradient is the exact policy gradient)."""
+    P = torch.as_tensor(env.P, dtype=probs.dtype)
+    R = torch.as_tensor(env.R, dtype=probs.dtype)
+    d = torch.as_tensor(env.init, dtype=probs.dtype)
+    J = torch.zeros((), dtype=probs.dtype)
+    for t in range(env.horizon):
+        joint = d[:, None] * probs  # [S, A] state-action occupancy at step t
+        J = J + gamma**t * (joint * R).sum()
+        d = torch.einsum("sa,sat->t", joint, P)
+    return J
+
+
+class Target1D(gym.Env):
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.action_space = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+        self._s = np.zeros(1, np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self._s = self.np_random.uniform(-1.0, 1.0, size=1).astype(np.float32)
+        return self._s.copy(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        r = -float((np.asarray(action, dtype=np.float64).reshape(-1)[0] - self._s[0]) ** 2)
+        return self._s.copy(), r, True, False, {}
+
+
+class Endless(gym.Env):
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return np.zeros(2, np.float32), 1.0, False, False, {}
+
+
+def register() -> None:
+    for name, entry, steps in (
+        ("ascent/TabularMDP-v0", "ascent.envs.toy:TabularMDP", 3),
+        ("ascent/Target1D-v0", "ascent.envs.toy:Target1D", None),
+        ("ascent/Endless-v0", "ascent.envs.toy:Endless", 20),
+    ):
+        if name not in gym.registry:
+            gym.register(name, entry_point=entry, max_episode_steps=steps)

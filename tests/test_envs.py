@@ -1,0 +1,71 @@
+"""Episode ends: same-step autoreset with the true final observation, and truncation bootstrapping."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ascent
+from ascent.envs import make_env
+from ascent.errors import AscentError
+from ascent.policy import ActorCritic
+from ascent.rollout import Collector
+
+
+def test_adapter_matches_single_env_through_time_limits():
+    env = make_env("Pendulum-v1", 1)
+    ref = gym.make("Pendulum-v1")
+    obs = env.reset(seed=5)
+    ref_obs, _ = ref.reset(seed=5)
+    np.testing.assert_allclose(obs[0].numpy(), ref_obs, rtol=1e-6)
+    rng = np.random.default_rng(0)
+    truncations = 0
+    for _ in range(450):
+        a = rng.uniform(-2, 2, size=(1, 1)).astype(np.float32)
+        step = env.step(torch.from_numpy(a))
+        ref_next, r, term, trunc, _ = ref.step(a[0])
+        np.testing.assert_allclose(step.next_obs[0].numpy(), ref_next, rtol=1e-5, atol=1e-6)
+        assert bool(step.truncated[0]) == trunc and bool(step.terminated[0]) == term
+        if trunc or term:
+            truncations += 1
+            ref_next, _ = ref.reset()
+            assert not np.allclose(step.obs[0].numpy(), step.next_obs[0].numpy())
+        np.testing.assert_allclose(step.obs[0].numpy(), ref_next, rtol=1e-5, atol=1e-6)
+    assert truncations == 2
+    env.close()
+
+
+def test_rollout_has_no_dummy_steps():
+    torch.manual_seed(0)
+    env = make_env("CartPole-v1", 4)
+    policy = ActorCritic(env.obs_dim, env.action)
+    collector = Collector(env, policy, seed=0, gamma=0.99)
+    ro = collector.collect(300)
+    done = ro.dones
+    assert done.sum() >= 10
+    # Where no episode ended, the next row acts on exactly the observation that followed.
+    same = (ro.obs[1:] == ro.next_obs[:-1]).all(-1)
+    assert bool(same[~done[:-1]].all())
+    # Where one ended, the next row acts on a fresh reset observation (CartPole resets near 0).
+    assert bool((ro.obs[1:][done[:-1]].abs() <= 0.05).all())
+    assert bool((ro.next_obs[done].abs().max(-1).values > 0.05).any())  # true final observations kept
+    assert sum(length for _, length in ro.episodes) <= 300 * 4
+    env.close()
+
+
+@pytest.mark.parametrize("algo", ["a2c", "ppo"])
+def test_critic_learns_discounted_value_of_endless_env(algo, tmp_path):
+    # Reward 1 forever, cut at 20 steps by a time limit: V = 1 / (1 - gamma) = 10 only if the
+    # truncation bootstraps; treating it as terminal would give about 5.6 on average.
+    sets = {"gamma": 0.9, "num_envs": 4, "num_steps": 16, "lr": 3e-3, "ent_coef": 0.0, "optimizer": "adam"}
+    if algo == "ppo":
+        sets = {**{k: v for k, v in sets.items() if k != "optimizer"}, "minibatch_size": 64, "epochs": 4}
+    run = ascent.train(algo, "ascent/Endless-v0", seed=0, steps=25_000, out=tmp_path / "r", overrides=sets,
+                       progress=False, target=1e9)
+    agent = ascent.load(run.run_dir)
+    assert abs(float(agent.value(np.zeros(2, np.float32))) - 10.0) < 0.3
+
+
+def test_unknown_env_suggests_close_ids():
+    with pytest.raises(AscentError, match="did you mean: CartPole-v1"):
+        make_env("CartPol-v1", 1)
