@@ -1,8 +1,10 @@
-"""Models and checkpoints on disk: safetensors for tensors, JSON for the rest, never pickle.
+"""Models and checkpoints on disk: safetensors, never pickle.
 
-Every file is written atomically (temporary file, flush, fsync, rename), and the JSON half
-records the SHA-256 of its tensor half, so a kill at any instant leaves the previous good pair
-readable and a truncated or altered file is refused with one line.
+Each is one ``.safetensors`` file whose header carries the JSON metadata (format, version,
+config, counters, RNG states, ...) and a SHA-256 of every tensor's bytes. One file means one
+atomic rename (temporary file, flush, fsync, rename): a kill at any instant leaves the previous
+good version readable, and a truncated, altered or foreign file is refused with one line.
+A ``.json`` copy of the metadata is written beside it for people to read; loading ignores it.
 """
 
 from __future__ import annotations
@@ -10,11 +12,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import struct
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
@@ -39,36 +41,56 @@ def atomic_write(path: Path, data: bytes) -> None:
         os.close(dir_fd)
 
 
+def _digest(tensors: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for key in sorted(tensors):
+        t = tensors[key].detach().cpu().contiguous()
+        h.update(f"{key}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def save_tensors(stem: Path, tensors: dict[str, torch.Tensor], meta: dict[str, Any], kind: str) -> None:
-    """Write ``stem.safetensors`` then ``stem.json`` (the JSON, written last, commits the pair)."""
-    blob = st_save({k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()})
-    atomic_write(stem.with_suffix(".safetensors"), blob)
-    header = {"format": f"ascent-{kind}", "version": FORMAT_VERSION, "sha256": hashlib.sha256(blob).hexdigest(), **meta}
-    atomic_write(stem.with_suffix(".json"), json.dumps(header, indent=1).encode())
+    """Write ``stem.safetensors`` (tensors + metadata, atomically) and a readable ``stem.json``."""
+    tensors = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
+    header = {"format": f"ascent-{kind}", "version": FORMAT_VERSION, "sha256": _digest(tensors), **meta}
+    text = json.dumps(header, indent=1)
+    atomic_write(stem.with_suffix(".safetensors"), st_save(tensors, metadata={"ascent": text}))
+    atomic_write(stem.with_suffix(".json"), text.encode())
+
+
+def _read_metadata(blob: bytes, path: Path) -> dict[str, Any]:
+    if len(blob) < 8:
+        raise AscentError(f"{path} is truncated ({len(blob)} bytes); restore it or retrain")
+    (n,) = struct.unpack("<Q", blob[:8])
+    if n > len(blob) - 8:
+        raise AscentError(f"{path} is truncated (its header says {n} bytes); restore it or retrain")
+    try:
+        header = json.loads(blob[8 : 8 + n])
+        return json.loads(header["__metadata__"]["ascent"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        raise AscentError(f"{path} is not an ascent file (no ascent metadata in its header)") from None
 
 
 def load_tensors(stem: Path, kind: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Read a pair written by ``save_tensors``; AscentError on anything missing, altered or foreign."""
-    jpath, tpath = stem.with_suffix(".json"), stem.with_suffix(".safetensors")
-    if not jpath.exists() or not tpath.exists():
-        raise AscentError(f"no {kind} at {stem} (expected {jpath.name} and {tpath.name})")
-    try:
-        meta = json.loads(jpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise AscentError(f"{jpath} is not valid JSON (truncated or altered); restore it or retrain") from None
+    """Read a file written by ``save_tensors``; AscentError on anything missing, altered or foreign."""
+    path = stem.with_suffix(".safetensors")
+    if not path.exists():
+        raise AscentError(f"no {kind} at {path}")
+    blob = path.read_bytes()
+    meta = _read_metadata(blob, path)
     if not isinstance(meta, dict) or meta.get("format") != f"ascent-{kind}":
-        raise AscentError(f"{jpath} is not an ascent {kind} file")
+        raise AscentError(f"{path} is not an ascent {kind} (format {meta.get('format')!r})")
     if meta.get("version") != FORMAT_VERSION:
         raise AscentError(
-            f"{jpath} has format version {meta.get('version')}; this ascent reads version {FORMAT_VERSION}"
+            f"{path} has format version {meta.get('version')}; this ascent reads version {FORMAT_VERSION}"
         )
-    blob = tpath.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != meta.get("sha256"):
-        raise AscentError(f"{tpath} does not match its checksum in {jpath.name} (truncated or altered)")
     try:
         tensors = st_load(blob)
-    except (SafetensorError, Exception) as e:  # noqa: BLE001 - any parse failure is the same user problem
-        raise AscentError(f"{tpath} cannot be read as safetensors: {e}") from None
+    except Exception as e:  # noqa: BLE001 - any parse failure is the same user problem
+        raise AscentError(f"{path} cannot be read as safetensors ({e}); restore it or retrain") from None
+    if _digest(tensors) != meta.get("sha256"):
+        raise AscentError(f"{path} does not match its checksum (truncated or altered); restore it or retrain")
     return tensors, meta
 
 

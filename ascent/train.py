@@ -32,7 +32,7 @@ from ascent.rollout import Collector, add_values
 
 __all__ = ["train", "RunResult", "resolve_device", "build_policy"]
 
-_RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "model.json", "checkpoint.json")
+_RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "model.safetensors", "checkpoint.safetensors")
 
 
 @dataclass
@@ -181,7 +181,7 @@ def train(
         run_dir = Path(resume)
         if not (run_dir / "config.toml").exists():
             raise AscentError(f"cannot resume {run_dir}: no config.toml there; is it a run directory?")
-        if not (run_dir / "checkpoint.json").exists():
+        if not (run_dir / "checkpoint.safetensors").exists():
             raise AscentError(f"cannot resume {run_dir}: it has no checkpoint yet; start it again with --force")
         saved = load_preset(run_dir / "config.toml")
         algo = saved.pop("algo", algo)

@@ -1,0 +1,126 @@
+"""The command line, end to end, in real subprocesses."""
+
+import json
+import subprocess
+
+import pytest
+
+from conftest import ascent_bin
+
+
+def run(args, env, **kw):
+    return subprocess.run([ascent_bin(), *args], capture_output=True, text=True, env=env, timeout=300, **kw)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, request):
+    import os
+
+    from conftest import ROOT
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "tests"))
+    out = tmp_path_factory.mktemp("cli") / "run"
+    p = run(["train", "reinforce", "CartPole-v1", "--episodes", "40", "--seed", "1", "--out", str(out)], env)
+    assert p.returncode == 0, p.stderr
+    return out, env, p
+
+
+def test_train_writes_the_run_directory(trained):
+    out, _, p = trained
+    for name in ("config.toml", "episodes.csv", "updates.csv", "model.safetensors", "model.json", "curves.png",
+                 "checkpoint.safetensors", "run.json"):
+        assert (out / name).is_file(), name
+    header = (out / "episodes.csv").read_text().splitlines()
+    assert header[0] == "step,episode,return,length,time" and len(header) == 41
+    assert "loss/policy" in (out / "updates.csv").read_text().splitlines()[0]
+    assert str(out) in p.stdout
+    versions = json.loads((out / "run.json").read_text())["versions"]
+    assert {"ascent", "torch", "gymnasium", "numpy", "device"} <= set(versions)
+
+
+def test_eval_json(trained):
+    out, env, _ = trained
+    p = run(["eval", str(out), "--episodes", "5", "--json"], env)
+    assert p.returncode == 0, p.stderr
+    report = json.loads(p.stdout)
+    assert report["episodes"] == 5 and len(report["returns"]) == 5
+    assert {"mean_return", "std_return"} <= set(report)
+    p = run(["eval", str(out), "--episodes", "3", "--deterministic"], env)
+    assert p.returncode == 0 and "deterministic" in p.stdout
+
+
+def test_plot_overlays_runs(trained, tmp_path):
+    out, env, _ = trained
+    target = tmp_path / "both.png"
+    p = run(["plot", str(out), str(out), "-o", str(target)], env)
+    assert p.returncode == 0, p.stderr
+    assert target.stat().st_size > 10_000
+
+
+def test_config_rerun_is_exact(trained, tmp_path):
+    out, env, _ = trained
+    p = run(["train", "reinforce", "CartPole-v1", "--config", str(out / "config.toml"), "--out", str(tmp_path / "again"),
+             "--quiet"], env)
+    assert p.returncode == 0, p.stderr
+    cols = lambda f: [line.split(",")[:4] for line in f.read_text().splitlines()]  # noqa: E731
+    assert cols(out / "episodes.csv") == cols(tmp_path / "again" / "episodes.csv")
+
+
+def test_user_env_module_form(tmp_path, cli_env):
+    p = run(["train", "ppo", "user_envs:Corridor-v0", "--steps", "4096", "--out", str(tmp_path / "c"), "--quiet",
+             "--set", "num_envs=4", "--set", "num_steps=64"], cli_env)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "c" / "model.safetensors").exists()
+
+
+BAD = [
+    (["train", "dqn", "CartPole-v1"], "unknown algorithm 'dqn'"),
+    (["train", "ppo", "CartPol-v1"], "did you mean: CartPole-v1"),
+    (["train", "ppo", "CartPole-v1", "--set", "gama=0.9"], "did you mean: gamma"),
+    (["train", "ppo", "CartPole-v1", "--set", "gamma=1.5"], "gamma=1.5 must be in [0, 1]"),
+    (["train", "ppo", "CartPole-v1", "--set", "lr=-1"], "lr=-1.0 must be a positive number"),
+    (["train", "ppo", "CartPole-v1", "--set", "lr=fast"], "bad value for lr"),
+    (["train", "ppo", "CartPole-v1", "--set", "minibatch_size=100"], "does not divide into minibatch_size=100"),
+    (["train", "ppo", "CartPole-v1", "--set", "nonsense"], "--set expects key=value"),
+    (["train", "ppo", "CartPole-v1", "--set", "num_envs=2.5"], "is not an integer"),
+    (["train", "ppo", "CartPole-v1", "--set", "hidden_sizes=wide"], "bad value for hidden_sizes"),
+    (["train", "ppo", "CartPole-v1", "--device", "cuda"], "CUDA is not available"),
+    (["train", "ppo", "Blackjack-v1"], "unsupported observation space"),
+    (["train", "ppo", "user_envs:MultiDiscreteAction-v0"], "unsupported action space"),
+    (["train", "ppo", "nomodule:Thing-v0"], "cannot import the module"),
+    (["train", "ppo"], "train needs ALGO and ENV_ID"),
+    (["train", "ppo", "CartPole-v1", "--steps", "abc"], "invalid int value"),
+    (["train", "--resume", "/nonexistent/run"], "cannot resume"),
+    (["eval", "/nonexistent/run"], "no model at"),
+    (["plot", "/nonexistent/run"], "has no episodes.csv"),
+    (["frobnicate"], "invalid choice"),
+    (["config", "sac"], "unknown algorithm"),
+]
+
+
+@pytest.mark.parametrize("args, needle", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_is_one_clean_line(args, needle, cli_env, tmp_path):
+    if args[0] == "train" and "--resume" not in args:
+        args = [*args, "--out", str(tmp_path / "never")]
+    p = run(args, cli_env)
+    assert p.returncode == 2, (p.returncode, p.stderr)
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), p.stderr
+    assert needle in lines[0], lines[0]
+    assert "Traceback" not in p.stderr
+    assert not (tmp_path / "never").exists()  # nothing written
+
+
+def test_non_empty_run_dir_is_never_overwritten(trained, cli_env):
+    out, _, _ = trained
+    before = (out / "episodes.csv").read_bytes()
+    p = run(["train", "reinforce", "CartPole-v1", "--episodes", "5", "--out", str(out)], cli_env)
+    assert p.returncode == 2 and "--resume" in p.stderr and "--force" in p.stderr
+    assert (out / "episodes.csv").read_bytes() == before
+
+
+def test_help_lists_commands(cli_env):
+    p = run(["--help"], cli_env)
+    assert all(c in p.stdout for c in ("train", "eval", "plot", "config"))
+    p = run(["train", "--help"], cli_env)
+    assert all(o in p.stdout for o in ("--seed", "--steps", "--episodes", "--target", "--set", "--device", "--resume"))

@@ -1,0 +1,155 @@
+"""Reproducibility, exact resume after SIGKILL, atomic files, safe loading, bad env data, signals."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import ascent
+from ascent.checkpoint import load_tensors, save_tensors
+from ascent.errors import AscentError
+from conftest import ascent_bin
+
+
+def episode_rows(run_dir):
+    return [line.split(",")[:4] for line in (run_dir / "episodes.csv").read_text().splitlines()]
+
+
+def weights(run_dir):
+    return load_file(run_dir / "model.safetensors")
+
+
+def assert_same_weights(a, b):
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+@pytest.mark.parametrize("algo, budget", [("reinforce", ["--episodes", "60"]), ("ppo", ["--steps", "8192"])])
+def test_same_seed_same_numbers(algo, budget, tmp_path, cli_env):
+    for name in ("a", "b"):
+        p = subprocess.run([ascent_bin(), "train", algo, "CartPole-v1", *budget, "--seed", "3", "--quiet",
+                            "--out", str(tmp_path / name)], capture_output=True, text=True, env=cli_env)
+        assert p.returncode == 0, p.stderr
+    assert episode_rows(tmp_path / "a") == episode_rows(tmp_path / "b")
+    assert_same_weights(tmp_path / "a", tmp_path / "b")
+
+
+@pytest.mark.parametrize("algo, budget, every", [
+    ("reinforce", ["--episodes", "240"], "3"),
+    ("ppo", ["--steps", "30000"], "5"),
+])
+def test_sigkill_then_resume_equals_uninterrupted(algo, budget, every, tmp_path, cli_env):
+    common = [algo, "CartPole-v1", *budget, "--seed", "7", "--quiet", "--set", f"checkpoint_every={every}",
+              "--target", "1e9"]
+    full = tmp_path / "full"
+    p = subprocess.run([ascent_bin(), "train", *common, "--out", str(full)], capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 0, p.stderr
+
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([ascent_bin(), "train", *common, "--out", str(cut)], env=cli_env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while not (cut / "checkpoint.safetensors").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.4)  # somewhere after a checkpoint, mid-collection or mid-update
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (cut / "model.safetensors").exists(), "the run finished before it could be killed"
+
+    p = subprocess.run([ascent_bin(), "train", "--resume", str(cut), "--quiet"], capture_output=True, text=True,
+                       env=cli_env)
+    assert p.returncode == 0, p.stderr
+    assert "exact environment state" in p.stderr
+    assert episode_rows(full) == episode_rows(cut)
+    assert_same_weights(full, cut)
+
+
+WRITER = r"""
+import sys, torch
+from pathlib import Path
+from ascent.checkpoint import save_tensors
+stem = Path(sys.argv[1])
+i = 0
+while True:
+    i += 1
+    save_tensors(stem, {"w": torch.full((4_000_000,), float(i))}, {"i": i}, "checkpoint")
+    print(i, flush=True)
+"""
+
+
+def test_killed_writer_leaves_a_readable_file(tmp_path):
+    stem = tmp_path / "ck"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(stem)], stdout=subprocess.PIPE, text=True)
+    for _ in range(3):
+        proc.stdout.readline()  # at least two complete versions exist
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    tensors, meta = load_tensors(stem, "checkpoint")
+    assert float(tensors["w"][0]) == meta["i"] == float(tensors["w"][-1])
+
+
+def test_truncated_altered_and_foreign_files_are_refused(tmp_path):
+    stem = tmp_path / "model"
+    save_tensors(stem, {"a": torch.arange(100.0)}, {"x": 1}, "model")
+    path = stem.with_suffix(".safetensors")
+    good = path.read_bytes()
+
+    path.write_bytes(good[: len(good) - 50])
+    with pytest.raises(AscentError, match="truncated|cannot be read"):
+        load_tensors(stem, "model")
+
+    altered = bytearray(good)
+    altered[-8] ^= 0xFF
+    path.write_bytes(bytes(altered))
+    with pytest.raises(AscentError, match="checksum"):
+        load_tensors(stem, "model")
+
+    path.write_bytes(good)
+    with pytest.raises(AscentError, match="not an ascent checkpoint"):
+        load_tensors(stem, "checkpoint")
+
+    save_tensors(stem, {"a": torch.zeros(3)}, {}, "model")
+    blob = path.read_bytes().replace(b'\\"version\\": 1', b'\\"version\\": 99')
+    path.write_bytes(blob)
+    with pytest.raises(AscentError, match="version 99"):
+        load_tensors(stem, "model")
+
+
+def test_load_refuses_a_pickle(tmp_path):
+    (tmp_path / "model.safetensors").write_bytes(b"\x80\x04\x95" + os.urandom(64))
+    with pytest.raises(AscentError):
+        ascent.load(tmp_path)
+
+
+def test_nan_observation_stops_with_env_and_step(tmp_path):
+    with pytest.raises(AscentError, match=r"non-finite observation at step 7, env index 0"):
+        ascent.train("ppo", "user_envs:NaNObs-v0", steps=1000, out=tmp_path / "n", progress=False,
+                     overrides={"num_steps": 16, "minibatch_size": 16, "num_envs": 1})
+
+
+def test_sigterm_saves_and_resumes(tmp_path, cli_env):
+    out = tmp_path / "t"
+    proc = subprocess.Popen([ascent_bin(), "train", "ppo", "CartPole-v1", "--steps", "400000", "--quiet",
+                             "--target", "1e9", "--out", str(out)], env=cli_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "updates.csv").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert f"ascent train --resume {out}" in stderr
+    for name in ("checkpoint.safetensors", "model.safetensors", "curves.png"):
+        assert (out / name).exists()
+    meta = json.loads((out / "checkpoint.json").read_text())
+    assert 0 < meta["counters"]["steps"] < 400_000
