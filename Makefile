@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/ascent train reinforce CartPole-v1 --preset demo --target 495 --out runs/demo --force
+	$(BIN)/ascent train reinforce CartPole-v1 --target 495
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

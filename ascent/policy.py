@@ -50,7 +50,7 @@ class ActorCritic(nn.Module):
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(action, log pi(action|s)) for normalised observations: the collector's fast path,
         equal in law to ``dist(obs).sample()`` and its ``log_prob``."""
-        return self.head.sample(self.actor(obs))
+        return self.head.sample(_forward(self.actor, obs))
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """V(s) ``[B]`` for normalised observations."""
@@ -69,3 +69,18 @@ class ActorCritic(nn.Module):
         """Actions for raw observations ``[B, obs_dim]``: the mode, or a sample."""
         dist = self.dist(self.obs_norm.normalize(obs))
         return dist.mode if deterministic else dist.sample()
+
+
+def _forward(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``net(x)`` for an ``mlp()`` without nn.Module's per-call hooks: the collector calls it
+    once per step, where that overhead is a large share of a small network's cost."""
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            x = torch.nn.functional.linear(x, layer.weight, layer.bias)
+        elif isinstance(layer, nn.Tanh):
+            x = torch.tanh(x)
+        elif isinstance(layer, nn.ReLU):
+            x = torch.relu(x)
+        else:
+            x = layer(x)
+    return x

@@ -82,7 +82,7 @@ def update(
     step_size = torch.sqrt(2.0 * cfg.max_kl / quad.clamp_min(1e-12))
     full_step = step_size * direction
     old_params = parameters_to_vector(params).detach().clone()
-    old_surr = float(surr)
+    old_surr = surr.item()
 
     accepted, kl_after, improvement, fraction = False, 0.0, 0.0, 1.0
     with torch.no_grad():

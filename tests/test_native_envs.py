@@ -1,0 +1,73 @@
+"""ascent's native batched CartPole against Gymnasium's, step for step."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ascent.envs.native import CartPoleTorch
+from ascent.errors import AscentError
+from ascent.envs import make_env
+
+
+def test_dynamics_equal_gymnasium_from_the_same_states():
+    rng = np.random.default_rng(0)
+    ref = gym.make("CartPole-v1").unwrapped
+    states = rng.uniform(-1, 1, (4000, 4)) * np.array([2.6, 3.0, 0.25, 3.0])
+    actions = rng.integers(0, 2, 4000)
+    for device_kind in ("numpy", "torch"):
+        env = CartPoleTorch(4000)
+        s = states if device_kind == "numpy" else torch.from_numpy(states)
+        a = actions if device_kind == "numpy" else torch.from_numpy(actions)
+        new, term = env.dynamics(s, a)
+        new = np.asarray(new)
+        term = np.asarray(term)
+        for i in range(0, 4000, 7):
+            ref.state = states[i].copy()
+            ref.steps_beyond_terminated = None
+            obs, reward, terminated, truncated, _ = ref.step(int(actions[i]))
+            np.testing.assert_array_equal(new[i].astype(np.float32), obs)
+            np.testing.assert_allclose(new[i], ref.state, rtol=1e-15, atol=1e-15)
+            assert bool(term[i]) == terminated and reward == 1.0
+
+
+def test_time_limit_and_same_step_autoreset_with_final_observation():
+    env = CartPoleTorch(3)
+    env.reset(seed=0)
+    ref = gym.make("CartPole-v1")  # with its TimeLimit(500)
+    ref.reset(seed=0)
+    ref.unwrapped.state = env.state[0].copy()
+    # Hold the pole up with a simple controller so env 0 reaches the 500-step limit.
+    for t in range(500):
+        theta, theta_dot = env.state[:, 2], env.state[:, 3]
+        a = torch.from_numpy((theta + 0.5 * theta_dot > 0).astype(np.int64))
+        a[1:] = 1  # envs 1 and 2 push right until they fall
+        final_before = env.state[0].copy()
+        step = env.step(a)
+        obs, r, term, trunc, _ = ref.step(int(a[0]))
+        assert bool(step.terminated[0]) == term and bool(step.truncated[0]) == trunc
+        np.testing.assert_array_equal(step.next_obs[0].numpy(), obs)
+        if bool(step.terminated[1]):
+            assert float(step.obs[1].abs().max()) <= 0.05  # reset in the same step
+            assert float(step.next_obs[1].abs().max()) > 0.05  # the true final observation
+    assert trunc and not term
+    assert float(step.obs[0].abs().max()) <= 0.05 and env.steps[0] == 0
+    assert final_before is not None
+
+
+def test_native_env_state_round_trip():
+    env = CartPoleTorch(5)
+    env.reset(seed=1)
+    for _ in range(30):
+        env.step(torch.randint(0, 2, (5,)))
+    saved = env.get_state()
+    a = [env.step(torch.ones(5, dtype=torch.long)).obs for _ in range(40)]
+    env.set_state(saved)
+    b = [env.step(torch.ones(5, dtype=torch.long)).obs for _ in range(40)]
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)
+
+
+def test_unknown_native_env_is_a_clear_error():
+    with pytest.raises(AscentError, match="no native 'Acrobot-v1'"):
+        make_env("Acrobot-v1", 2, backend="torch")
