@@ -171,11 +171,14 @@ def train(
     resume: str | Path | None = None,
     progress: bool = True,
     log_every: int = 1,
+    stop_at_steps: int | None = None,
 ) -> RunResult:
     """Train ``algo`` on ``env_id`` and return the run's result; every file lands in the run directory.
 
     ``overrides`` are config fields (as ``--set key=value``); ``config`` is a TOML file of them (a
     run's own ``config.toml`` reruns it exactly); ``resume`` continues a run from its checkpoint.
+    ``stop_at_steps`` pauses the run (checkpointed, resumable) once that many env steps are done,
+    without touching schedules tied to ``total_steps``: for training in chunks.
     """
     if resume is not None:
         run_dir = Path(resume)
@@ -210,7 +213,7 @@ def train(
         if run_dir is None:
             run_dir = _prepare_run_dir(out, cfg, force)
             (run_dir / "config.toml").write_text(to_toml(cfg))
-        return _loop(cfg, module, env, dev, run_dir, resume is not None, progress, log_every)
+        return _loop(cfg, module, env, dev, run_dir, resume is not None, progress, log_every, stop_at_steps)
     finally:
         env.close()
 
@@ -222,7 +225,7 @@ def _seed_everything(seed: int) -> None:
 
 
 def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
-          show_progress: bool, log_every: int) -> RunResult:
+          show_progress: bool, log_every: int, stop_at_steps: int | None = None) -> RunResult:
     _seed_everything(cfg.seed)
     policy = build_policy(cfg, env.obs_dim, env.action).to(dev)
     optimizers = module.make_optimizers(policy, cfg)
@@ -289,6 +292,8 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
                 stop_reason = f"step budget {cfg.total_steps:,} reached"
             elif cfg.total_episodes and counters["episodes"] >= cfg.total_episodes:
                 stop_reason = f"episode budget {cfg.total_episodes:,} reached"
+            elif stop_at_steps is not None and counters["steps"] >= stop_at_steps:
+                stop_reason = f"paused at {counters['steps']:,} steps"
             elif stop.signal is not None:
                 stop_reason = f"stopped by {signal.Signals(stop.signal).name}"
             if stop_reason:

@@ -69,3 +69,10 @@ def test_critic_learns_discounted_value_of_endless_env(algo, tmp_path):
 def test_unknown_env_suggests_close_ids():
     with pytest.raises(AscentError, match="did you mean: CartPole-v1"):
         make_env("CartPol-v1", 1)
+
+
+def test_async_vector_mode_trains(tmp_path):
+    run = ascent.train("ppo", "CartPole-v1", seed=0, steps=1024, out=tmp_path / "a", progress=False,
+                       overrides={"vector_mode": "async", "num_envs": 2, "num_steps": 256, "minibatch_size": 128,
+                                  "epochs": 2})
+    assert run.steps == 1024 and (run.run_dir / "model.safetensors").exists()

@@ -1,0 +1,90 @@
+"""Learning bars: train in chunks, evaluate 20 stochastic episodes after each, report the first solve.
+
+    python benchmarks/learning_bars.py --algo ppo --env CartPole-v1 --seeds 3 --budget 100000
+    python benchmarks/learning_bars.py --algo ppo --env Pendulum-v1 --seeds 3 --budget 100000 --threshold -200
+
+Training wall time excludes evaluation. Appends a Markdown row to benchmarks/results/learning_bars.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+import ascent
+
+THRESHOLDS = {"CartPole-v1": 475.0, "Pendulum-v1": -200.0, "InvertedPendulum-v5": 1000.0}
+
+
+def solve(algo: str, env: str, seed: int, budget: int, chunk: int, threshold: float, sets: dict) -> dict:
+    out = Path(tempfile.mkdtemp()) / "run"
+    run = None
+    first = None
+    evals = []
+    done = 0
+    while done < budget:
+        done = min(done + chunk, budget)
+        if run is None:
+            run = ascent.train(algo, env, seed=seed, steps=budget, target=float("inf"), out=out, progress=False,
+                               overrides=sets, stop_at_steps=done)
+        else:
+            run = ascent.train(algo, resume=out, progress=False, stop_at_steps=done)
+        score = ascent.evaluate(out, episodes=20)["mean_return"]
+        evals.append((run.steps, score))
+        if first is None and score >= threshold:
+            first = (run.steps, run.train_seconds)
+            break
+    assert run is not None
+    return {"solved": first is not None, "steps": first[0] if first else None,
+            "seconds": first[1] if first else None, "final": evals[-1][1], "sps": run.steps / run.train_seconds,
+            "best": max(s for _, s in evals)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--algo", required=True)
+    ap.add_argument("--env", required=True)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--budget", type=int, default=100_000)
+    ap.add_argument("--chunk", type=int, default=4096)
+    ap.add_argument("--threshold", type=float)
+    ap.add_argument("--set", action="append", default=[])
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    threshold = args.threshold if args.threshold is not None else THRESHOLDS[args.env]
+    sets = dict(s.split("=", 1) for s in args.set)
+    rows = []
+    start = time.perf_counter()
+    for seed in range(args.seeds):
+        r = solve(args.algo, args.env, seed, args.budget, args.chunk, threshold, sets)
+        rows.append(r)
+        print(f"seed {seed}: {r}", flush=True)
+    solved = [r for r in rows if r["solved"]]
+    steps = sorted(r["steps"] for r in solved)
+    secs = sorted(r["seconds"] for r in solved)
+    cmd = (f"python benchmarks/learning_bars.py --algo {args.algo} --env {args.env} --seeds {args.seeds} "
+           f"--budget {args.budget} --chunk {args.chunk}" + "".join(f" --set {s}" for s in args.set))
+    row = (f"| {args.algo} | {args.env} | {len(solved)}/{len(rows)} within {args.budget:,} "
+           f"| {', '.join(f'{s:,}' for s in steps) or '—'} "
+           f"| {statistics.median(secs):.1f} s" if secs else "| —")
+    row = (f"| {args.algo} | {args.env} | eval ≥ {threshold:g}: {len(solved)}/{len(rows)} within {args.budget:,} steps "
+           f"| {', '.join(f'{s:,}' for s in steps) or '—'} "
+           f"| {(f'{statistics.median(secs):.1f}') if secs else '—'} "
+           f"| {', '.join(f'{r['final']:.0f}' for r in rows)} | {statistics.median(r['sps'] for r in rows):,.0f} | `{cmd}` |")
+    print(row)
+    path = Path(__file__).parent / "results" / "learning_bars.md"
+    if not path.exists():
+        path.write_text("| algo | env | solved | env steps at first solve | median train s to solve "
+                        "| last eval per seed | steps/s | command |\n|---|---|---|---|---|---|---|---|\n")
+    with open(path, "a") as f:
+        f.write(row + "\n")
+    print(f"total {time.perf_counter() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
