@@ -132,14 +132,15 @@ class ReinforceConfig(Config):
         self.num_envs = self.episodes_per_update
 
     def checks(self) -> list[tuple[bool, str]]:
-        return super().checks() + [
+        # Own checks first: num_envs is derived from episodes_per_update, so name the field set.
+        return [
             (self.episodes_per_update >= 1, f"episodes_per_update={self.episodes_per_update} must be >= 1"),
             (self.baseline in ("value", "none"), f"baseline={self.baseline!r}: use 'value' or 'none'"),
             (self.normalize in ("advantages", "returns", "none"),
              f"normalize={self.normalize!r}: use 'advantages', 'returns' or 'none'"),
             (not (self.bootstrap_truncated and self.baseline == "none"),
              "bootstrap_truncated needs baseline='value'"),
-        ]
+        ] + super().checks()
 
 
 @dataclass
@@ -181,7 +182,7 @@ class PPOConfig(Config):
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
             (self.minibatch_size >= 1, f"minibatch_size={self.minibatch_size} must be >= 1"),
-            (self.batch_size % self.minibatch_size == 0,
+            (self.minibatch_size < 1 or self.batch_size % self.minibatch_size == 0,
              f"batch num_envs*num_steps={self.batch_size} does not divide into minibatch_size="
              f"{self.minibatch_size}; pick a minibatch_size that divides it"),
             (self.epochs >= 1, f"epochs={self.epochs} must be >= 1"),
@@ -217,7 +218,8 @@ class TRPOConfig(Config):
             (0 < self.line_search_shrink < 1, f"line_search_shrink={self.line_search_shrink} must be in (0, 1)"),
             (self.line_search_steps >= 1, f"line_search_steps={self.line_search_steps} must be >= 1"),
             (self.critic_epochs >= 1, f"critic_epochs={self.critic_epochs} must be >= 1"),
-            (self.batch_size % self.minibatch_size == 0,
+            (self.minibatch_size >= 1, f"minibatch_size={self.minibatch_size} must be >= 1"),
+            (self.minibatch_size < 1 or self.batch_size % self.minibatch_size == 0,
              f"batch num_envs*num_steps={self.batch_size} does not divide into minibatch_size="
              f"{self.minibatch_size}; pick a minibatch_size that divides it"),
             (0.0 <= self.gae_lambda <= 1.0, f"gae_lambda={self.gae_lambda} must be in [0, 1]"),
