@@ -69,13 +69,11 @@ def main() -> None:
     secs = sorted(r["seconds"] for r in solved)
     cmd = (f"python benchmarks/learning_bars.py --algo {args.algo} --env {args.env} --seeds {args.seeds} "
            f"--budget {args.budget} --chunk {args.chunk}" + "".join(f" --set {s}" for s in args.set))
-    row = (f"| {args.algo} | {args.env} | {len(solved)}/{len(rows)} within {args.budget:,} "
-           f"| {', '.join(f'{s:,}' for s in steps) or '—'} "
-           f"| {statistics.median(secs):.1f} s" if secs else "| —")
+    finals = ", ".join(f"{r['final']:.0f}" for r in rows)
     row = (f"| {args.algo} | {args.env} | eval ≥ {threshold:g}: {len(solved)}/{len(rows)} within {args.budget:,} steps "
            f"| {', '.join(f'{s:,}' for s in steps) or '—'} "
            f"| {(f'{statistics.median(secs):.1f}') if secs else '—'} "
-           f"| {', '.join(f'{r['final']:.0f}' for r in rows)} | {statistics.median(r['sps'] for r in rows):,.0f} | `{cmd}` |")
+           f"| {finals} | {statistics.median(r['sps'] for r in rows):,.0f} | `{cmd}` |")
     print(row)
     path = Path(__file__).parent / "results" / "learning_bars.md"
     if not path.exists():

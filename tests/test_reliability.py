@@ -153,3 +153,25 @@ def test_sigterm_saves_and_resumes(tmp_path, cli_env):
         assert (out / name).exists()
     meta = json.loads((out / "checkpoint.json").read_text())
     assert 0 < meta["counters"]["steps"] < 400_000
+
+
+def test_resume_without_copyable_env_state_starts_fresh_episodes(tmp_path, capsys):
+    sets = {"vector_mode": "async", "num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 1}
+    ascent.train("ppo", "CartPole-v1", seed=0, steps=1024, out=tmp_path / "r", progress=False, overrides=sets,
+                 stop_at_steps=512)
+    run = ascent.train("ppo", resume=tmp_path / "r", progress=False)
+    assert run.steps == 1024
+    assert "cannot be copied, so collection starts fresh episodes" in capsys.readouterr().err
+
+
+def test_observation_normalisation_is_saved_and_applied_by_load(tmp_path):
+    run = ascent.train("ppo", "Pendulum-v1", seed=0, steps=2048, out=tmp_path / "n", progress=False,
+                       overrides={"normalize_obs": True, "scale_rewards": True, "num_steps": 512,
+                                  "minibatch_size": 128, "epochs": 1})
+    agent = ascent.load(run.run_dir)
+    norm = agent.policy.obs_norm
+    assert float(norm.count) > 2000 and float(norm.var.min()) > 0.01 and float(norm.mean.abs().max()) > 0.01
+    obs = torch.tensor([[0.3, -0.9, 4.0]])
+    expected = agent.policy.dist(norm.normalize(obs)).mode
+    torch.testing.assert_close(torch.as_tensor(agent.act(obs.numpy(), deterministic=True)), expected)
+    assert not torch.allclose(agent.policy.dist(obs).mode, expected)  # the normaliser matters
