@@ -63,6 +63,17 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("run_dirs", nargs="+")
     pl.add_argument("-o", "--output", help="image file (default: RUN_DIR/curves.png for one run, else curves.png)")
 
+    d = sub.add_parser("diagnose", help="variance, SNR and bias of the policy-gradient estimators",
+                       description="ascent diagnose RUN_DIR  |  ascent diagnose ALGO ENV_ID [--steps N --points P]")
+    d.add_argument("target", nargs="+", help="RUN_DIR, or ALGO ENV_ID to train briefly and diagnose along the way")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--steps", type=int, default=20_000, help="training budget (ALGO ENV_ID form)")
+    d.add_argument("--points", type=int, default=4, help="diagnoses along the training (ALGO ENV_ID form)")
+    d.add_argument("--batches", type=int, default=20)
+    d.add_argument("--episodes", type=int, default=8, help="episodes per batch")
+    d.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    d.add_argument("--out", help="directory for diagnostics.csv/.png (default: the run directory)")
+
     c = sub.add_parser("config", help="list an algorithm's config fields and defaults")
     c.add_argument("algo")
     return p
@@ -118,6 +129,37 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _diagnose(args: argparse.Namespace) -> int:
+    import ascent
+    from ascent.diagnostics import format_table, run_diagnosis
+
+    if args.batches < 2 or args.episodes < 1 or args.points < 1:
+        raise AscentError("--batches must be >= 2, --episodes and --points >= 1")
+    if len(args.target) == 1:
+        run_dir = Path(args.target[0])
+        stats = run_diagnosis(run_dir, step=-1, batches=args.batches, episodes=args.episodes, out_dir=args.out)
+        print(format_table(stats))
+        out = Path(args.out or run_dir)
+    elif len(args.target) == 2:
+        algo, env_id = args.target
+        out = Path(args.out or f"runs/diagnose-{algo}-{env_id.split(':')[-1].replace('/', '-')}-s{args.seed}")
+        run = out / "run"
+        for k in range(1, args.points + 1):
+            stop = args.steps * k // args.points
+            if k == 1:
+                result = ascent.train(algo, env_id, seed=args.seed, steps=args.steps, target=float("inf"), out=run,
+                                      overrides=_parse_sets(args.set), progress=False, stop_at_steps=stop)
+            else:
+                result = ascent.train(algo, resume=run, progress=False, stop_at_steps=stop)
+            stats = run_diagnosis(run, step=result.steps, batches=args.batches, episodes=args.episodes, out_dir=out)
+            print(f"after {result.steps:,} steps (100-episode average {result.avg100 or float('nan'):.1f}):")
+            print(format_table(stats))
+    else:
+        raise AscentError("diagnose takes RUN_DIR, or ALGO ENV_ID")
+    print(f"diagnostics: {out / 'diagnostics.csv'} and {out / 'diagnostics.png'}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -131,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             return _eval(args)
         if args.command == "plot":
             return _plot(args)
+        if args.command == "diagnose":
+            return _diagnose(args)
         if args.command == "config":
             from ascent.config import describe
 

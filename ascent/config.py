@@ -66,6 +66,9 @@ class Config:
     max_grad_norm: float = field(default=0.5, metadata=_doc("gradient-norm clip (0: off)"))
     log_std_init: float = field(default=0.0, metadata=_doc("initial log-std of a Gaussian policy"))
     checkpoint_every: int = field(default=0, metadata=_doc("checkpoint every N updates (0: only at the end)"))
+    diagnose_every: int = field(default=0, metadata=_doc("gradient diagnostics every N updates (0: off)"))
+    diagnose_batches: int = field(default=10, metadata=_doc("batches per diagnosis"))
+    diagnose_episodes: int = field(default=8, metadata=_doc("complete episodes per diagnosis batch"))
     torch_threads: int = field(default=1, metadata=_doc("torch intra-op threads; 1 is fastest for small nets"))
     device: str = field(default="cpu", metadata=_doc("'cpu', 'cuda' or 'auto'"))
 
@@ -95,6 +98,9 @@ class Config:
             (self.vf_coef >= 0, f"vf_coef={self.vf_coef} must be >= 0"),
             (self.max_grad_norm >= 0, f"max_grad_norm={self.max_grad_norm} must be >= 0 (0 turns it off)"),
             (self.checkpoint_every >= 0, f"checkpoint_every={self.checkpoint_every} must be >= 0"),
+            (self.diagnose_every >= 0, f"diagnose_every={self.diagnose_every} must be >= 0"),
+            (self.diagnose_batches >= 2, f"diagnose_batches={self.diagnose_batches} must be >= 2"),
+            (self.diagnose_episodes >= 1, f"diagnose_episodes={self.diagnose_episodes} must be >= 1"),
             (self.torch_threads >= 1, f"torch_threads={self.torch_threads} must be at least 1"),
             (self.device in ("cpu", "cuda", "auto") or self.device.startswith("cuda:"),
              f"device={self.device!r}: use cpu, cuda or auto"),

@@ -298,6 +298,13 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
                 stop_reason = f"stopped by {signal.Signals(stop.signal).name}"
             if stop_reason:
                 break
+            if cfg.diagnose_every and counters["updates"] % cfg.diagnose_every == 0:
+                from ascent.diagnostics import diagnose, write_csv
+
+                stats = diagnose(policy, cfg.env_id, batches=cfg.diagnose_batches, episodes=cfg.diagnose_episodes,
+                                 gamma=cfg.gamma)
+                write_csv(run_dir / "diagnostics.csv", counters["steps"], stats)
+                start += time.perf_counter() - now  # diagnosis is not training time
             if cfg.checkpoint_every and counters["updates"] % cfg.checkpoint_every == 0:
                 ep_log.sync()
                 up_log.sync()
@@ -318,6 +325,10 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
         save_curves(run_dir)
     except Exception as e:  # noqa: BLE001 - a plot must never cost the run
         print(f"warning: could not draw curves.png: {e}", file=sys.stderr)
+    if (run_dir / "diagnostics.csv").exists():
+        from ascent.diagnostics import plot_diagnostics
+
+        plot_diagnostics(run_dir / "diagnostics.csv", run_dir / "diagnostics.png")
     if stop_reason.startswith("stopped by"):
         print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
     return RunResult(run_dir, cfg, counters["steps"], counters["episodes"], counters["updates"],

@@ -105,3 +105,7 @@ def register() -> None:
     ):
         if name not in gym.registry:
             gym.register(name, entry_point=entry, max_episode_steps=steps)
+    if "ascent/TabularMDP-5x3-v0" not in gym.registry:
+        # A larger one: 5 states, 3 actions, horizon 5.
+        gym.register("ascent/TabularMDP-5x3-v0", entry_point="ascent.envs.toy:TabularMDP", max_episode_steps=5,
+                     kwargs={"num_states": 5, "num_actions": 3, "horizon": 5, "mdp_seed": 1})
