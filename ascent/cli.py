@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--force", action="store_true", help="replace a non-empty run directory")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress line")
+    t.add_argument("--seeds", type=int, metavar="K",
+                   help="train K independent seeds batched in one process (a2c, ppo); OUT/seed_k per seed")
 
     e = sub.add_parser("eval", help="evaluate a trained run")
     e.add_argument("run_dir")
@@ -74,6 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     d.add_argument("--out", help="directory for diagnostics.csv/.png (default: the run directory)")
 
+    r = sub.add_parser("report", help="IQM/median with bootstrap CIs, probability of improvement, curves")
+    r.add_argument("run_dirs", nargs="+", help="run directories, or directories holding them (multi-seed, sweeps)")
+    r.add_argument("--group-by", choices=["path", "algo"], default="path",
+                   help="'path': one group per argument; 'algo': by each run's algorithm")
+    r.add_argument("-o", "--output", help="directory for report.md/.csv/.png (default: the first argument)")
+
     c = sub.add_parser("config", help="list an algorithm's config fields and defaults")
     c.add_argument("algo")
     return p
@@ -87,6 +95,18 @@ def _train(args: argparse.Namespace) -> int:
     preset: Any = None if args.preset == "none" else args.preset
     if preset not in (None, "auto") and not Path(preset).is_file():
         raise AscentError(f"preset file {preset} not found; give a TOML path, 'auto' or 'none'")
+    if args.seeds is not None:
+        from ascent.multiseed import train_seeds
+
+        if args.seeds < 1:
+            raise AscentError(f"--seeds {args.seeds} must be at least 1")
+        if args.out is None:
+            raise AscentError("--seeds needs --out DIR (one sub-directory per seed is written there)")
+        multi = train_seeds(args.algo, args.env_id, args.seeds, steps=args.steps, out=args.out,
+                            overrides=_parse_sets(args.set), preset=preset, device=args.device,
+                            progress=not args.quiet)
+        print(multi)
+        return 0
     result = ascent.train(
         args.algo or "", args.env_id, seed=args.seed, steps=args.steps, episodes=args.episodes,
         target=args.target, out=args.out, overrides=_parse_sets(args.set), config=args.config,
@@ -173,6 +193,13 @@ def main(argv: list[str] | None = None) -> int:
             return _eval(args)
         if args.command == "plot":
             return _plot(args)
+        if args.command == "report":
+            from ascent.report import report
+
+            out = args.output or (args.run_dirs[0] if len(args.run_dirs) == 1 else "report")
+            print(report(args.run_dirs, out=out, group_by=args.group_by))
+            print(f"report: {Path(out) / 'report.md'}, report.png")
+            return 0
         if args.command == "diagnose":
             return _diagnose(args)
         if args.command == "config":

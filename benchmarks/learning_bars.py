@@ -54,6 +54,7 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=4096)
     ap.add_argument("--threshold", type=float)
     ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--scratch", action="store_true", help="write to results/scratch.md (tuning runs)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     threshold = args.threshold if args.threshold is not None else THRESHOLDS[args.env]
@@ -75,7 +76,7 @@ def main() -> None:
            f"| {(f'{statistics.median(secs):.1f}') if secs else '—'} "
            f"| {finals} | {statistics.median(r['sps'] for r in rows):,.0f} | `{cmd}` |")
     print(row)
-    path = Path(__file__).parent / "results" / "learning_bars.md"
+    path = Path(__file__).parent / "results" / ("learning_bars.md" if not args.scratch else "scratch.md")
     if not path.exists():
         path.write_text("| algo | env | solved | env steps at first solve | median train s to solve "
                         "| last eval per seed | steps/s | command |\n|---|---|---|---|---|---|---|---|\n")

@@ -102,7 +102,7 @@ class GymnasiumVecEnv:
     def _obs(self, obs: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.asarray(obs, dtype=np.float32).reshape(self.num_envs, -1)).to(self.device)
 
-    def reset(self, seed: int | None = None) -> torch.Tensor:
+    def reset(self, seed: int | list[int] | None = None) -> torch.Tensor:
         obs, _ = self.vec.reset(seed=seed)
         self._check_finite(obs, None)
         return self._obs(obs)

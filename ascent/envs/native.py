@@ -66,12 +66,12 @@ class CartPoleTorch:
     def _tensor(self, x: Any) -> torch.Tensor:
         return torch.from_numpy(x.astype(np.float32)) if self.on_cpu else x.float()
 
-    def reset(self, seed: int | None = None) -> torch.Tensor:
+    def reset(self, seed: int | list[int] | None = None) -> torch.Tensor:
         if seed is not None:
             if self.on_cpu:
-                self.rng = np.random.default_rng(seed)
+                self.rng = np.random.default_rng(seed)  # a list of ints seeds one SeedSequence
             else:
-                self.generator.manual_seed(seed)
+                self.generator.manual_seed(seed if isinstance(seed, int) else hash(tuple(seed)) % 2**63)
         self.state = self._draw(self.num_envs)
         self.steps = self.steps * 0
         return self._tensor(self.state)

@@ -1,0 +1,33 @@
+"""Run statistics against brute-force references."""
+
+import numpy as np
+
+from ascent.report import iqm, probability_of_improvement, stratified_bootstrap_ci
+
+
+def test_iqm_is_the_25_percent_trimmed_mean():
+    x = np.array([9.0, 1, 2, 3, 100, 4, 5, -50])
+    assert iqm(x) == np.mean([2, 3, 4, 5])
+    assert iqm(np.arange(4.0)) == 1.5
+
+
+def test_probability_of_improvement_brute_force():
+    rng = np.random.default_rng(0)
+    x, y = rng.integers(0, 5, 7).astype(float), rng.integers(0, 5, 9).astype(float)
+    ref = sum((a > b) + 0.5 * (a == b) for a in x for b in y) / (len(x) * len(y))
+    assert np.isclose(probability_of_improvement(x, y), ref)
+    assert probability_of_improvement(np.ones(3) * 2, np.ones(3)) == 1.0
+
+
+def test_stratified_bootstrap_ci_covers_and_shrinks():
+    rng = np.random.default_rng(1)
+    small = [rng.normal(10, 2, 10)]
+    large = [rng.normal(10, 2, 400)]
+    p1, lo1, hi1 = stratified_bootstrap_ci(small, iqm, reps=500)
+    p2, lo2, hi2 = stratified_bootstrap_ci(large, iqm, reps=500)
+    assert lo1 <= p1 <= hi1 and lo2 <= p2 <= hi2
+    assert lo2 < 10 < hi2
+    assert (hi2 - lo2) < (hi1 - lo1) / 3
+    # Resampling stays within each stratum: two strata at 0 and 100 always keep their sizes.
+    p, lo, hi = stratified_bootstrap_ci([np.zeros(3), np.full(3, 100.0)], np.mean, reps=200)
+    assert p == lo == hi == 50.0
