@@ -18,6 +18,7 @@ demo: $(STAMP)
 	$(BIN)/ascent train reinforce CartPole-v1 --target 495
 
 test: $(STAMP)
+	$(BIN)/ruff check ascent benchmarks tests
 	$(BIN)/python -m pytest
 
 clean:

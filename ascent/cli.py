@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress line")
     t.add_argument("--seeds", type=int, metavar="K",
-                   help="train K independent seeds batched in one process (a2c, ppo); OUT/seed_k per seed")
+                   help="train K independent seeds batched in one process (reinforce, a2c, ppo); OUT/seed_k per seed")
 
     e = sub.add_parser("eval", help="evaluate a trained run")
     e.add_argument("run_dir")

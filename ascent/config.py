@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, ClassVar
+
+import tomllib
 
 from ascent.errors import AscentError, suggest
 

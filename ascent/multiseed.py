@@ -16,9 +16,12 @@ Results are those of K independent runs in distribution, not bit for bit: the ac
 noise and the native envs' resets of all seeds come from shared generators (independent draws,
 but not the ones a single run with seed k would make), so seed k of a batched run and a single
 run with seed k share their initial weights, not their trajectories.
-Supported: A2C and PPO (without target_kl, whose per-seed early stop would desynchronise the
-shared optimiser step). TRPO's per-seed line search and REINFORCE's variable-length episodes
-are not batched here; run them with ``ascent sweep``-style separate processes.
+Supported: REINFORCE (each env's first complete episode per batch, masked per seed), A2C and
+PPO (without target_kl, whose per-seed early stop would desynchronise the shared optimiser
+step). TRPO is not batched: its conjugate-gradient solve and backtracking line search make
+data-dependent, per-seed decisions (how many CG steps, which step fraction is accepted) that
+do not map onto one stacked update; run it once per seed. The step budget counts, per seed,
+every env step taken, including REINFORCE's steps after an env's first episode.
 """
 
 from __future__ import annotations
@@ -34,14 +37,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from ascent.algos.common import explained_variance
 from ascent.config import Config, make_config, to_toml
 from ascent.envs import make_env
 from ascent.errors import AscentError
 from ascent.logging import CsvLog, Progress
 from ascent.networks import ACTIVATIONS
 from ascent.policy import ActorCritic
-from ascent.returns import gae
+from ascent.returns import discounted_returns, gae
 from ascent.train import _versions, build_policy, resolve_device, save_model
 
 __all__ = ["BatchedActorCritic", "train_seeds", "MultiSeedResult"]
@@ -83,12 +85,15 @@ class BatchedActorCritic(nn.Module):
         super().__init__()
         self.action = policies[0].action
         self.actor = BatchedMLP([p.actor for p in policies], activation)
-        self.critic = BatchedMLP([p.critic for p in policies], activation)  # type: ignore[misc]
+        has_critic = policies[0].critic is not None
+        self.critic = BatchedMLP([p.critic for p in policies], activation) if has_critic else None  # type: ignore[misc]
         self.gaussian = self.action.kind == "box"
         if self.gaussian:
             self.log_std = nn.Parameter(torch.stack([p.head.log_std.detach()[None] for p in policies]))
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.critic is None:
+            return torch.zeros(obs.shape[:-1], device=obs.device)
         return self.critic(obs).squeeze(-1)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -115,7 +120,8 @@ class BatchedActorCritic(nn.Module):
 
     def export(self, k: int, policy: ActorCritic) -> ActorCritic:
         self.actor.unstack(k, policy.actor)
-        self.critic.unstack(k, policy.critic)  # type: ignore[arg-type]
+        if self.critic is not None:
+            self.critic.unstack(k, policy.critic)  # type: ignore[arg-type]
         if self.gaussian:
             with torch.no_grad():
                 policy.head.log_std.copy_(self.log_std[k, 0])
@@ -195,8 +201,8 @@ def train_seeds(
     progress: bool = True,
 ) -> MultiSeedResult:
     """Train K independent agents batched in one process; ``out/seed_k`` is a normal run directory."""
-    if algo not in ("a2c", "ppo"):
-        raise AscentError(f"batched multi-seed training supports a2c and ppo, not {algo!r}; "
+    if algo not in ("reinforce", "a2c", "ppo"):
+        raise AscentError(f"batched multi-seed training supports reinforce, a2c and ppo, not {algo!r}; "
                           "run other algorithms once per seed")
     seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
     if len(seed_list) < 1 or len(set(seed_list)) != len(seed_list):
@@ -209,11 +215,13 @@ def train_seeds(
     cfg = make_config(algo, env_id, values, preset=preset)
     if getattr(cfg, "target_kl", 0) > 0:
         raise AscentError("target_kl is not supported with batched seeds (a per-seed early stop); set target_kl=0")
+    if getattr(cfg, "normalize", "advantages") == "returns":
+        raise AscentError("normalize='returns' is not batched over seeds; use normalize='advantages' or 'none'")
     if cfg.normalize_obs or cfg.scale_rewards:
         raise AscentError("normalize_obs and scale_rewards are not yet batched over seeds; turn them off")
     dev = resolve_device(cfg.device)
     torch.set_num_threads(cfg.torch_threads)
-    K, N, T = len(seed_list), cfg.num_envs, cfg.num_steps
+    K, N = len(seed_list), cfg.num_envs
     run_dir = Path(out)
     if run_dir.exists() and any(run_dir.iterdir()):
         raise AscentError(f"run directory {run_dir} is not empty; choose another --out")
@@ -225,15 +233,18 @@ def train_seeds(
 
 
 def _run(cfg: Config, seed_list: list[int], env: Any, dev: torch.device, run_dir: Path, show: bool) -> MultiSeedResult:
-    K, N, T = len(seed_list), cfg.num_envs, cfg.num_steps
+    K, N = len(seed_list), cfg.num_envs
     singles = []
     for s in seed_list:
         torch.manual_seed(s)  # seed k starts exactly where a single run with seed k would
         singles.append(build_policy(replace(cfg, seed=s), env.obs_dim, env.action))
     model = BatchedActorCritic(singles, cfg.activation).to(dev)
     params = list(model.parameters())
+    episodic = cfg.rollout == "episodes"  # REINFORCE: each env's first complete episode per batch
     if cfg.algo == "a2c" and cfg.optimizer == "rmsprop":
         opt: torch.optim.Optimizer = torch.optim.RMSprop(params, lr=cfg.lr, alpha=0.99, eps=1e-5)
+    elif episodic:
+        opt = torch.optim.Adam(params, lr=cfg.lr)  # as the single-run REINFORCE
     else:
         opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
     torch.manual_seed(seed_list[0] * 7919 + K)
@@ -258,9 +269,17 @@ def _run(cfg: Config, seed_list: list[int], env: Any, dev: torch.device, run_dir
     act_shape = () if env.action.kind == "discrete" else env.action.shape
     while steps < cfg.total_steps:
         progress = steps / cfg.total_steps
-        buf: dict[str, list[torch.Tensor]] = {k: [] for k in ("obs", "act", "logp", "rew", "term", "trunc", "next")}
+        buf: dict[str, list[torch.Tensor]] = {
+            k: [] for k in ("obs", "act", "logp", "rew", "term", "trunc", "next", "valid")}
+        open_ = torch.ones(K * N, dtype=torch.bool, device=dev)
+        if episodic:
+            obs = env.reset()
+            ep_ret.zero_()
+            ep_len.zero_()
+        pending: list[list[dict]] = [[] for _ in range(K)]  # episode rows, written once per update
         with torch.no_grad():
-            for t in range(T):
+            t = 0
+            while True:
                 o = obs.view(K, N, -1)
                 action, logp = model.sample(o)
                 step = env.step(action.reshape(K * N, *act_shape))
@@ -268,24 +287,37 @@ def _run(cfg: Config, seed_list: list[int], env: Any, dev: torch.device, run_dir
                 ep_ret += step.reward.cpu().double()
                 ep_len += 1
                 if bool(done.any()):
-                    for i in torch.nonzero(done).squeeze(-1).tolist():
+                    for i in torch.nonzero(done & open_).squeeze(-1).tolist():
                         k = i // N
                         episodes[k] += 1
                         recents[k].append(float(ep_ret[i]))
-                        logs[k].write([{"step": steps + (t + 1) * N, "episode": episodes[k], "return": float(ep_ret[i]),
-                                        "length": int(ep_len[i]), "time": round(time.perf_counter() - start, 4)}])
+                        pending[k].append({"step": steps + (t + 1) * N, "episode": episodes[k],
+                                           "return": float(ep_ret[i]), "length": int(ep_len[i]),
+                                           "time": round(time.perf_counter() - start, 4)})
                     ep_ret[done.cpu()] = 0.0
                     ep_len[done.cpu()] = 0
                 for key, v in (("obs", o), ("act", action), ("logp", logp), ("rew", step.reward.view(K, N)),
                                ("term", step.terminated.view(K, N)), ("trunc", step.truncated.view(K, N)),
-                               ("next", step.next_obs.view(K, N, -1))):
+                               ("next", step.next_obs.view(K, N, -1)), ("valid", open_.view(K, N))):
                     buf[key].append(v)
                 obs = step.obs
+                t += 1
+                if episodic:
+                    open_ = open_ & ~done
+                    if not bool(open_.any()):
+                        break
+                elif t >= cfg.num_steps:
+                    break
             ro = {k: torch.stack(v) for k, v in buf.items()}  # [T, K, N, ...]
+            T = t
             values = model.value(ro["obs"].transpose(0, 1).reshape(K, T * N, -1)).view(K, T, N).transpose(0, 1)
             next_values = model.value(ro["next"].transpose(0, 1).reshape(K, T * N, -1)).view(K, T, N).transpose(0, 1)
             dones = ro["term"] | ro["trunc"]
-            adv = gae(ro["rew"], values, next_values, ro["term"], dones, cfg.gamma, cfg.gae_lambda)
+            if episodic:
+                rew = ro["rew"] + cfg.gamma * next_values * ro["trunc"] if cfg.bootstrap_truncated else ro["rew"]
+                adv = discounted_returns(rew, dones, cfg.gamma) - values
+            else:
+                adv = gae(ro["rew"], values, next_values, ro["term"], dones, cfg.gamma, cfg.gae_lambda)
         flat = {  # [K, T*N, ...]: each seed's batch
             "obs": ro["obs"].transpose(0, 1).reshape(K, T * N, -1),
             "actions": ro["act"].transpose(0, 1).reshape(K, T * N, *act_shape),
@@ -294,16 +326,23 @@ def _run(cfg: Config, seed_list: list[int], env: Any, dev: torch.device, run_dir
             "values": values.transpose(0, 1).reshape(K, T * N),
         }
         flat["returns"] = flat["adv"] + flat["values"]
-        metrics = _update(model, opt, params, flat, cfg, progress)
+        if episodic:
+            mask = ro["valid"].transpose(0, 1).reshape(K, T * N)
+            metrics = _reinforce_update(model, opt, params, flat, mask, cfg)
+        else:
+            metrics = _update(model, opt, params, flat, cfg, progress)
         steps += T * N
         updates += 1
         elapsed = time.perf_counter() - start
-        ev = [explained_variance(flat["values"][k], flat["returns"][k]) for k in range(K)]
+        var_y = flat["returns"].var(1, unbiased=False)
+        ev = (1 - (flat["returns"] - flat["values"]).var(1, unbiased=False) / var_y).tolist()
+        metrics = {m: v.tolist() for m, v in metrics.items()}
         for k in range(K):
+            logs[k].write(pending[k])
             avg = float(np.mean(recents[k][-100:])) if len(recents[k]) >= 100 else float("nan")
             up_logs[k].write([{"update": updates, "step": steps, "episode": episodes[k], "time": round(elapsed, 4),
                                "train/steps_per_second": round(steps / max(elapsed, 1e-9), 1), "rollout/avg100": avg,
-                               **{m: float(v[k]) for m, v in metrics.items()}, "value/explained_variance": ev[k]}])
+                               **{m: v[k] for m, v in metrics.items()}, "value/explained_variance": ev[k]}])
         done_avgs = [float(np.mean(r[-100:])) for r in recents if len(r) >= 100]
         bar.update(steps, cfg.total_steps, sum(episodes), float(np.mean(done_avgs)) if done_avgs else None,
                    steps * K / max(elapsed, 1e-9))
@@ -333,11 +372,15 @@ def _update(model: BatchedActorCritic, opt: torch.optim.Optimizer, params: list[
     sums: dict[str, torch.Tensor] = {}
     n = 0
     for _ in range(epochs):
-        perm = torch.argsort(torch.rand(K, B, device=flat["adv"].device), dim=1)  # a shuffle per seed
+        # A shuffle per seed; a single minibatch holding the whole batch needs none (its mean is the same).
+        perm = torch.argsort(torch.rand(K, B, device=flat["adv"].device), dim=1) if mb < B else None
         for start in range(0, B, mb):
-            idx = perm[:, start:start + mb]
-            batch = {k: torch.gather(v, 1, idx.view(K, -1, *([1] * (v.ndim - 2))).expand(-1, -1, *v.shape[2:]))
-                     for k, v in flat.items()}
+            if perm is None:
+                batch = flat
+            else:
+                idx = perm[:, start:start + mb]
+                batch = {k: torch.gather(v, 1, idx.view(K, -1, *([1] * (v.ndim - 2))).expand(-1, -1, *v.shape[2:]))
+                         for k, v in flat.items()}
             loss, m = _losses(model, batch, cfg, clip)
             opt.zero_grad(set_to_none=True)
             loss.sum().backward()  # a sum over seeds: each seed's parameters get only its own gradient
@@ -347,3 +390,34 @@ def _update(model: BatchedActorCritic, opt: torch.optim.Optimizer, params: list[
                 sums[key] = sums.get(key, 0) + v
             n += 1
     return {k: v / n for k, v in sums.items()}
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """[K] means over each seed's valid steps."""
+    return (x * mask).sum(1) / mask.sum(1).clamp(min=1)
+
+
+def _reinforce_update(model: BatchedActorCritic, opt: torch.optim.Optimizer, params: list[nn.Parameter],
+                      flat: dict[str, torch.Tensor], mask: torch.Tensor, cfg: Config) -> dict[str, torch.Tensor]:
+    """One REINFORCE step per seed on its complete episodes (``mask``: steps of each env's first one)."""
+    m = mask.float()
+    adv = flat["adv"]
+    if cfg.normalize == "advantages":
+        mean = _masked_mean(adv, m)[:, None]
+        std = torch.sqrt(_masked_mean((adv - mean) ** 2, m) * m.sum(1) / (m.sum(1) - 1).clamp(min=1))[:, None]
+        adv = (adv - mean) / (std + 1e-8)
+    logp, entropy = model.log_prob_entropy(flat["obs"], flat["actions"])
+    pg = -_masked_mean(logp * adv.detach(), m)
+    ent = _masked_mean(entropy, m)
+    loss = pg - cfg.ent_coef * ent
+    out = {"loss/policy": pg.detach(), "policy/entropy": ent.detach()}
+    if model.critic is not None:
+        vf = _masked_mean((model.value(flat["obs"]) - flat["returns"]) ** 2, m)
+        loss = loss + cfg.vf_coef * vf
+        out["loss/value"] = vf.detach()
+    opt.zero_grad(set_to_none=True)
+    loss.sum().backward()
+    out["grad/norm"] = _per_seed_clip(params, cfg.max_grad_norm).detach()
+    opt.step()
+    out["loss/total"] = loss.detach()
+    return out

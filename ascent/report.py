@@ -7,12 +7,12 @@ the statistical precipice"). Reads run directories only.
 from __future__ import annotations
 
 import csv
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import tomllib
 
 from ascent.errors import AscentError
 from ascent.logging import read_csv

@@ -19,8 +19,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import ascent  # noqa: E402
 from seed_listing import train_seed_listing  # noqa: E402
+
+import ascent  # noqa: E402
 
 
 def best_avg100(returns: list[float]) -> float:

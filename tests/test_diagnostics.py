@@ -4,13 +4,13 @@ import subprocess
 
 import pytest
 import torch
+from conftest import ascent_bin
 
 import ascent
 from ascent.config import make_config
 from ascent.diagnostics import diagnose
 from ascent.envs import make_env
 from ascent.train import build_policy
-from conftest import ascent_bin
 
 
 @pytest.fixture(scope="module")

@@ -5,13 +5,13 @@ import subprocess
 import numpy as np
 import pytest
 import torch
+from conftest import ascent_bin
 
 import ascent
 from ascent.config import make_config
 from ascent.envs import make_env
 from ascent.multiseed import BatchedActorCritic, _losses, train_seeds
 from ascent.train import build_policy
-from conftest import ascent_bin
 
 
 def _singles(cfg, seeds, env):
@@ -78,8 +78,15 @@ def test_batched_seeds_learn_independently(tmp_path):
     assert ascent.evaluate(agent, episodes=10)["mean_return"] > 150
 
 
+def test_batched_reinforce_learns(tmp_path):
+    result = train_seeds("reinforce", "CartPole-v1", 3, steps=60_000, out=tmp_path / "r", progress=False)
+    assert all(a is not None and a > 150 for a in result.final_avg100), result
+    rows = (result.seed_dirs[0] / "episodes.csv").read_text().splitlines()
+    assert rows[0] == "step,episode,return,length,time" and len(rows) > 150
+
+
 def test_unsupported_batched_settings_are_clear_errors(tmp_path):
-    with pytest.raises(ascent.AscentError, match="supports a2c and ppo"):
+    with pytest.raises(ascent.AscentError, match="supports reinforce, a2c and ppo"):
         train_seeds("trpo", "CartPole-v1", 2, out=tmp_path / "a")
     with pytest.raises(ascent.AscentError, match="target_kl"):
         train_seeds("ppo", "CartPole-v1", 2, out=tmp_path / "b", overrides={"target_kl": 0.01})

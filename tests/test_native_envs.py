@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
+from ascent.envs import make_env
 from ascent.envs.native import CartPoleTorch
 from ascent.errors import AscentError
-from ascent.envs import make_env
 
 
 def test_dynamics_equal_gymnasium_from_the_same_states():
@@ -38,7 +38,7 @@ def test_time_limit_and_same_step_autoreset_with_final_observation():
     ref.reset(seed=0)
     ref.unwrapped.state = env.state[0].copy()
     # Hold the pole up with a simple controller so env 0 reaches the 500-step limit.
-    for t in range(500):
+    for _ in range(500):
         theta, theta_dot = env.state[:, 2], env.state[:, 3]
         a = torch.from_numpy((theta + 0.5 * theta_dot > 0).astype(np.int64))
         a[1:] = 1  # envs 1 and 2 push right until they fall

@@ -9,12 +9,12 @@ import time
 
 import pytest
 import torch
+from conftest import ascent_bin
 from safetensors.torch import load_file
 
 import ascent
 from ascent.checkpoint import load_tensors, save_tensors
 from ascent.errors import AscentError
-from conftest import ascent_bin
 
 
 def episode_rows(run_dir):
