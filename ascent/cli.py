@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--force", action="store_true", help="replace a non-empty run directory")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress line")
+    t.add_argument("--backend", choices=["local", "ray"], help="where rollouts are collected (default local)")
+    t.add_argument("--workers", type=int, help="Ray rollout workers (with --backend ray)")
+    t.add_argument("--ray-address", help="join this Ray cluster ('auto' or host:port); default: start one here")
     t.add_argument("--seeds", type=int, metavar="K",
                    help="train K independent seeds batched in one process (reinforce, a2c, ppo); OUT/seed_k per seed")
 
@@ -75,6 +78,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--episodes", type=int, default=8, help="episodes per batch")
     d.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     d.add_argument("--out", help="directory for diagnostics.csv/.png (default: the run directory)")
+
+    sw = sub.add_parser("sweep", help="a grid of configs over K seeds; one run directory per trial, a report")
+    sw.add_argument("algo")
+    sw.add_argument("env_id")
+    sw.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...", help="repeatable")
+    sw.add_argument("--seeds", type=int, default=3)
+    sw.add_argument("--steps", type=int, help="env-step budget per trial")
+    sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fixed config fields")
+    sw.add_argument("--backend", choices=["local", "ray"], default="local", help="'ray': trials as parallel Ray tasks")
+    sw.add_argument("--ray-address", default="")
+    sw.add_argument("--out", required=True, help="sweep directory")
 
     r = sub.add_parser("report", help="IQM/median with bootstrap CIs, probability of improvement, curves")
     r.add_argument("run_dirs", nargs="+", help="run directories, or directories holding them (multi-seed, sweeps)")
@@ -107,9 +121,13 @@ def _train(args: argparse.Namespace) -> int:
                             progress=not args.quiet)
         print(multi)
         return 0
+    sets = _parse_sets(args.set)
+    for key, value in (("backend", args.backend), ("workers", args.workers), ("ray_address", args.ray_address)):
+        if value is not None:
+            sets[key] = str(value) if key != "ray_address" else value
     result = ascent.train(
         args.algo or "", args.env_id, seed=args.seed, steps=args.steps, episodes=args.episodes,
-        target=args.target, out=args.out, overrides=_parse_sets(args.set), config=args.config,
+        target=args.target, out=args.out, overrides=sets, config=args.config,
         preset=preset, device=args.device, force=args.force, resume=args.resume, progress=not args.quiet,
     )
     print(result)
@@ -193,6 +211,13 @@ def main(argv: list[str] | None = None) -> int:
             return _eval(args)
         if args.command == "plot":
             return _plot(args)
+        if args.command == "sweep":
+            from ascent.sweep import parse_grid, sweep
+
+            print(sweep(args.algo, args.env_id, parse_grid(args.grid), args.seeds, args.out, steps=args.steps,
+                        backend=args.backend, ray_address=args.ray_address, overrides=_parse_sets(args.set)))
+            print(f"sweep: {Path(args.out) / 'report.md'}, report.png")
+            return 0
         if args.command == "report":
             from ascent.report import report
 

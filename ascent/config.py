@@ -67,6 +67,9 @@ class Config:
     max_grad_norm: float = field(default=0.5, metadata=_doc("gradient-norm clip (0: off)"))
     log_std_init: float = field(default=0.0, metadata=_doc("initial log-std of a Gaussian policy"))
     checkpoint_every: int = field(default=0, metadata=_doc("checkpoint every N updates (0: only at the end)"))
+    backend: str = field(default="local", metadata=_doc("'local', or 'ray' for rollout workers on Ray"))
+    workers: int = field(default=2, metadata=_doc("Ray rollout workers (num_envs is split over them)"))
+    ray_address: str = field(default="", metadata=_doc("Ray cluster to join ('auto' or an address); '' starts one"))
     diagnose_every: int = field(default=0, metadata=_doc("gradient diagnostics every N updates (0: off)"))
     diagnose_batches: int = field(default=10, metadata=_doc("batches per diagnosis"))
     diagnose_episodes: int = field(default=8, metadata=_doc("complete episodes per diagnosis batch"))
@@ -99,6 +102,8 @@ class Config:
             (self.vf_coef >= 0, f"vf_coef={self.vf_coef} must be >= 0"),
             (self.max_grad_norm >= 0, f"max_grad_norm={self.max_grad_norm} must be >= 0 (0 turns it off)"),
             (self.checkpoint_every >= 0, f"checkpoint_every={self.checkpoint_every} must be >= 0"),
+            (self.backend in ("local", "ray"), f"backend={self.backend!r}: use 'local' or 'ray'"),
+            (self.workers >= 1, f"workers={self.workers} must be at least 1"),
             (self.diagnose_every >= 0, f"diagnose_every={self.diagnose_every} must be >= 0"),
             (self.diagnose_batches >= 2, f"diagnose_batches={self.diagnose_batches} must be >= 2"),
             (self.diagnose_episodes >= 1, f"diagnose_episodes={self.diagnose_episodes} must be >= 1"),

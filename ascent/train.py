@@ -208,7 +208,9 @@ def train(
     dev = resolve_device(cfg.device)
     torch.set_num_threads(cfg.torch_threads)
     module = ALGORITHMS[cfg.algo]
-    env = make_env(cfg.env_id, cfg.num_envs, backend=cfg.env_backend, vector_mode=cfg.vector_mode, device=dev)
+    # With Ray the envs live in the workers; the learner keeps one env for its spaces only.
+    env = make_env(cfg.env_id, 1 if cfg.backend == "ray" else cfg.num_envs, backend=cfg.env_backend,
+                   vector_mode=cfg.vector_mode, device=dev)
     try:
         if run_dir is None:
             run_dir = _prepare_run_dir(out, cfg, force)
@@ -229,7 +231,23 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
     _seed_everything(cfg.seed)
     policy = build_policy(cfg, env.obs_dim, env.action).to(dev)
     optimizers = module.make_optimizers(policy, cfg)
-    collector = Collector(env, policy, seed=cfg.seed, gamma=cfg.gamma, scale_rewards=cfg.scale_rewards, device=dev)
+    if cfg.backend == "ray":
+        from ascent.distributed.ray_collector import RayCollector
+
+        collector: Any = RayCollector(cfg, policy, workers=cfg.workers, address=cfg.ray_address)
+    else:
+        collector = Collector(env, policy, seed=cfg.seed, gamma=cfg.gamma, scale_rewards=cfg.scale_rewards, device=dev)
+    try:
+        return _loop_body(cfg, module, env, dev, run_dir, resuming, show_progress, log_every, stop_at_steps,
+                          policy, optimizers, collector)
+    finally:
+        if cfg.backend == "ray":
+            collector.close()
+
+
+def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
+               show_progress: bool, log_every: int, stop_at_steps: int | None, policy: ActorCritic,
+               optimizers: dict[str, Any], collector: Any) -> RunResult:
     target = cfg.target_return if cfg.target_return is not None else env.reward_threshold
     counters = {"steps": 0, "episodes": 0, "updates": 0, "train_seconds": 0.0}
     recent: collections.deque[float] = collections.deque(maxlen=100)
@@ -259,6 +277,10 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
             add_values(policy, rollout)
             batch = module.estimate(rollout, cfg)
             metrics = module.update(policy, optimizers, batch, cfg, progress)
+            if cfg.backend == "ray":
+                metrics["ray/worker_restarts"] = float(collector.restarts)
+                metrics["ray/collect_seconds_max"] = max(collector.last_seconds)
+                metrics["ray/broadcast_seconds"] = collector.broadcast_seconds
             if not all(np.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
                 bad = ", ".join(f"{k}={v}" for k, v in metrics.items() if k.startswith("loss/"))
                 raise AscentError(
@@ -377,7 +399,7 @@ def _save_checkpoint(run_dir: Path, cfg: Config, policy: ActorCritic, optimizers
         "optimizers": opt_meta,
         "rng": rng_meta,
         "collector": collector.state(),
-        "env": env.get_state(),
+        "env": None if cfg.backend == "ray" else env.get_state(),
     }
     save_tensors(run_dir / "checkpoint", tensors, meta, "checkpoint")
 

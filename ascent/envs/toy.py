@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -97,6 +98,20 @@ class Endless(gym.Env):
         return np.zeros(2, np.float32), 1.0, False, False, {}
 
 
+class SlowCartPole(gym.Wrapper):
+    """CartPole-v1 that sleeps ``delay`` seconds a step: a stand-in for an expensive simulator."""
+
+    def __init__(self, delay: float = 0.001) -> None:
+        from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+        super().__init__(CartPoleEnv())
+        self.delay = delay
+
+    def step(self, action: Any) -> Any:
+        time.sleep(self.delay)
+        return self.env.step(action)
+
+
 def register() -> None:
     for name, entry, steps in (
         ("ascent/TabularMDP-v0", "ascent.envs.toy:TabularMDP", 3),
@@ -105,6 +120,9 @@ def register() -> None:
     ):
         if name not in gym.registry:
             gym.register(name, entry_point=entry, max_episode_steps=steps)
+    if "ascent/SlowCartPole-v1" not in gym.registry:
+        gym.register("ascent/SlowCartPole-v1", entry_point="ascent.envs.toy:SlowCartPole", max_episode_steps=500,
+                     reward_threshold=475.0)
     if "ascent/TabularMDP-5x3-v0" not in gym.registry:
         # A larger one: 5 states, 3 actions, horizon 5.
         gym.register("ascent/TabularMDP-5x3-v0", entry_point="ascent.envs.toy:TabularMDP", max_episode_steps=5,

@@ -1,0 +1,1 @@
+"""Rollout collection on Ray: the same collector interface as ``ascent.rollout.Collector``."""

@@ -1,0 +1,155 @@
+"""Ray rollout workers behind the local collector's interface.
+
+Each worker is a Ray actor holding its own batched env and a copy of the policy, running the
+ordinary ``ascent.rollout.Collector``. Every iteration the learner puts the current weights in
+Ray's object store once (one object, fetched by every worker), each worker collects its share of
+the envs for the same number of steps, and the learner concatenates the returned arrays along
+the env axis into one ``Rollout``. No algorithm code knows which backend produced it.
+
+Faults: workers are created with unlimited restarts. When one dies mid-collection, Ray restarts
+its process (a fresh env, its episodes in progress lost); the collector logs the event and asks
+the restarted worker for its share again, so the batch keeps its shape and the run goes on.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from ascent.errors import AscentError
+from ascent.rollout import Rollout
+
+__all__ = ["RayCollector", "import_ray"]
+
+_FIELDS = ("obs", "actions", "log_probs", "rewards", "terminated", "truncated", "next_obs", "valid")
+
+
+def import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise AscentError("the Ray backend needs Ray: pip install 'ascent[ray]'") from None
+    return ray
+
+
+class _Worker:
+    """The body of a Ray actor: an env, a policy and a local Collector."""
+
+    def __init__(self, cfg_values: dict, algo: str, num_envs: int, seed: int) -> None:
+        torch.set_num_threads(1)
+        from ascent.config import make_config
+        from ascent.envs import make_env
+        from ascent.rollout import Collector
+        from ascent.train import build_policy
+
+        # The full run's config (its num_envs included, so it validates); this worker steps its share.
+        cfg = make_config(algo, cfg_values["env_id"], {k: v for k, v in cfg_values.items()
+                                                       if k not in ("algo", "env_id")}, preset=None)
+        torch.manual_seed(seed)
+        self.env = make_env(cfg.env_id, num_envs, backend=cfg.env_backend, vector_mode="sync")
+        self.policy = build_policy(cfg, self.env.obs_dim, self.env.action)
+        self.collector = Collector(self.env, self.policy, seed=seed, gamma=cfg.gamma)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def collect(self, weights: dict[str, torch.Tensor], num_steps: int | None) -> dict[str, Any]:
+        self.policy.load_state_dict(weights)
+        t = time.perf_counter()
+        ro = self.collector.collect_episodes() if num_steps is None else self.collector.collect(num_steps)
+        out = {f: getattr(ro, f).numpy() for f in _FIELDS}
+        out["episodes"] = ro.episodes
+        out["seconds"] = time.perf_counter() - t
+        return out
+
+
+class RayCollector:
+    """``collect(num_steps)`` / ``collect_episodes()`` over ``workers`` Ray actors."""
+
+    def __init__(self, cfg: Any, policy: Any, *, workers: int, address: str = "", log: Any = None) -> None:
+        ray = import_ray()
+        self.ray = ray
+        if cfg.num_envs % workers:
+            raise AscentError(f"num_envs={cfg.num_envs} does not split over {workers} workers; "
+                              "pick num_envs a multiple of --workers")
+        if cfg.normalize_obs or cfg.scale_rewards:
+            raise AscentError("normalize_obs and scale_rewards are not yet supported with --backend ray")
+        if not ray.is_initialized():
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=max(os.cpu_count() or 1, workers), log_to_driver=False, include_dashboard=False)
+        from ascent.config import to_dict
+
+        values = to_dict(cfg)
+        actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(_Worker)
+        per = cfg.num_envs // workers
+        self.workers = [actor.remote(values, cfg.algo, per, cfg.seed * 1000 + i) for i in range(workers)]
+        self.policy = policy
+        self.log = log or (lambda msg: print(msg, file=sys.stderr))
+        self.restarts = 0
+        self.last_seconds: list[float] = []
+        self.broadcast_seconds = 0.0
+        # The trainer's checkpoint code reads these; a Ray run resumes with fresh episodes.
+        self._obs = None
+        self.scaler = None
+        self._seed: int | None = cfg.seed
+
+    def pids(self) -> list[int]:
+        return self.ray.get([w.pid.remote() for w in self.workers])
+
+    def _gather(self, num_steps: int | None) -> Rollout:
+        t = time.perf_counter()
+        weights = self.ray.put({k: v.detach().cpu() for k, v in self.policy.state_dict().items()})
+        self.broadcast_seconds = time.perf_counter() - t
+        pending = {i: w.collect.remote(weights, num_steps) for i, w in enumerate(self.workers)}
+        results: dict[int, dict] = {}
+        tries = dict.fromkeys(pending, 0)
+        while pending:
+            i, ref = next(iter(pending.items()))
+            try:
+                results[i] = self.ray.get(ref)
+                del pending[i]
+            except self.ray.exceptions.RayActorError as e:
+                tries[i] += 1
+                if tries[i] > 3:
+                    cause = str(e).strip().splitlines()[-1][:300]
+                    raise AscentError(f"ray worker {i} keeps failing ({cause})") from None
+                self.restarts += 1
+                self.log(f"ray: worker {i} died during collection; Ray restarts it and its share is collected again "
+                         f"({self.restarts} restart(s) so far)")
+                pending[i] = self.workers[i].collect.remote(weights, num_steps)
+        parts = [results[i] for i in range(len(self.workers))]
+        self.last_seconds = [p["seconds"] for p in parts]
+        if num_steps is None:  # complete episodes: pad every part to the longest
+            T = max(p["obs"].shape[0] for p in parts)
+            for p in parts:
+                extra = T - p["obs"].shape[0]
+                if extra:
+                    for f in _FIELDS:
+                        pad = np.zeros((extra, *p[f].shape[1:]), dtype=p[f].dtype)
+                        p[f] = np.concatenate([p[f], pad])
+        fields = {f: torch.from_numpy(np.concatenate([p[f] for p in parts], axis=1)) for f in _FIELDS}
+        episodes = [e for p in parts for e in p["episodes"]]
+        return Rollout(**fields, episodes=episodes)
+
+    def collect(self, num_steps: int) -> Rollout:
+        return self._gather(num_steps)
+
+    def collect_episodes(self) -> Rollout:
+        return self._gather(None)
+
+    def state(self) -> dict[str, Any]:
+        return {"tracker": {"returns": [], "lengths": []}, "seed": self._seed}
+
+    def load(self, state: dict[str, Any], obs: Any) -> None:
+        self._seed = state.get("seed")
+
+    def close(self) -> None:
+        for w in self.workers:
+            self.ray.kill(w)

@@ -1,0 +1,88 @@
+"""The Ray backend against a real local Ray cluster that these tests start and stop."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from conftest import ascent_bin
+
+import ascent
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_cluster():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_ppo_on_ray_learns_like_local(tmp_path):
+    run = ascent.train("ppo", "CartPole-v1", seed=0, steps=60_000, target=195, out=tmp_path / "r", progress=False,
+                       overrides={"backend": "ray", "workers": 2})
+    assert run.solved, run
+    header = (tmp_path / "r" / "updates.csv").read_text().splitlines()[0]
+    assert "ray/worker_restarts" in header and "loss/policy" in header  # the same run files, plus Ray's
+    assert ascent.evaluate(run.run_dir, episodes=10)["mean_return"] > 150
+
+
+def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd):
+    from ascent.distributed import ray_collector
+
+    killed = []
+    original = ray_collector.RayCollector.__init__
+
+    def init_and_schedule_kill(self, *a, **kw):
+        original(self, *a, **kw)
+        pid = self.pids()[1]
+
+        def kill():
+            time.sleep(2.0)
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+        threading.Thread(target=kill, daemon=True).start()
+
+    ray_collector.RayCollector.__init__ = init_and_schedule_kill
+    try:
+        run = ascent.train("ppo", "CartPole-v1", seed=1, steps=40_000, out=tmp_path / "k", progress=False,
+                           target=float("inf"), overrides={"backend": "ray", "workers": 2})
+    finally:
+        ray_collector.RayCollector.__init__ = original
+    assert killed and run.steps >= 40_000
+    err = capfd.readouterr().err
+    assert "worker 1 died during collection" in err
+    last = (tmp_path / "k" / "updates.csv").read_text().splitlines()[-1].split(",")
+    header = (tmp_path / "k" / "updates.csv").read_text().splitlines()[0].split(",")
+    assert float(last[header.index("ray/worker_restarts")]) >= 1
+
+
+def test_sweep_on_ray_writes_trials_and_report(tmp_path, cli_env):
+    from ascent.sweep import parse_grid, sweep
+
+    text = sweep("a2c", "CartPole-v1", parse_grid(["lr=0.0007,0.002"]), 2, tmp_path / "s", steps=3000,
+                 backend="ray")
+    assert "IQM final return" in text and "lr=0.0007" in text and "lr=0.002" in text
+    for combo in ("lr=0.0007", "lr=0.002"):
+        for seed in (0, 1):
+            assert (tmp_path / "s" / combo / f"seed_{seed}" / "model.safetensors").exists()
+    assert (tmp_path / "s" / "report.png").exists()
+
+
+def test_without_ray_the_error_names_the_extra(tmp_path):
+    code = ("import sys; sys.modules['ray'] = None\n"
+            "from ascent.cli import main\n"
+            f"sys.exit(main(['train', 'ppo', 'CartPole-v1', '--backend', 'ray', '--out', r'{tmp_path / 'x'}']))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 2 and "pip install 'ascent[ray]'" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_bad_worker_split_is_a_clear_error(tmp_path, cli_env):
+    p = subprocess.run([ascent_bin(), "train", "ppo", "CartPole-v1", "--backend", "ray", "--workers", "3",
+                        "--out", str(tmp_path / "y"), "--steps", "1000"], capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 2 and "does not split over 3 workers" in p.stderr
