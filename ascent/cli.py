@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--force", action="store_true", help="replace a non-empty run directory")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress line")
+    t.add_argument("--diagnose-every", type=int, metavar="N",
+                   help="record gradient diagnostics every N updates (diagnostics.csv/.png in the run directory)")
     t.add_argument("--backend", choices=["local", "ray"], help="where rollouts are collected (default local)")
     t.add_argument("--workers", type=int, help="Ray rollout workers (with --backend ray)")
     t.add_argument("--ray-address", help="join this Ray cluster ('auto' or host:port); default: start one here")
@@ -122,7 +124,8 @@ def _train(args: argparse.Namespace) -> int:
         print(multi)
         return 0
     sets = _parse_sets(args.set)
-    for key, value in (("backend", args.backend), ("workers", args.workers), ("ray_address", args.ray_address)):
+    for key, value in (("backend", args.backend), ("workers", args.workers), ("ray_address", args.ray_address),
+                       ("diagnose_every", args.diagnose_every)):
         if value is not None:
             sets[key] = str(value) if key != "ray_address" else value
     result = ascent.train(

@@ -172,14 +172,25 @@ def train(
     progress: bool = True,
     log_every: int = 1,
     stop_at_steps: int | None = None,
-) -> RunResult:
+    seeds: int | list[int] | None = None,
+) -> Any:
     """Train ``algo`` on ``env_id`` and return the run's result; every file lands in the run directory.
 
     ``overrides`` are config fields (as ``--set key=value``); ``config`` is a TOML file of them (a
     run's own ``config.toml`` reruns it exactly); ``resume`` continues a run from its checkpoint.
     ``stop_at_steps`` pauses the run (checkpointed, resumable) once that many env steps are done,
     without touching schedules tied to ``total_steps``: for training in chunks.
+    ``seeds=K`` (or a list of seeds) trains K independent agents batched in one process
+    (``ascent.multiseed.train_seeds``; reinforce, a2c, ppo) and returns a ``MultiSeedResult``.
     """
+    if seeds is not None:
+        from ascent.multiseed import train_seeds
+
+        if env_id is None or out is None:
+            raise AscentError("seeds=K needs an env id and out=DIR (one sub-directory per seed)")
+        return train_seeds(algo, env_id, seeds, steps=steps, out=out, overrides=overrides,
+                           preset=preset if isinstance(preset, str) or preset is None else str(preset),
+                           device=device, progress=progress)
     if resume is not None:
         run_dir = Path(resume)
         if not (run_dir / "config.toml").exists():

@@ -66,6 +66,16 @@ def test_diagnosis_does_not_change_training(tmp_path):
     assert (tmp_path / "diag" / "diagnostics.png").exists()
 
 
+def test_train_flag_diagnose_every(tmp_path, cli_env):
+    out = tmp_path / "d"
+    p = subprocess.run([ascent_bin(), "train", "reinforce", "CartPole-v1", "--episodes", "24", "--diagnose-every", "1",
+                        "--set", "diagnose_batches=2", "--set", "diagnose_episodes=2", "--out", str(out), "--quiet"],
+                       capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 0, p.stderr
+    steps = {line.split(",")[0] for line in (out / "diagnostics.csv").read_text().splitlines()[1:]}
+    assert len(steps) == 3  # 24 episodes = 3 updates of 8
+
+
 def test_diagnose_cli_on_a_run_dir(tmp_path, cli_env):
     out = tmp_path / "r"
     ascent.train("ppo", "CartPole-v1", seed=0, steps=2048, out=out, progress=False)

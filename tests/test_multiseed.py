@@ -85,6 +85,12 @@ def test_batched_reinforce_learns(tmp_path):
     assert rows[0] == "step,episode,return,length,time" and len(rows) > 150
 
 
+def test_python_api_seeds_argument(tmp_path):
+    result = ascent.train("a2c", "CartPole-v1", seeds=[3, 5], steps=800, out=tmp_path / "api", progress=False)
+    assert [d.name for d in result.seed_dirs] == ["seed_3", "seed_5"]
+    assert all((d / "model.safetensors").exists() for d in result.seed_dirs)
+
+
 def test_unsupported_batched_settings_are_clear_errors(tmp_path):
     with pytest.raises(ascent.AscentError, match="supports reinforce, a2c and ppo"):
         train_seeds("trpo", "CartPole-v1", 2, out=tmp_path / "a")
