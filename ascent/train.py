@@ -318,6 +318,13 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                                "time": round(counters["train_seconds"], 4), "train/steps_per_second": round(sps, 1),
                                "rollout/avg100": avg100 if avg100 is not None else float("nan"), **metrics}])
             bar.update(counters["steps"], cfg.total_steps, counters["episodes"], avg100, sps)
+            if cfg.diagnose_every and counters["updates"] % cfg.diagnose_every == 0:
+                from ascent.diagnostics import diagnose, write_csv
+
+                stats = diagnose(policy, cfg.env_id, batches=cfg.diagnose_batches, episodes=cfg.diagnose_episodes,
+                                 gamma=cfg.gamma)
+                write_csv(run_dir / "diagnostics.csv", counters["steps"], stats)
+                start += time.perf_counter() - now  # diagnosis is not training time
 
             if target is not None and avg100 is not None and avg100 >= target:
                 stop_reason, solved = f"reached a 100-episode average of {avg100:.1f} >= {target:g}", True
@@ -331,13 +338,6 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                 stop_reason = f"stopped by {signal.Signals(stop.signal).name}"
             if stop_reason:
                 break
-            if cfg.diagnose_every and counters["updates"] % cfg.diagnose_every == 0:
-                from ascent.diagnostics import diagnose, write_csv
-
-                stats = diagnose(policy, cfg.env_id, batches=cfg.diagnose_batches, episodes=cfg.diagnose_episodes,
-                                 gamma=cfg.gamma)
-                write_csv(run_dir / "diagnostics.csv", counters["steps"], stats)
-                start += time.perf_counter() - now  # diagnosis is not training time
             if cfg.checkpoint_every and counters["updates"] % cfg.checkpoint_every == 0:
                 ep_log.sync()
                 up_log.sync()
