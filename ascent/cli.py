@@ -51,6 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--force", action="store_true", help="replace a non-empty run directory")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress line")
+    t.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (RUN_DIR/tb)")
     t.add_argument("--diagnose-every", type=int, metavar="N",
                    help="record gradient diagnostics every N updates (diagnostics.csv/.png in the run directory)")
     t.add_argument("--backend", choices=["local", "ray"], help="where rollouts are collected (default local)")
@@ -92,6 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--ray-address", default="")
     sw.add_argument("--out", required=True, help="sweep directory")
 
+    x = sub.add_parser("export", help="export a trained policy (ONNX or TorchScript) with its normaliser")
+    x.add_argument("run_dir")
+    x.add_argument("--format", choices=["onnx", "torchscript"], default="onnx")
+    x.add_argument("-o", "--output", required=True, help="file to write")
+    x.add_argument("--distribution", action="store_true", help="output logits / (mean, log_std), not the action")
+
     r = sub.add_parser("report", help="IQM/median with bootstrap CIs, probability of improvement, curves")
     r.add_argument("run_dirs", nargs="+", help="run directories, or directories holding them (multi-seed, sweeps)")
     r.add_argument("--group-by", choices=["path", "algo"], default="path",
@@ -125,7 +132,7 @@ def _train(args: argparse.Namespace) -> int:
         return 0
     sets = _parse_sets(args.set)
     for key, value in (("backend", args.backend), ("workers", args.workers), ("ray_address", args.ray_address),
-                       ("diagnose_every", args.diagnose_every)):
+                       ("diagnose_every", args.diagnose_every), ("tensorboard", "true" if args.tensorboard else None)):
         if value is not None:
             sets[key] = str(value) if key != "ray_address" else value
     result = ascent.train(
@@ -214,6 +221,11 @@ def main(argv: list[str] | None = None) -> int:
             return _eval(args)
         if args.command == "plot":
             return _plot(args)
+        if args.command == "export":
+            from ascent.export import export
+
+            print(export(args.run_dir, args.output, args.format, args.distribution))
+            return 0
         if args.command == "sweep":
             from ascent.sweep import parse_grid, sweep
 

@@ -70,6 +70,7 @@ class Config:
     backend: str = field(default="local", metadata=_doc("'local', or 'ray' for rollout workers on Ray"))
     workers: int = field(default=2, metadata=_doc("Ray rollout workers (num_envs is split over them)"))
     ray_address: str = field(default="", metadata=_doc("Ray cluster to join ('auto' or an address); '' starts one"))
+    tensorboard: bool = field(default=False, metadata=_doc("also write TensorBoard event files to RUN_DIR/tb"))
     diagnose_every: int = field(default=0, metadata=_doc("gradient diagnostics every N updates (0: off)"))
     diagnose_batches: int = field(default=10, metadata=_doc("batches per diagnosis"))
     diagnose_episodes: int = field(default=8, metadata=_doc("complete episodes per diagnosis batch"))

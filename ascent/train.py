@@ -276,6 +276,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     meta = {"algo": cfg.algo, "env_id": cfg.env_id, "versions": _versions(dev)}
     (run_dir / "run.json").write_text(json.dumps(meta, indent=1))
     bar = Progress(enabled=show_progress)
+    tb = _tensorboard(run_dir) if cfg.tensorboard else None
     episode_mode = cfg.rollout == "episodes"
     stop_reason = ""
     solved = False
@@ -318,6 +319,12 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                                "time": round(counters["train_seconds"], 4), "train/steps_per_second": round(sps, 1),
                                "rollout/avg100": avg100 if avg100 is not None else float("nan"), **metrics}])
             bar.update(counters["steps"], cfg.total_steps, counters["episodes"], avg100, sps)
+            if tb is not None:
+                for row in rows:
+                    tb.add_scalar("episode/return", row["return"], row["step"])
+                    tb.add_scalar("episode/length", row["length"], row["step"])
+                for key, value in {**metrics, "train/steps_per_second": sps}.items():
+                    tb.add_scalar(key, value, counters["steps"])
             if cfg.diagnose_every and counters["updates"] % cfg.diagnose_every == 0:
                 from ascent.diagnostics import diagnose, write_csv
 
@@ -346,6 +353,8 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     bar.update(counters["steps"], cfg.total_steps, counters["episodes"], float(np.mean(recent)) if recent else None,
                counters["steps"] / max(counters["train_seconds"], 1e-9), force=True)
     bar.close()
+    if tb is not None:
+        tb.close()
     ep_log.sync()
     up_log.sync()
     ep_log.close()
@@ -366,6 +375,14 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
         print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
     return RunResult(run_dir, cfg, counters["steps"], counters["episodes"], counters["updates"],
                      counters["train_seconds"], solved, stop_reason, all_returns)
+
+
+def _tensorboard(run_dir: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise AscentError("--tensorboard needs TensorBoard: pip install 'ascent[tensorboard]'") from None
+    return SummaryWriter(str(run_dir / "tb"))
 
 
 def save_model(run_dir: Path, policy: ActorCritic, cfg: Config, env: Any, dev: torch.device) -> None:

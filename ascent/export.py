@@ -1,0 +1,66 @@
+"""Export a trained policy for deployment: ONNX or TorchScript, observation normalisation included.
+
+The exported graph maps raw observations ``[B, obs_dim]`` (float32) to the deterministic action
+(argmax of the logits, or the Gaussian mean, unclipped, exactly what ``Agent.act(obs,
+deterministic=True)`` returns), or with ``distribution=True`` to the distribution's parameters
+(logits, or mean and log-std).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ascent.agent import load
+from ascent.errors import AscentError
+from ascent.policy import ActorCritic
+
+__all__ = ["DeployedPolicy", "export"]
+
+
+class DeployedPolicy(nn.Module):
+    def __init__(self, policy: ActorCritic, distribution: bool = False) -> None:
+        super().__init__()
+        norm = policy.obs_norm
+        self.normalize = norm.enabled
+        self.clip = float(norm.clip)
+        self.register_buffer("mean", norm.mean.float().clone())
+        self.register_buffer("std", torch.sqrt(norm.var + 1e-8).float().clone())
+        self.actor = policy.actor
+        self.discrete = policy.action.kind == "discrete"
+        self.distribution = distribution
+        if not self.discrete:
+            self.register_buffer("log_std", policy.head.log_std.detach().clone())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        x = obs
+        if self.normalize:
+            x = ((x - self.mean) / self.std).clamp(-self.clip, self.clip)
+        out = self.actor(x)
+        if self.discrete:
+            return out if self.distribution else torch.argmax(out, -1)
+        if self.distribution:
+            return out, self.log_std.expand_as(out)
+        return out
+
+
+def export(run_dir: str | Path, out: str | Path, fmt: str = "onnx", distribution: bool = False) -> Path:
+    agent = load(run_dir)
+    model = DeployedPolicy(agent.policy, distribution).eval()
+    example = torch.zeros(2, agent.policy.obs_dim)
+    out = Path(out)
+    if fmt == "torchscript":
+        torch.jit.trace(model, example).save(str(out))
+        return out
+    if fmt != "onnx":
+        raise AscentError(f"unknown export format {fmt!r}; use onnx or torchscript")
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        raise AscentError("ONNX export needs onnx: pip install 'ascent[export]'") from None
+    names = ["logits"] if model.discrete and distribution else (["mean", "log_std"] if distribution else ["action"])
+    torch.onnx.export(model, (example,), str(out), dynamo=False, input_names=["obs"], output_names=names,
+                      dynamic_axes={"obs": {0: "batch"}, **{n: {0: "batch"} for n in names}})
+    return out
