@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--deterministic", action="store_true", help="take the mode, not a sample")
     e.add_argument("--seed", type=int, default=10_000)
     e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.add_argument("--video", metavar="DIR", help="record MP4s of the episodes into DIR (deterministic unless --stochastic)")
+    e.add_argument("--stochastic", action="store_true", help="with --video: sample actions")
+    e.add_argument("--frames", metavar="PNG", help="save a strip of rendered frames of one episode")
 
     pl = sub.add_parser("plot", help="plot and overlay runs")
     pl.add_argument("run_dirs", nargs="+")
@@ -150,6 +153,16 @@ def _eval(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise AscentError(f"--episodes {args.episodes} must be at least 1")
+    if args.video or args.frames:
+        from ascent.evaluate import frame_strip, record_video
+
+        if args.video:
+            for path in record_video(args.run_dir, args.video, args.episodes, deterministic=not args.stochastic,
+                                     seed=args.seed):
+                print(path)
+        if args.frames:
+            print(frame_strip(args.run_dir, args.frames, seed=args.seed))
+        return 0
     report = evaluate(args.run_dir, episodes=args.episodes, deterministic=args.deterministic, seed=args.seed)
     if args.json:
         print(json.dumps(report))

@@ -60,3 +60,65 @@ def evaluate(agent_or_run: Any, episodes: int = 20, deterministic: bool = False,
         "deterministic": deterministic,
         "returns": returns,
     }
+
+
+@torch.no_grad()
+def record_video(agent_or_run: Any, video_dir: str, episodes: int = 1, deterministic: bool = True,
+                 seed: int = 10_000) -> list[str]:
+    """MP4s of ``episodes`` episodes with Gymnasium's RecordVideo (the env must render rgb_array)."""
+    import gymnasium as gym
+    from gymnasium.wrappers import RecordVideo
+
+    from ascent.agent import Agent, load
+    from ascent.errors import AscentError
+
+    agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
+    try:
+        env = gym.make(agent.env_id, render_mode="rgb_array")
+    except Exception as e:  # noqa: BLE001 - any env that cannot render is the same user problem
+        raise AscentError(f"{agent.env_id} cannot render rgb_array frames ({str(e).splitlines()[0]})") from None
+    try:
+        env = RecordVideo(env, video_dir, episode_trigger=lambda _: True, name_prefix=agent.env_id.replace("/", "-"))
+    except gym.error.DependencyNotInstalled:
+        raise AscentError("recording videos needs moviepy: pip install 'ascent[video]'") from None
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done = False
+        while not done:
+            obs, _, term, trunc, _ = env.step(agent.act(obs, deterministic=deterministic))
+            done = term or trunc
+    env.close()
+    from pathlib import Path
+
+    return sorted(str(p) for p in Path(video_dir).glob("*.mp4"))
+
+
+def frame_strip(agent_or_run: Any, out: str, frames: int = 6, every: int = 40, seed: int = 10_000) -> str:
+    """A PNG of ``frames`` rendered frames, ``every`` steps apart, of one deterministic episode."""
+    import gymnasium as gym
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ascent.agent import Agent, load
+
+    agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
+    env = gym.make(agent.env_id, render_mode="rgb_array")
+    obs, _ = env.reset(seed=seed)
+    shots, t, done = [], 0, False
+    while not done and len(shots) < frames:
+        if t % every == 0:
+            shots.append((t, env.render()))
+        obs, _, term, trunc, _ = env.step(agent.act(obs, deterministic=True))
+        done, t = term or trunc, t + 1
+    env.close()
+    fig, axes = plt.subplots(1, len(shots), figsize=(3 * len(shots), 2.4))
+    for ax, (step, img) in zip(np.atleast_1d(axes), shots):
+        ax.imshow(img)
+        ax.set_title(f"step {step}", fontsize=9)
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out

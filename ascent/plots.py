@@ -41,6 +41,7 @@ def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = Non
     import matplotlib.pyplot as plt
 
     fig, (ax_r, ax_a, ax_l) = plt.subplots(1, 3, figsize=(15, 4))
+    ax_v = None
     for i, run in enumerate(run_dirs):
         run = Path(run)
         if not (run / "episodes.csv").exists():
@@ -52,12 +53,20 @@ def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = Non
         ax_r.plot(x, returns, lw=0.6, alpha=0.5 if len(run_dirs) > 1 else 0.8, label=label)
         ax_a.plot(x, moving_average(returns), lw=1.5, label=label)
         ups = read_csv(run / "updates.csv") if (run / "updates.csv").exists() else {}
-        key = _loss_key(ups)
-        if key:
+        if "loss/policy" in ups:
+            ax_l.plot(ups["update"], ups["loss/policy"], lw=0.8, label=f"{label} policy loss")
+            if "loss/value" in ups:  # on its own axis: squared returns dwarf the policy loss
+                ax_v = ax_v or ax_l.twinx()
+                ax_v.plot(ups["update"], ups["loss/value"], lw=0.8, ls="--", color=f"C{i + 1}",
+                          label=f"{label} value loss (right)")
+        elif (key := _loss_key(ups)) is not None:
             ax_l.plot(ups["update"], ups[key], lw=0.8, label=f"{label} {key}")
     ax_r.set(title="Reward per episode", xlabel="episode", ylabel="return")
     ax_a.set(title="Average reward (last 100 episodes)", xlabel="episode", ylabel="100-episode average")
-    ax_l.set(title="Loss per update", xlabel="update", ylabel="loss")
+    ax_l.set(title="Loss per update", xlabel="update", ylabel="policy loss")
+    if ax_v is not None:
+        ax_v.set_ylabel("value loss")
+        ax_v.legend(fontsize=7, loc="lower right")
     for ax in (ax_r, ax_a, ax_l):
         ax.grid(alpha=0.3)
         if ax.has_data():

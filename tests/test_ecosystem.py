@@ -69,3 +69,19 @@ def test_export_cli(runs, tmp_path, cli_env):
                        capture_output=True, text=True, env=cli_env)
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "x.onnx").stat().st_size > 1000
+
+
+def test_video_of_one_cartpole_episode(runs, tmp_path, cli_env):
+    import subprocess
+
+    import imageio.v3 as iio
+    from conftest import ascent_bin
+
+    p = subprocess.run([ascent_bin(), "eval", str(runs[0]), "--video", str(tmp_path / "v"), "--episodes", "1",
+                        "--frames", str(tmp_path / "strip.png")], capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 0, p.stderr
+    mp4s = sorted((tmp_path / "v").glob("*.mp4"))
+    assert len(mp4s) == 1
+    frames = iio.imread(mp4s[0])
+    assert frames.ndim == 4 and frames.shape[0] >= 9 and frames.shape[-1] == 3
+    assert (tmp_path / "strip.png").stat().st_size > 5000
