@@ -76,7 +76,15 @@ class RunResult:
             f"100-episode average {avg}; run directory {self.run_dir}"
         )
 
-    _repr_html_ = None
+    def _repr_html_(self) -> str:
+        """A short summary table for Jupyter."""
+        avg = "n/a" if self.avg100 is None else f"{self.avg100:.1f}"
+        rows = [("algorithm", self.config.algo), ("env", self.config.env_id), ("seed", self.config.seed),
+                ("result", self.stop_reason), ("env steps", f"{self.steps:,}"), ("episodes", f"{self.episodes:,}"),
+                ("updates", f"{self.updates:,}"), ("training time", f"{self.train_seconds:.1f} s"),
+                ("100-episode average", avg), ("run directory", str(self.run_dir))]
+        body = "".join(f"<tr><th style='text-align:left'>{k}</th><td>{v}</td></tr>" for k, v in rows)
+        return f"<table>{body}</table>"
 
 
 def resolve_device(name: str) -> torch.device:

@@ -8,6 +8,10 @@ import ascent
 def test_reinforce_with_baseline_solves_cartpole_to_195(tmp_path):
     run = ascent.train("reinforce", "CartPole-v1", seed=0, target=195, out=tmp_path / "r", progress=False)
     assert run.solved and run.episodes <= 400, run
+    html = run._repr_html_()
+    assert "<table>" in html and "CartPole-v1" in html and str(run.run_dir) in html
+    fig = run.plot()
+    assert len(fig.axes) >= 3
 
 
 def test_reinforce_learns_continuous_target(tmp_path):
