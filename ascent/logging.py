@@ -98,14 +98,15 @@ class Progress:
         self._last = 0.0
         self._every = 0.2 if self.tty else 5.0
 
-    def update(self, steps: int, total: int, episodes: int, avg100: float | None, sps: float, force: bool = False) -> None:
+    def update(self, steps: int, total: int, episodes: int, avg100: float | None, sps: float, force: bool = False,
+               total_episodes: int = 0) -> None:
         if not self.enabled:
             return
         now = time.perf_counter()
         if not force and now - self._last < self._every:
             return
         self._last = now
-        frac = min(steps / max(total, 1), 1.0)
+        frac = min(max(steps / max(total, 1), episodes / total_episodes if total_episodes else 0.0), 1.0)
         bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))
         avg = "  n/a" if avg100 is None else f"{avg100:7.1f}"
         line = f"[{bar}] steps {steps:>9,d}  episodes {episodes:>6,d}  avg100 {avg}  {sps:>9,.0f} steps/s"

@@ -326,7 +326,8 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                 up_log.write([{"update": counters["updates"], "step": counters["steps"], "episode": counters["episodes"],
                                "time": round(counters["train_seconds"], 4), "train/steps_per_second": round(sps, 1),
                                "rollout/avg100": avg100 if avg100 is not None else float("nan"), **metrics}])
-            bar.update(counters["steps"], cfg.total_steps, counters["episodes"], avg100, sps)
+            bar.update(counters["steps"], cfg.total_steps, counters["episodes"], avg100, sps,
+                       total_episodes=cfg.total_episodes)
             if tb is not None:
                 for row in rows:
                     tb.add_scalar("episode/return", row["return"], row["step"])
@@ -359,7 +360,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                 _save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters)
 
     bar.update(counters["steps"], cfg.total_steps, counters["episodes"], float(np.mean(recent)) if recent else None,
-               counters["steps"] / max(counters["train_seconds"], 1e-9), force=True)
+               counters["steps"] / max(counters["train_seconds"], 1e-9), force=True, total_episodes=cfg.total_episodes)
     bar.close()
     if tb is not None:
         tb.close()
