@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import tempfile
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import ascent
+import ascent  # noqa: F401  (imported before SB3 so both use one torch thread setting)
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 THRESHOLD = {"CartPole-v1": 475.0, "Pendulum-v1": -200.0}
 BUDGET = {"CartPole-v1": 100_000, "Pendulum-v1": 100_000}
@@ -104,21 +106,9 @@ def run_sb3(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshol
 
 
 def run_ascent(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshold: float, identical: bool) -> dict:
-    out = Path(tempfile.mkdtemp()) / "run"
-    sets: dict[str, Any] = {"env_backend": "gymnasium"} if identical else {}
-    run, done, solved = None, 0, None
-    while done < budget:
-        done = min(done + chunk, budget)
-        if run is None:
-            run = ascent.train(algo, env_id, seed=seed, steps=budget, target=float("inf"), out=out, progress=False,
-                               overrides=sets, stop_at_steps=done)
-        else:
-            run = ascent.train(algo, resume=out, progress=False, stop_at_steps=done)
-        if ascent.evaluate(out, episodes=20)["mean_return"] >= threshold:
-            solved = (run.steps, run.train_seconds)
-            break
-    return {"solved": solved is not None, "steps": solved[0] if solved else None,
-            "seconds": solved[1] if solved else None, "sps": run.steps / run.train_seconds}
+    from learning_bars import solve
+
+    return solve(algo, env_id, seed, budget, chunk, threshold, {"env_backend": "gymnasium"} if identical else {})
 
 
 def summary(rows: list[dict], key: str) -> str:

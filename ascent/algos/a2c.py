@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, clip_grad, explained_variance, gae_estimate, make_batch, normalize
+from ascent.algos.common import Batch, clip_grad, explained_variance, gae_batch
 from ascent.config import A2CConfig
 from ascent.losses import policy_gradient_loss, value_loss
 from ascent.policy import ActorCritic
@@ -24,11 +24,7 @@ def make_optimizers(policy: ActorCritic, cfg: A2CConfig) -> dict[str, torch.opti
 
 
 def estimate(rollout: Rollout, cfg: A2CConfig) -> Batch:
-    adv, returns = gae_estimate(rollout, cfg.gamma, cfg.gae_lambda)
-    batch = make_batch(rollout, adv, returns)
-    if cfg.normalize_advantages:
-        batch.advantages = normalize(batch.advantages)
-    return batch
+    return gae_batch(rollout, cfg.gamma, cfg.gae_lambda, cfg.normalize_advantages)
 
 
 def update(

@@ -11,7 +11,7 @@ from torch import nn
 from ascent.returns import gae
 from ascent.rollout import Rollout
 
-__all__ = ["Batch", "make_batch", "normalize", "explained_variance", "clip_grad", "minibatches", "gae_estimate"]
+__all__ = ["Batch", "make_batch", "gae_batch", "normalize", "explained_variance", "clip_grad", "minibatches", "gae_estimate"]
 
 
 @dataclass
@@ -50,6 +50,15 @@ def gae_estimate(rollout: Rollout, gamma: float, lam: float) -> tuple[torch.Tens
     assert rollout.values is not None and rollout.next_values is not None
     adv = gae(rollout.rewards, rollout.values, rollout.next_values, rollout.terminated, rollout.dones, gamma, lam)
     return adv, adv + rollout.values
+
+
+def gae_batch(rollout: Rollout, gamma: float, lam: float, normalize_advantages: bool) -> Batch:
+    """The flat batch with GAE advantages, standardised over the whole batch if asked."""
+    adv, returns = gae_estimate(rollout, gamma, lam)
+    batch = make_batch(rollout, adv, returns)
+    if normalize_advantages:
+        batch.advantages = normalize(batch.advantages)
+    return batch
 
 
 def normalize(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:

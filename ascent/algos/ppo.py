@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, clip_grad, explained_variance, gae_estimate, make_batch, minibatches, normalize
+from ascent.algos.common import Batch, clip_grad, explained_variance, gae_batch, minibatches, normalize
 from ascent.config import PPOConfig
 from ascent.losses import approx_kl, clipped_surrogate_loss, value_loss
 from ascent.policy import ActorCritic
@@ -22,8 +22,8 @@ def make_optimizers(policy: ActorCritic, cfg: PPOConfig) -> dict[str, torch.opti
 
 
 def estimate(rollout: Rollout, cfg: PPOConfig) -> Batch:
-    adv, returns = gae_estimate(rollout, cfg.gamma, cfg.gae_lambda)
-    return make_batch(rollout, adv, returns)
+    # PPO standardises per minibatch, in update(), not over the whole batch.
+    return gae_batch(rollout, cfg.gamma, cfg.gae_lambda, normalize_advantages=False)
 
 
 def update(

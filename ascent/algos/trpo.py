@@ -14,7 +14,7 @@ import torch
 from torch.distributions import kl_divergence
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
-from ascent.algos.common import Batch, explained_variance, gae_estimate, make_batch, minibatches, normalize
+from ascent.algos.common import Batch, explained_variance, gae_batch, minibatches
 from ascent.config import TRPOConfig
 from ascent.losses import value_loss
 from ascent.policy import ActorCritic
@@ -49,11 +49,7 @@ def make_optimizers(policy: ActorCritic, cfg: TRPOConfig) -> dict[str, torch.opt
 
 
 def estimate(rollout: Rollout, cfg: TRPOConfig) -> Batch:
-    adv, returns = gae_estimate(rollout, cfg.gamma, cfg.gae_lambda)
-    batch = make_batch(rollout, adv, returns)
-    if cfg.normalize_advantages:
-        batch.advantages = normalize(batch.advantages)
-    return batch
+    return gae_batch(rollout, cfg.gamma, cfg.gae_lambda, cfg.normalize_advantages)
 
 
 def update(
