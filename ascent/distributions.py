@@ -14,7 +14,8 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Distribution, Independent, Normal
 
-__all__ = ["ActionSpec", "make_head", "CategoricalHead", "GaussianHead"]
+__all__ = ["ActionSpec", "make_head", "CategoricalHead", "GaussianHead", "categorical", "diagonal_gaussian",
+           "sample_categorical", "sample_gaussian"]
 
 
 @dataclass(frozen=True)
@@ -43,19 +44,41 @@ class ActionSpec:
         return cls(d["kind"], int(d["n"]), tuple(d["shape"]), list(d["low"]), list(d["high"]))
 
 
+def categorical(logits: torch.Tensor) -> Distribution:
+    return Categorical(logits=logits, validate_args=False)
+
+
+def diagonal_gaussian(mean: torch.Tensor, log_std: torch.Tensor) -> Distribution:
+    """N(mean, exp(log_std)^2) per dimension; log-prob and entropy summed over the last one."""
+    std = log_std.exp().expand_as(mean)
+    return Independent(Normal(mean, std, validate_args=False), 1, validate_args=False)
+
+
+def sample_categorical(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(action, log-prob) by the Gumbel-max trick: the same law as ``Categorical.sample``,
+    in a few elementwise ops instead of a normalising pass and ``torch.multinomial``."""
+    log_p = torch.log_softmax(logits, -1)
+    u = torch.rand_like(log_p).clamp_(min=torch.finfo(log_p.dtype).tiny)
+    action = torch.argmax(log_p - torch.log(-torch.log(u)), -1)
+    return action, log_p.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+
+
+def sample_gaussian(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(action, log-prob summed over dimensions), the closed form of ``diagonal_gaussian``."""
+    noise = torch.randn_like(mean)
+    action = mean + log_std.exp() * noise
+    log_prob = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    return action, log_prob.sum(-1)
+
+
 class CategoricalHead(nn.Module):
     """Actor outputs are the logits of a Categorical."""
 
     def forward(self, logits: torch.Tensor) -> Distribution:
-        return Categorical(logits=logits, validate_args=False)
+        return categorical(logits)
 
     def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(action, log-prob) by the Gumbel-max trick: the same law as ``Categorical.sample``,
-        in a few elementwise ops instead of a normalising pass and ``torch.multinomial``."""
-        log_p = torch.log_softmax(logits, -1)
-        u = torch.rand_like(log_p).clamp_(min=torch.finfo(log_p.dtype).tiny)
-        action = torch.argmax(log_p - torch.log(-torch.log(u)), -1)
-        return action, log_p.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        return sample_categorical(logits)
 
 
 class GaussianHead(nn.Module):
@@ -66,16 +89,10 @@ class GaussianHead(nn.Module):
         self.log_std = nn.Parameter(torch.full((dim,), float(log_std_init)))
 
     def forward(self, mean: torch.Tensor) -> Distribution:
-        std = self.log_std.exp().expand_as(mean)
-        return Independent(Normal(mean, std, validate_args=False), 1, validate_args=False)
+        return diagonal_gaussian(mean, self.log_std)
 
     def sample(self, mean: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(action, log-prob summed over dimensions), the closed form of ``forward(mean)``."""
-        std = self.log_std.exp()
-        noise = torch.randn_like(mean)
-        action = mean + std * noise
-        log_prob = -0.5 * noise.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)
-        return action, log_prob.sum(-1)
+        return sample_gaussian(mean, self.log_std)
 
 
 def make_head(spec: ActionSpec, log_std_init: float = 0.0) -> nn.Module:

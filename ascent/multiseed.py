@@ -27,7 +27,6 @@ every env step taken, including REINFORCE's steps after an env's first episode.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -38,9 +37,11 @@ import torch
 from torch import nn
 
 from ascent.config import Config, make_config, to_toml
+from ascent.distributions import categorical, diagonal_gaussian, sample_categorical, sample_gaussian
 from ascent.envs import make_env
 from ascent.errors import AscentError
 from ascent.logging import CsvLog, Progress
+from ascent.losses import approx_kl, clipped_surrogate_loss, policy_gradient_loss, value_loss
 from ascent.networks import ACTIVATIONS
 from ascent.policy import ActorCritic
 from ascent.returns import discounted_returns, gae
@@ -98,25 +99,12 @@ class BatchedActorCritic(nn.Module):
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.actor(obs)
-        if self.gaussian:
-            noise = torch.randn_like(out)
-            action = out + self.log_std.exp() * noise
-            logp = (-0.5 * noise.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-            return action, logp
-        log_p = torch.log_softmax(out, -1)
-        u = torch.rand_like(log_p).clamp_(min=torch.finfo(log_p.dtype).tiny)
-        action = torch.argmax(log_p - torch.log(-torch.log(u)), -1)
-        return action, log_p.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        return sample_gaussian(out, self.log_std) if self.gaussian else sample_categorical(out)
 
     def log_prob_entropy(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.actor(obs)
-        if self.gaussian:
-            std = self.log_std.exp()
-            logp = (-0.5 * ((actions - out) / std).pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.log_std).sum(-1).expand_as(logp)
-            return logp, entropy
-        log_p = torch.log_softmax(out, -1)
-        return log_p.gather(-1, actions.unsqueeze(-1)).squeeze(-1), -(log_p.exp() * log_p).sum(-1)
+        dist = diagonal_gaussian(out, self.log_std) if self.gaussian else categorical(out)
+        return dist.log_prob(actions), dist.entropy()
 
     def export(self, k: int, policy: ActorCritic) -> ActorCritic:
         self.actor.unstack(k, policy.actor)
@@ -150,21 +138,15 @@ def _losses(model: BatchedActorCritic, mb: dict[str, torch.Tensor], cfg: Config,
     values = model.value(mb["obs"])
     adv = _norm_per_seed(mb["adv"]) if cfg.normalize_advantages else mb["adv"]
     if cfg.algo == "ppo":
-        ratio = torch.exp(logp - mb["logp"])
-        pg = -torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv).mean(1)
-        vf_err = (values - mb["returns"]) ** 2
-        if cfg.clip_range_vf > 0:
-            clipped = mb["values"] + (values - mb["values"]).clamp(-cfg.clip_range_vf, cfg.clip_range_vf)
-            vf_err = torch.max(vf_err, (clipped - mb["returns"]) ** 2)
+        pg, ratio = clipped_surrogate_loss(logp, mb["logp"], adv, clip, dim=1)
+        vf = value_loss(values, mb["returns"], mb["values"], cfg.clip_range_vf, dim=1)
         with torch.no_grad():
-            log_ratio = logp - mb["logp"]
-            kl = ((log_ratio.exp() - 1) - log_ratio).mean(1)
+            kl = approx_kl(logp - mb["logp"], dim=1)
             clipfrac = ((ratio - 1).abs() > clip).float().mean(1)
     else:
-        pg = -(logp * adv).mean(1)
-        vf_err = (values - mb["returns"]) ** 2
+        pg = policy_gradient_loss(logp, adv, dim=1)
+        vf = value_loss(values, mb["returns"], dim=1)
         kl = clipfrac = torch.zeros(adv.shape[0])
-    vf = vf_err.mean(1)
     ent = entropy.mean(1)
     loss = pg + cfg.vf_coef * vf - cfg.ent_coef * ent
     return loss, {"loss/policy": pg.detach(), "loss/value": vf.detach(), "policy/entropy": ent.detach(),

@@ -150,6 +150,10 @@ class Collector:
             episodes=episodes,
         )
 
+    def stats(self) -> dict[str, float]:
+        """Collector diagnostics for updates.csv (none for the local one)."""
+        return {}
+
     # --- resume --------------------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
         s: dict[str, Any] = {"tracker": self.tracker.state(), "seed": self._seed}

@@ -297,10 +297,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
             add_values(policy, rollout)
             batch = module.estimate(rollout, cfg)
             metrics = module.update(policy, optimizers, batch, cfg, progress)
-            if cfg.backend == "ray":
-                metrics["ray/worker_restarts"] = float(collector.restarts)
-                metrics["ray/collect_seconds_max"] = max(collector.last_seconds)
-                metrics["ray/broadcast_seconds"] = collector.broadcast_seconds
+            metrics.update(collector.stats())
             if not all(np.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
                 bad = ", ".join(f"{k}={v}" for k, v in metrics.items() if k.startswith("loss/"))
                 raise AscentError(

@@ -144,6 +144,10 @@ class RayCollector:
     def collect_episodes(self) -> Rollout:
         return self._gather(None)
 
+    def stats(self) -> dict[str, float]:
+        return {"ray/worker_restarts": float(self.restarts), "ray/collect_seconds_max": max(self.last_seconds),
+                "ray/broadcast_seconds": self.broadcast_seconds}
+
     def state(self) -> dict[str, Any]:
         return {"tracker": {"returns": [], "lengths": []}, "seed": self._seed}
 
