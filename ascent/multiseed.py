@@ -27,6 +27,7 @@ every env step taken, including REINFORCE's steps after an env's first episode.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -37,7 +38,7 @@ import torch
 from torch import nn
 
 from ascent.config import Config, make_config, to_toml
-from ascent.distributions import categorical, diagonal_gaussian, sample_categorical, sample_gaussian
+from ascent.distributions import sample_categorical, sample_gaussian
 from ascent.envs import make_env
 from ascent.errors import AscentError
 from ascent.logging import CsvLog, Progress
@@ -102,9 +103,16 @@ class BatchedActorCritic(nn.Module):
         return sample_gaussian(out, self.log_std) if self.gaussian else sample_categorical(out)
 
     def log_prob_entropy(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # Closed forms, not torch.distributions objects: with them, benchmarks/multiseed.py took
+        # 54 s instead of 43 s for 16 seeds.
         out = self.actor(obs)
-        dist = diagonal_gaussian(out, self.log_std) if self.gaussian else categorical(out)
-        return dist.log_prob(actions), dist.entropy()
+        if self.gaussian:
+            std = self.log_std.exp()
+            logp = (-0.5 * ((actions - out) / std).pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.log_std).sum(-1).expand_as(logp)
+            return logp, entropy
+        log_p = torch.log_softmax(out, -1)
+        return log_p.gather(-1, actions.unsqueeze(-1)).squeeze(-1), -(log_p.exp() * log_p).sum(-1)
 
     def export(self, k: int, policy: ActorCritic) -> ActorCritic:
         self.actor.unstack(k, policy.actor)
