@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test setup clean
+.PHONY: demo test docs setup clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -21,5 +21,8 @@ test: $(STAMP)
 	$(BIN)/ruff check ascent benchmarks tests
 	$(BIN)/python -m pytest
 
+docs: $(STAMP)
+	$(BIN)/mkdocs build --strict -q
+
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) runs site

@@ -18,7 +18,9 @@ __all__ = ["Agent", "load"]
 
 
 class Agent:
-    """A loaded policy. Observations are raw env observations, one ``[obs_dim]`` or a batch."""
+    """A loaded policy. Observations are raw env observations, one or a batch; Dict, Tuple and
+    Discrete observations may be given as the env returns them (or a list of them) and are
+    flattened as in training."""
 
     def __init__(self, policy: ActorCritic, meta: dict[str, Any], run_dir: Path) -> None:
         self.policy = policy.eval()
@@ -30,9 +32,28 @@ class Agent:
                                                            if k not in ("algo", "env_id")}, preset=None)
 
     def _obs(self, obs: Any) -> tuple[torch.Tensor, bool]:
+        if self.meta.get("flatten_obs"):
+            obs = self._flatten(obs)
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
         single = x.ndim == 1
         return (x[None] if single else x.reshape(x.shape[0], -1)), single
+
+    def _flatten(self, obs: Any) -> Any:
+        """Dict/Tuple/Discrete observations as the env's flat vector (one obs, or a list of them)."""
+        import gymnasium as gym
+
+        from ascent.envs.gym_adapter import check_env_id
+
+        if not hasattr(self, "_space"):
+            check_env_id(self.env_id)
+            probe = gym.make(self.env_id)
+            self._space = probe.observation_space
+            probe.close()
+        if isinstance(obs, np.ndarray) and obs.dtype != object and obs.shape[-1:] == (self.policy.obs_dim,):
+            return obs  # already flat
+        if isinstance(obs, list):
+            return np.stack([gym.spaces.flatten(self._space, o) for o in obs])
+        return gym.spaces.flatten(self._space, obs)
 
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
         """Actions for raw observations (unclipped; envs clip Box actions to their bounds)."""
@@ -63,7 +84,7 @@ def load(run_dir: str | Path) -> Agent:
         policy = ActorCritic(
             int(meta["obs_dim"]), action, hidden=cfg["hidden_sizes"], activation=cfg["activation"],
             critic=cfg.get("baseline", "value") != "none", log_std_init=cfg["log_std_init"],
-            normalize_obs=cfg["normalize_obs"],
+            normalize_obs=cfg["normalize_obs"], image=meta.get("image"),
         )
         policy.load_state_dict(tensors)
     except (KeyError, TypeError, RuntimeError) as e:

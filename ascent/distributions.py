@@ -12,17 +12,19 @@ from dataclasses import dataclass, field
 
 import torch
 from torch import nn
-from torch.distributions import Categorical, Distribution, Independent, Normal
+from torch.distributions import Bernoulli, Categorical, Distribution, Independent, Normal
 
-__all__ = ["ActionSpec", "make_head", "CategoricalHead", "GaussianHead", "categorical", "diagonal_gaussian",
-           "sample_categorical", "sample_gaussian"]
+__all__ = ["ActionSpec", "make_head", "CategoricalHead", "GaussianHead", "MultiCategoricalHead", "BernoulliHead",
+           "MultiCategorical", "categorical", "diagonal_gaussian", "multi_categorical", "independent_bernoulli",
+           "sample_categorical", "sample_gaussian", "sample_multi_categorical", "sample_bernoulli"]
 
 
 @dataclass(frozen=True)
 class ActionSpec:
     """What the policy needs to know about an action space, free of any env library.
 
-    kind: ``"discrete"`` (``n`` choices) or ``"box"`` (a vector of ``shape``, bounds low/high).
+    kind: ``"discrete"`` (``n`` choices), ``"box"`` (a float vector of ``shape``, bounds low/high),
+    ``"multi_discrete"`` (one choice from each of ``nvec``) or ``"multi_binary"`` (``n`` bits).
     """
 
     kind: str
@@ -30,18 +32,25 @@ class ActionSpec:
     shape: tuple[int, ...] = ()
     low: list[float] = field(default_factory=list)
     high: list[float] = field(default_factory=list)
+    nvec: tuple[int, ...] = ()
 
     @property
     def param_dim(self) -> int:
         """Width of the actor network's output."""
-        return self.n if self.kind == "discrete" else int(torch.tensor(self.shape).prod())
+        if self.kind in ("discrete", "multi_binary"):
+            return self.n
+        if self.kind == "multi_discrete":
+            return sum(self.nvec)
+        return math.prod(self.shape)
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "n": self.n, "shape": list(self.shape), "low": self.low, "high": self.high}
+        return {"kind": self.kind, "n": self.n, "shape": list(self.shape), "low": self.low, "high": self.high,
+                "nvec": list(self.nvec)}
 
     @classmethod
     def from_dict(cls, d: dict) -> ActionSpec:
-        return cls(d["kind"], int(d["n"]), tuple(d["shape"]), list(d["low"]), list(d["high"]))
+        return cls(d["kind"], int(d["n"]), tuple(d["shape"]), list(d["low"]), list(d["high"]),
+                   tuple(int(k) for k in d.get("nvec", ())))
 
 
 def categorical(logits: torch.Tensor) -> Distribution:
@@ -52,6 +61,39 @@ def diagonal_gaussian(mean: torch.Tensor, log_std: torch.Tensor) -> Distribution
     """N(mean, exp(log_std)^2) per dimension; log-prob and entropy summed over the last one."""
     std = log_std.exp().expand_as(mean)
     return Independent(Normal(mean, std, validate_args=False), 1, validate_args=False)
+
+
+class MultiCategorical(Distribution):
+    """Independent Categoricals, one per action component (a factorised MultiDiscrete policy):
+    log-prob and entropy are the sums over components, actions are ``[..., len(nvec)]``."""
+
+    arg_constraints: dict = {}
+
+    def __init__(self, logits: torch.Tensor, nvec: tuple[int, ...]) -> None:
+        self.parts = [Categorical(logits=x, validate_args=False) for x in torch.split(logits, list(nvec), -1)]
+        super().__init__(batch_shape=logits.shape[:-1], event_shape=(len(nvec),), validate_args=False)
+
+    def sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
+        return torch.stack([p.sample(sample_shape) for p in self.parts], -1)
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        return torch.stack([p.log_prob(v) for p, v in zip(self.parts, value.long().unbind(-1))], -1).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return torch.stack([p.entropy() for p in self.parts], -1).sum(-1)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return torch.stack([p.logits.argmax(-1) for p in self.parts], -1)
+
+
+def multi_categorical(logits: torch.Tensor, nvec: tuple[int, ...]) -> Distribution:
+    return MultiCategorical(logits, nvec)
+
+
+def independent_bernoulli(logits: torch.Tensor) -> Distribution:
+    """One Bernoulli per bit (MultiBinary); log-prob and entropy summed over bits."""
+    return Independent(Bernoulli(logits=logits, validate_args=False), 1, validate_args=False)
 
 
 def sample_categorical(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -69,6 +111,20 @@ def sample_gaussian(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Te
     action = mean + log_std.exp() * noise
     log_prob = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
     return action, log_prob.sum(-1)
+
+
+def sample_multi_categorical(logits: torch.Tensor, nvec: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(action ``[..., len(nvec)]``, log-prob summed over components), one Gumbel-max per component."""
+    parts = [sample_categorical(x) for x in torch.split(logits, list(nvec), -1)]
+    return torch.stack([a for a, _ in parts], -1), torch.stack([lp for _, lp in parts], -1).sum(-1)
+
+
+def sample_bernoulli(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(bits as float 0/1, log-prob summed over bits): bit = [u < sigmoid(logit)]."""
+    bits = (torch.rand_like(logits) < torch.sigmoid(logits)).to(logits.dtype)
+    # log p(bit) = bit*log(sigmoid(l)) + (1 - bit)*log(sigmoid(-l)) = -softplus(-l) - (1 - bit)*l
+    log_prob = -torch.nn.functional.softplus(-logits) - (1.0 - bits) * logits
+    return bits, log_prob.sum(-1)
 
 
 class CategoricalHead(nn.Module):
@@ -95,9 +151,37 @@ class GaussianHead(nn.Module):
         return sample_gaussian(mean, self.log_std)
 
 
+class MultiCategoricalHead(nn.Module):
+    """Actor outputs are the concatenated logits of one Categorical per MultiDiscrete component."""
+
+    def __init__(self, nvec: tuple[int, ...]) -> None:
+        super().__init__()
+        self.nvec = tuple(nvec)
+
+    def forward(self, logits: torch.Tensor) -> Distribution:
+        return multi_categorical(logits, self.nvec)
+
+    def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return sample_multi_categorical(logits, self.nvec)
+
+
+class BernoulliHead(nn.Module):
+    """Actor outputs are one logit per MultiBinary bit."""
+
+    def forward(self, logits: torch.Tensor) -> Distribution:
+        return independent_bernoulli(logits)
+
+    def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return sample_bernoulli(logits)
+
+
 def make_head(spec: ActionSpec, log_std_init: float = 0.0) -> nn.Module:
     if spec.kind == "discrete":
         return CategoricalHead()
+    if spec.kind == "multi_discrete":
+        return MultiCategoricalHead(spec.nvec)
+    if spec.kind == "multi_binary":
+        return BernoulliHead()
     if spec.kind == "box":
         return GaussianHead(spec.param_dim, log_std_init)
     raise ValueError(f"no distribution head for action kind {spec.kind!r}")

@@ -1,9 +1,10 @@
 """Export a trained policy for deployment: ONNX or TorchScript, observation normalisation included.
 
 The exported graph maps raw observations ``[B, obs_dim]`` (float32) to the deterministic action
-(argmax of the logits, or the Gaussian mean, unclipped, exactly what ``Agent.act(obs,
-deterministic=True)`` returns), or with ``distribution=True`` to the distribution's parameters
-(logits, or mean and log-std).
+(argmax of the logits, per component for MultiDiscrete, the bits whose logit is positive for
+MultiBinary, or the Gaussian mean, unclipped: exactly what ``Agent.act(obs, deterministic=True)``
+returns), or with ``distribution=True`` to the distribution's parameters (logits, or mean and
+log-std). Image policies take the flat pixel vector, as the rollout stores it.
 """
 
 from __future__ import annotations
@@ -29,7 +30,9 @@ class DeployedPolicy(nn.Module):
         self.register_buffer("mean", norm.mean.float().clone())
         self.register_buffer("std", torch.sqrt(norm.var + 1e-8).float().clone())
         self.actor = policy.actor
-        self.discrete = policy.action.kind == "discrete"
+        self.kind = policy.action.kind
+        self.nvec = list(policy.action.nvec)
+        self.discrete = self.kind != "box"
         self.distribution = distribution
         if not self.discrete:
             self.register_buffer("log_std", policy.head.log_std.detach().clone())
@@ -39,8 +42,14 @@ class DeployedPolicy(nn.Module):
         if self.normalize:
             x = ((x - self.mean) / self.std).clamp(-self.clip, self.clip)
         out = self.actor(x)
-        if self.discrete:
-            return out if self.distribution else torch.argmax(out, -1)
+        if self.discrete and self.distribution:
+            return out
+        if self.kind == "discrete":
+            return torch.argmax(out, -1)
+        if self.kind == "multi_discrete":
+            return torch.stack([torch.argmax(x, -1) for x in torch.split(out, self.nvec, -1)], -1)
+        if self.kind == "multi_binary":
+            return (out > 0).to(out.dtype)
         if self.distribution:
             return out, self.log_std.expand_as(out)
         return out

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["mlp", "ACTIVATIONS", "RunningNorm"]
+__all__ = ["mlp", "ACTIVATIONS", "RunningNorm", "ImageEncoder", "image_layout"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
@@ -32,6 +32,57 @@ def mlp(
         layers += [_init(nn.Linear(a, b), math.sqrt(2)), act()]
     layers.append(_init(nn.Linear(dims[-1], out_dim), out_gain))
     return nn.Sequential(*layers)
+
+
+def image_layout(shape: Sequence[int]) -> str:
+    """``"HWC"`` or ``"CHW"`` for an image observation's shape (2-D images are H x W x 1)."""
+    if len(shape) == 2:
+        return "HWC"
+    if len(shape) != 3:
+        raise ValueError(f"an image has 2 or 3 dimensions, got shape {tuple(shape)}")
+    if shape[-1] not in (1, 3, 4) and shape[0] in (1, 3, 4):
+        return "CHW"
+    return "HWC"
+
+
+class ImageEncoder(nn.Module):
+    """Pixels in [0, 255], flattened as the rollout stores them, to ``features`` ReLU units.
+
+    Images of at least 36 px a side get the Nature-DQN stack (8x8/4, 4x4/2, 3x3/1, 512 units),
+    as in SB3 and CleanRL; smaller ones, which that stack would shrink to nothing, get two 3x3
+    convolutions and 128 units.
+    """
+
+    def __init__(self, shape: Sequence[int], layout: str = "HWC") -> None:
+        super().__init__()
+        shape = tuple(int(d) for d in shape)
+        if len(shape) == 2:
+            shape = (*shape, 1)
+        self.layout = layout
+        self.shape = shape
+        c = shape[-1] if layout == "HWC" else shape[0]
+        h, w = (shape[0], shape[1]) if layout == "HWC" else (shape[1], shape[2])
+        relu = nn.ReLU
+        if min(h, w) >= 36:
+            convs = [nn.Conv2d(c, 32, 8, 4), relu(), nn.Conv2d(32, 64, 4, 2), relu(), nn.Conv2d(64, 64, 3, 1), relu()]
+            self.features = 512
+        else:
+            convs = [nn.Conv2d(c, 16, 3, 1, 1), relu(), nn.Conv2d(16, 32, 3, 2, 1), relu()]
+            self.features = 128
+        for m in convs:
+            if isinstance(m, nn.Conv2d):
+                nn.init.orthogonal_(m.weight, math.sqrt(2))
+                nn.init.zeros_(m.bias)
+        self.convs = nn.Sequential(*convs, nn.Flatten())
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, c, h, w)).shape[1]
+        self.project = nn.Sequential(_init(nn.Linear(flat, self.features), math.sqrt(2)), relu())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.reshape(x.shape[0], *self.shape)
+        if self.layout == "HWC":
+            x = x.permute(0, 3, 1, 2)
+        return self.project(self.convs(x / 255.0))
 
 
 def _init(layer: nn.Linear, gain: float) -> nn.Linear:

@@ -9,7 +9,7 @@ from torch import nn
 from torch.distributions import Distribution
 
 from ascent.distributions import ActionSpec, make_head
-from ascent.networks import RunningNorm, mlp
+from ascent.networks import ImageEncoder, RunningNorm, mlp
 
 __all__ = ["ActorCritic"]
 
@@ -19,6 +19,11 @@ class ActorCritic(nn.Module):
 
     ``dist`` and ``value`` take *normalised* observations (what the rollout stores); ``act``
     takes raw observations and normalises them itself, for evaluation and deployment.
+
+    ``image`` (``{"shape": [...], "layout": "HWC"|"CHW"}``) marks the flat observation as pixels:
+    actor and critic then each start with their own CNN encoder. Separate encoders keep the
+    actor's and the critic's parameters (and optimisers) disjoint, so the value loss never moves
+    the policy, the property the detached-advantage test checks for the MLPs.
     """
 
     def __init__(
@@ -30,14 +35,24 @@ class ActorCritic(nn.Module):
         critic: bool = True,
         log_std_init: float = 0.0,
         normalize_obs: bool = False,
+        image: dict | None = None,
     ) -> None:
         super().__init__()
+        if image is not None and normalize_obs:
+            raise ValueError("normalize_obs is for vector observations; image pixels are scaled by 1/255")
         self.obs_dim = obs_dim
         self.action = action
+        self.image = image
         self.obs_norm = RunningNorm((obs_dim,), enabled=normalize_obs)
-        self.actor = mlp(obs_dim, hidden, action.param_dim, activation, out_gain=0.01)
+        self.actor = self._net(hidden, action.param_dim, activation, 0.01)
         self.head = make_head(action, log_std_init)
-        self.critic = mlp(obs_dim, hidden, 1, activation, out_gain=1.0) if critic else None
+        self.critic = self._net(hidden, 1, activation, 1.0) if critic else None
+
+    def _net(self, hidden: Sequence[int], out_dim: int, activation: str, out_gain: float) -> nn.Sequential:
+        if self.image is None:
+            return mlp(self.obs_dim, hidden, out_dim, activation, out_gain=out_gain)
+        encoder = ImageEncoder(self.image["shape"], self.image["layout"])
+        return nn.Sequential(encoder, *mlp(encoder.features, hidden, out_dim, activation, out_gain=out_gain))
 
     @property
     def has_critic(self) -> bool:

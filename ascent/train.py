@@ -95,8 +95,15 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def build_policy(cfg: Config, obs_dim: int, action: Any) -> ActorCritic:
+def check_observations(cfg: Config, image: dict | None) -> None:
+    if image is not None and cfg.normalize_obs:
+        raise AscentError(f"{cfg.env_id} has image observations, which are scaled by 1/255; "
+                          "set normalize_obs=false")
+
+
+def build_policy(cfg: Config, obs_dim: int, action: Any, image: dict | None = None) -> ActorCritic:
     critic = getattr(cfg, "baseline", "value") != "none"
+    check_observations(cfg, image)
     return ActorCritic(
         obs_dim,
         action,
@@ -105,6 +112,7 @@ def build_policy(cfg: Config, obs_dim: int, action: Any) -> ActorCritic:
         critic=critic,
         log_std_init=cfg.log_std_init,
         normalize_obs=cfg.normalize_obs,
+        image=image,
     )
 
 
@@ -231,6 +239,7 @@ def train(
     env = make_env(cfg.env_id, 1 if cfg.backend == "ray" else cfg.num_envs, backend=cfg.env_backend,
                    vector_mode=cfg.vector_mode, device=dev)
     try:
+        check_observations(cfg, getattr(env, "image", None))
         if run_dir is None:
             run_dir = _prepare_run_dir(out, cfg, force)
             (run_dir / "config.toml").write_text(to_toml(cfg))
@@ -248,7 +257,7 @@ def _seed_everything(seed: int) -> None:
 def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
           show_progress: bool, log_every: int, stop_at_steps: int | None = None) -> RunResult:
     _seed_everything(cfg.seed)
-    policy = build_policy(cfg, env.obs_dim, env.action).to(dev)
+    policy = build_policy(cfg, env.obs_dim, env.action, getattr(env, "image", None)).to(dev)
     optimizers = module.make_optimizers(policy, cfg)
     if cfg.backend == "ray":
         from ascent.distributed.ray_collector import RayCollector
@@ -397,6 +406,8 @@ def save_model(run_dir: Path, policy: ActorCritic, cfg: Config, env: Any, dev: t
         "env_id": cfg.env_id,
         "obs_dim": env.obs_dim,
         "action": env.action.to_dict(),
+        "image": getattr(env, "image", None),
+        "flatten_obs": bool(getattr(env, "flatten_obs", False)),
         "config": to_dict(cfg),
         "versions": _versions(dev),
     }

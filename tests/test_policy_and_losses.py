@@ -107,8 +107,8 @@ def test_env_receives_actions_clipped_to_bounds():
 
 
 @pytest.mark.parametrize("env_id, word", [
-    ("user_envs:MultiDiscreteAction-v0", "MultiDiscrete"),
-    ("Blackjack-v1", "Tuple"),
+    ("user_envs:DictAction-v0", "Dict"),
+    ("user_envs:TextObs-v0", "Text"),
 ])
 def test_unsupported_spaces_fail_with_one_line(env_id, word):
     with pytest.raises(AscentError) as e:

@@ -1,12 +1,19 @@
 """A user's own env module, used through Gymnasium's 'module:EnvName-vN' form."""
 
+import sys
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 
+# The own-env tutorial's Corridor (docs/examples/corridor.py) registers itself as Corridor-v0.
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "docs" / "examples"))
+import corridor  # noqa: E402,F401
 
-class MultiDiscreteAction(gym.Env):
+
+class DictAction(gym.Env):
     observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
-    action_space = gym.spaces.MultiDiscrete([2, 3])
+    action_space = gym.spaces.Dict({"move": gym.spaces.Discrete(2), "speed": gym.spaces.Box(0, 1, (1,))})
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -16,21 +23,16 @@ class MultiDiscreteAction(gym.Env):
         return np.zeros(2, np.float32), 0.0, True, False, {}
 
 
-class Corridor(gym.Env):
-    """Walk right to the goal at x = 4 (reward 1 there), within 20 steps."""
-
-    observation_space = gym.spaces.Box(0, 4, (1,), np.float32)
+class TextObs(gym.Env):
+    observation_space = gym.spaces.Text(8)
     action_space = gym.spaces.Discrete(2)
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        self.x = 0
-        return np.array([self.x], np.float32), {}
+        return "hello", {}
 
     def step(self, action):
-        self.x = max(0, self.x + (1 if int(action) == 1 else -1))
-        done = self.x >= 4
-        return np.array([self.x], np.float32), float(done), done, False, {}
+        return "hello", 0.0, True, False, {}
 
 
 class NaNObs(gym.Env):
@@ -48,6 +50,6 @@ class NaNObs(gym.Env):
         return obs, 1.0, False, False, {}
 
 
-gym.register("MultiDiscreteAction-v0", entry_point=MultiDiscreteAction)
-gym.register("Corridor-v0", entry_point=Corridor, max_episode_steps=20)
+gym.register("DictAction-v0", entry_point=DictAction)
+gym.register("TextObs-v0", entry_point=TextObs)
 gym.register("NaNObs-v0", entry_point=NaNObs, max_episode_steps=50)

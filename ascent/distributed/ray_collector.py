@@ -52,7 +52,7 @@ class _Worker:
                                                        if k not in ("algo", "env_id")}, preset=None)
         torch.manual_seed(seed)
         self.env = make_env(cfg.env_id, num_envs, backend=cfg.env_backend, vector_mode="sync")
-        self.policy = build_policy(cfg, self.env.obs_dim, self.env.action)
+        self.policy = build_policy(cfg, self.env.obs_dim, self.env.action, self.env.image)
         self.collector = Collector(self.env, self.policy, seed=seed, gamma=cfg.gamma)
 
     def pid(self) -> int:

@@ -30,7 +30,8 @@ class Step:
 
 class BatchedEnv(Protocol):
     num_envs: int
-    obs_dim: int
+    obs_dim: int  # width of the flat float observation
+    image: dict | None  # {"shape", "layout"} when that vector is an image's pixels
     action: ActionSpec
     env_id: str
     reward_threshold: float | None

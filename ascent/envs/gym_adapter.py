@@ -13,8 +13,9 @@ from gymnasium.vector import AutoresetMode
 from ascent.distributions import ActionSpec
 from ascent.envs import Step
 from ascent.errors import AscentError, suggest
+from ascent.networks import image_layout
 
-__all__ = ["GymnasiumVecEnv", "action_spec", "check_env_id"]
+__all__ = ["GymnasiumVecEnv", "action_spec", "check_env_id", "observation_layout", "is_image"]
 
 
 def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
@@ -36,7 +37,17 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
 
 def action_spec(space: gym.Space) -> ActionSpec:
     if isinstance(space, gym.spaces.Discrete):
+        if int(space.start) != 0:
+            raise AscentError(f"unsupported action space {space}: a Discrete action space must start at 0")
         return ActionSpec("discrete", n=int(space.n))
+    if isinstance(space, gym.spaces.MultiDiscrete):
+        if space.nvec.ndim != 1 or np.any(space.start != 0):
+            raise AscentError(f"unsupported action space {space}; ascent supports a flat MultiDiscrete starting at 0")
+        return ActionSpec("multi_discrete", nvec=tuple(int(k) for k in space.nvec))
+    if isinstance(space, gym.spaces.MultiBinary):
+        if len(space.shape) != 1:
+            raise AscentError(f"unsupported action space {space}; ascent supports a flat MultiBinary(n)")
+        return ActionSpec("multi_binary", n=int(space.n))
     if isinstance(space, gym.spaces.Box) and np.issubdtype(space.dtype, np.floating):
         return ActionSpec(
             "box",
@@ -45,15 +56,43 @@ def action_spec(space: gym.Space) -> ActionSpec:
             high=[float(x) for x in space.high.reshape(-1)],
         )
     raise AscentError(
-        f"unsupported action space {space}; ascent supports Discrete and float Box actions"
+        f"unsupported action space {space}; ascent supports Discrete, MultiDiscrete, MultiBinary and float Box actions"
     )
 
 
-def obs_dim(space: gym.Space) -> int:
+_FLATTENABLE = (gym.spaces.Box, gym.spaces.Discrete, gym.spaces.MultiDiscrete, gym.spaces.MultiBinary,
+                gym.spaces.Dict, gym.spaces.Tuple)
+
+
+def _flattenable(space: gym.Space) -> bool:
+    if isinstance(space, gym.spaces.Dict):
+        return all(_flattenable(s) for s in space.spaces.values())
+    if isinstance(space, gym.spaces.Tuple):
+        return all(_flattenable(s) for s in space.spaces)
+    return isinstance(space, _FLATTENABLE)
+
+
+def is_image(space: gym.Space) -> bool:
+    """A uint8 Box of 2 or 3 dimensions (H x W, H x W x C or C x H x W), as SB3 treats images."""
+    return isinstance(space, gym.spaces.Box) and space.dtype == np.uint8 and len(space.shape) in (2, 3)
+
+
+def observation_layout(space: gym.Space) -> tuple[int, dict | None, bool]:
+    """(flat observation width, image description or None, whether each obs must be flattened).
+
+    Box observations are used as they are (reshaped to a vector); Dict, Tuple, Discrete,
+    MultiDiscrete and MultiBinary ones are flattened by Gymnasium's ``flatten`` (Discrete parts
+    one-hot, Dict keys in sorted order); uint8 images keep their shape for the CNN encoder.
+    """
+    if is_image(space):
+        return int(np.prod(space.shape)), {"shape": list(space.shape), "layout": image_layout(space.shape)}, False
     if isinstance(space, gym.spaces.Box):
-        return int(np.prod(space.shape))
+        return int(np.prod(space.shape)), None, False
+    if _flattenable(space):
+        return int(gym.spaces.flatdim(space)), None, True
     raise AscentError(
-        f"unsupported observation space {space}; ascent supports Box observations (flattened)"
+        f"unsupported observation space {space}; ascent supports Box (vectors or uint8 images), Discrete, "
+        "MultiDiscrete, MultiBinary, and Dict/Tuple of those"
     )
 
 
@@ -81,7 +120,7 @@ class GymnasiumVecEnv:
         # Check spaces on one env first, so a bad space fails before any subprocess starts.
         probe = gym.make(env_id)
         try:
-            self.obs_dim = obs_dim(probe.observation_space)
+            self.obs_dim, self.image, flatten = observation_layout(probe.observation_space)
             self.action = action_spec(probe.action_space)
         finally:
             probe.close()
@@ -91,9 +130,11 @@ class GymnasiumVecEnv:
             num_envs=num_envs,
             vectorization_mode=vector_mode,
             vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+            wrappers=[gym.wrappers.FlattenObservation] if flatten else None,
             **kwargs,
         )
         self.vector_mode = vector_mode
+        self.flatten_obs = flatten
         if self.action.kind == "box":
             self._low = np.asarray(self.action.low, dtype=np.float32).reshape(self.action.shape)
             self._high = np.asarray(self.action.high, dtype=np.float32).reshape(self.action.shape)
@@ -109,7 +150,9 @@ class GymnasiumVecEnv:
 
     def step(self, actions: torch.Tensor) -> Step:
         a = actions.detach().cpu().numpy()
-        if self.action.kind == "box":
+        if self.action.kind == "multi_binary":
+            a = a.astype(np.int8)
+        elif self.action.kind == "box":
             # The sampled action keeps its log-prob; only what the env receives is clipped.
             a = np.clip(a.reshape(self.num_envs, *self.action.shape), self._low, self._high)
         obs, reward, terminated, truncated, info = self.vec.step(a)

@@ -29,6 +29,7 @@ class CartPoleTorch:
     env_id = "CartPole-v1"
     reward_threshold: float | None = 475.0
     obs_dim = 4
+    image: dict | None = None
     action = ActionSpec("discrete", n=2)
 
     gravity = 9.8

@@ -6,10 +6,19 @@
 - ``ascent/Target1D-v0``: one-step continuous control; observe s ~ U(-1, 1), reward -(a - s)^2.
 - ``ascent/Endless-v0``: reward 1 every step, never terminates, cut by a time limit; the true
   value is 1 / (1 - gamma) everywhere, which a critic only learns if truncation bootstraps.
+
+One-step tasks for the richer spaces, each solved at return 1 and a coin flip's worth below:
+- ``ascent/BitCopy-v0``: MultiBinary(4) actions; copy the observed bits (reward = share copied).
+- ``ascent/DigitMatch-v0``: MultiDiscrete([3, 3]) actions; name the two observed digits.
+- ``ascent/DictCue-v0`` / ``ascent/TupleCue-v0``: a Dict (Tuple) observation of a Discrete(3)
+  cue and a distracting Box; Discrete(3) actions, reward 1 for naming the cue.
+- ``ascent/PixelCue-v0``: a 10x10 uint8 image with one bright 2x2 square; Discrete(2) actions,
+  reward 1 for naming the half it is in.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from typing import Any
 
@@ -17,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["TabularMDP", "Target1D", "Endless", "exact_objective"]
+__all__ = ["TabularMDP", "Target1D", "Endless", "BitCopy", "DigitMatch", "CueObs", "PixelCue", "exact_objective"]
 
 
 class TabularMDP(gym.Env):
@@ -98,6 +107,90 @@ class Endless(gym.Env):
         return np.zeros(2, np.float32), 1.0, False, False, {}
 
 
+class _OneStep(gym.Env):
+    """A contextual bandit: draw a context, score one action, end the episode."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def _draw(self) -> Any:
+        raise NotImplementedError
+
+    def _score(self, action: Any) -> float:
+        raise NotImplementedError
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
+        super().reset(seed=seed)
+        self._obs = self._draw()
+        return self._obs, {}
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        # The episode is over; the final observation is a copy so no caller shares its buffer.
+        return copy.deepcopy(self._obs), self._score(action), True, False, {}
+
+
+class BitCopy(_OneStep):
+    def __init__(self, bits: int = 4) -> None:
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (bits,), np.float32)
+        self.action_space = gym.spaces.MultiBinary(bits)
+
+    def _draw(self) -> np.ndarray:
+        return self.np_random.integers(0, 2, self.observation_space.shape).astype(np.float32)
+
+    def _score(self, action: Any) -> float:
+        return float(np.mean(np.asarray(action).reshape(-1) == self._obs))
+
+
+class DigitMatch(_OneStep):
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (6,), np.float32)
+        self.action_space = gym.spaces.MultiDiscrete([3, 3])
+
+    def _draw(self) -> np.ndarray:
+        self._digits = self.np_random.integers(0, 3, 2)
+        obs = np.zeros(6, np.float32)
+        obs[self._digits[0]] = obs[3 + self._digits[1]] = 1.0
+        return obs
+
+    def _score(self, action: Any) -> float:
+        return float(np.mean(np.asarray(action).reshape(-1) == self._digits))
+
+
+class CueObs(_OneStep):
+    def __init__(self, container: str = "dict") -> None:
+        cue, noise = gym.spaces.Discrete(3), gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.container = container
+        self.observation_space = (gym.spaces.Dict({"cue": cue, "noise": noise}) if container == "dict"
+                                  else gym.spaces.Tuple((cue, noise)))
+        self.action_space = gym.spaces.Discrete(3)
+
+    def _draw(self) -> Any:
+        self._cue = int(self.np_random.integers(0, 3))
+        noise = self.np_random.uniform(-1, 1, 2).astype(np.float32)
+        return {"cue": self._cue, "noise": noise} if self.container == "dict" else (self._cue, noise)
+
+    def _score(self, action: Any) -> float:
+        return float(int(action) == self._cue)
+
+
+class PixelCue(_OneStep):
+    def __init__(self, size: int = 10) -> None:
+        self.size = size
+        self.observation_space = gym.spaces.Box(0, 255, (size, size, 1), np.uint8)
+        self.action_space = gym.spaces.Discrete(2)
+
+    def _draw(self) -> np.ndarray:
+        img = np.zeros(self.observation_space.shape, np.uint8)
+        self._right = int(self.np_random.integers(0, 2))
+        half = self.size // 2
+        x = int(self.np_random.integers(0, half - 1)) + half * self._right
+        y = int(self.np_random.integers(0, self.size - 1))
+        img[y:y + 2, x:x + 2] = 255
+        return img
+
+    def _score(self, action: Any) -> float:
+        return float(int(action) == self._right)
+
+
 class SlowCartPole(gym.Wrapper):
     """CartPole-v1 that sleeps ``delay`` seconds a step: a stand-in for an expensive simulator."""
 
@@ -117,9 +210,15 @@ def register() -> None:
         ("ascent/TabularMDP-v0", "ascent.envs.toy:TabularMDP", 3),
         ("ascent/Target1D-v0", "ascent.envs.toy:Target1D", None),
         ("ascent/Endless-v0", "ascent.envs.toy:Endless", 20),
+        ("ascent/BitCopy-v0", "ascent.envs.toy:BitCopy", None),
+        ("ascent/DigitMatch-v0", "ascent.envs.toy:DigitMatch", None),
+        ("ascent/DictCue-v0", "ascent.envs.toy:CueObs", None),
+        ("ascent/PixelCue-v0", "ascent.envs.toy:PixelCue", None),
     ):
         if name not in gym.registry:
             gym.register(name, entry_point=entry, max_episode_steps=steps)
+    if "ascent/TupleCue-v0" not in gym.registry:
+        gym.register("ascent/TupleCue-v0", entry_point="ascent.envs.toy:CueObs", kwargs={"container": "tuple"})
     if "ascent/SlowCartPole-v1" not in gym.registry:
         gym.register("ascent/SlowCartPole-v1", entry_point="ascent.envs.toy:SlowCartPole", max_episode_steps=500,
                      reward_threshold=475.0)

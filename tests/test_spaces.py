@@ -1,0 +1,199 @@
+"""MultiDiscrete and MultiBinary actions, Dict/Tuple/Discrete observations and images with a CNN:
+the distributions against independent formulas, the observation layouts, learning on a tiny
+env of each kind, and the trained agents through load and ONNX export."""
+
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ascent
+from ascent.distributions import (
+    ActionSpec,
+    independent_bernoulli,
+    multi_categorical,
+    sample_bernoulli,
+    sample_multi_categorical,
+)
+from ascent.envs import make_env
+from ascent.envs.gym_adapter import observation_layout
+from ascent.errors import AscentError
+from ascent.networks import ImageEncoder
+from ascent.policy import ActorCritic
+
+NVEC = (2, 3, 4)
+
+
+def test_multi_categorical_is_the_product_of_its_components():
+    torch.manual_seed(0)
+    logits = torch.randn(5, sum(NVEC), dtype=torch.float64)
+    actions = torch.stack([torch.randint(0, k, (5,)) for k in NVEC], -1)
+    dist = multi_categorical(logits, NVEC)
+    want_lp = torch.zeros(5, dtype=torch.float64)
+    want_h = torch.zeros(5, dtype=torch.float64)
+    start = 0
+    for j, k in enumerate(NVEC):
+        p = torch.softmax(logits[:, start:start + k], -1)
+        want_lp += torch.log(p[torch.arange(5), actions[:, j]])
+        want_h += -(p * p.log()).sum(-1)
+        start += k
+    torch.testing.assert_close(dist.log_prob(actions), want_lp)
+    torch.testing.assert_close(dist.entropy(), want_h)
+    assert dist.sample().shape == (5, 3) and dist.mode.shape == (5, 3)
+
+
+def test_multi_categorical_sampler_has_the_right_law_and_log_prob():
+    torch.manual_seed(1)
+    logits = torch.randn(1, sum(NVEC)).expand(40_000, -1)
+    actions, log_prob = sample_multi_categorical(logits, NVEC)
+    torch.testing.assert_close(log_prob, multi_categorical(logits, NVEC).log_prob(actions))
+    start = 0
+    for j, k in enumerate(NVEC):
+        freq = torch.bincount(actions[:, j], minlength=k).double() / len(actions)
+        p = torch.softmax(logits[0, start:start + k].double(), -1)
+        assert (freq - p).abs().max() < 0.015, (j, freq, p)
+        start += k
+
+
+def test_bernoulli_sampler_and_distribution_match_the_formula():
+    torch.manual_seed(2)
+    logits = torch.tensor([[-2.0, 0.0, 1.5]]).expand(40_000, -1)
+    bits, log_prob = sample_bernoulli(logits)
+    p = torch.sigmoid(logits)
+    want = (bits * p.log() + (1 - bits) * (1 - p).log()).sum(-1)
+    torch.testing.assert_close(log_prob, want)
+    torch.testing.assert_close(independent_bernoulli(logits).log_prob(bits), want)
+    assert (bits.mean(0) - p[0]).abs().max() < 0.015
+    h = -(p * p.log() + (1 - p) * (1 - p).log()).sum(-1)
+    torch.testing.assert_close(independent_bernoulli(logits).entropy(), h)
+
+
+def test_action_specs_round_trip_and_size_the_actor():
+    for spec, width in ((ActionSpec("multi_discrete", nvec=NVEC), 9), (ActionSpec("multi_binary", n=5), 5)):
+        assert ActionSpec.from_dict(spec.to_dict()) == spec
+        policy = ActorCritic(3, spec)
+        assert policy.actor[-1].out_features == width
+
+
+@pytest.mark.parametrize("space, width, flatten", [
+    (gym.spaces.Discrete(5), 5, True),
+    (gym.spaces.Dict({"b": gym.spaces.Box(0, 1, (2, 2)), "a": gym.spaces.Discrete(3)}), 7, True),
+    (gym.spaces.Tuple((gym.spaces.MultiBinary(3), gym.spaces.MultiDiscrete([2, 2]))), 7, True),
+    (gym.spaces.Box(-1, 1, (3, 4), np.float32), 12, False),
+])
+def test_observation_layouts(space, width, flatten):
+    assert observation_layout(space) == (width, None, flatten)
+
+
+def test_images_are_recognised_in_both_layouts():
+    hwc = observation_layout(gym.spaces.Box(0, 255, (12, 10, 3), np.uint8))
+    chw = observation_layout(gym.spaces.Box(0, 255, (3, 12, 10), np.uint8))
+    assert hwc == (360, {"shape": [12, 10, 3], "layout": "HWC"}, False)
+    assert chw == (360, {"shape": [3, 12, 10], "layout": "CHW"}, False)
+
+
+def test_image_encoder_reads_pixels_the_same_in_either_layout():
+    torch.manual_seed(0)
+    hwc = ImageEncoder((12, 10, 3), "HWC")
+    chw = ImageEncoder((3, 12, 10), "CHW")
+    chw.load_state_dict(hwc.state_dict())
+    img = torch.randint(0, 256, (4, 12, 10, 3)).float()
+    torch.testing.assert_close(hwc(img.reshape(4, -1)), chw(img.permute(0, 3, 1, 2).reshape(4, -1)))
+    big = ImageEncoder((84, 84, 1))
+    assert big.features == 512 and big(torch.zeros(2, 84 * 84)).shape == (2, 512)
+
+
+def test_image_actor_and_critic_have_disjoint_encoders():
+    policy = ActorCritic(100, ActionSpec("discrete", n=2), image={"shape": [10, 10, 1], "layout": "HWC"})
+    actor_ids = {id(p) for p in policy.actor_parameters()}
+    assert not actor_ids & {id(p) for p in policy.critic_parameters()}
+    obs = torch.randint(0, 256, (3, 100)).float()
+    policy.value(obs).sum().backward()
+    assert all(p.grad is None for p in policy.actor_parameters())
+
+
+def test_vector_env_flattens_dict_observations_like_gymnasium():
+    env = make_env("ascent/DictCue-v0", 3)
+    ref = gym.make("ascent/DictCue-v0")
+    obs = env.reset(seed=[5, 6, 7])
+    first, _ = ref.reset(seed=5)
+    np.testing.assert_allclose(obs[0].numpy(), gym.spaces.flatten(ref.observation_space, first), rtol=1e-6)
+    assert obs.shape == (3, 5)
+    env.close()
+
+
+def test_multi_binary_actions_reach_the_env_as_bits():
+    env = make_env("ascent/BitCopy-v0", 2)
+    obs = env.reset(seed=0)
+    step = env.step(obs.clone())  # copying the observed bits is the optimal action
+    assert step.reward.tolist() == [1.0, 1.0]
+    env.close()
+
+
+SPACES = ["ascent/BitCopy-v0", "ascent/DigitMatch-v0", "ascent/DictCue-v0", "ascent/TupleCue-v0",
+          "ascent/PixelCue-v0"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    base = tmp_path_factory.mktemp("spaces")
+    runs = {}
+    for env_id in SPACES:
+        runs[env_id] = ascent.train("ppo", env_id, seed=0, steps=4096, out=base / env_id.split("/")[1],
+                                    progress=False, overrides={"num_envs": 8, "num_steps": 16, "minibatch_size": 64,
+                                                               "lr": 1e-3})
+    return runs
+
+
+@pytest.mark.parametrize("env_id", SPACES)
+def test_ppo_learns_each_kind_of_space(trained, env_id):
+    # A coin flip scores 0.5 on BitCopy and PixelCue and 1/3 on the others; solved is 1.
+    result = ascent.evaluate(trained[env_id].run_dir, episodes=200, seed=123)
+    assert result["mean_return"] >= 0.9, result["mean_return"]
+
+
+def test_reinforce_learns_from_pixels(tmp_path):
+    run = ascent.train("reinforce", "ascent/PixelCue-v0", seed=0, episodes=1500, out=tmp_path / "r", progress=False,
+                       overrides={"episodes_per_update": 16, "lr": 3e-3})
+    assert ascent.evaluate(run.run_dir, episodes=200, seed=1)["mean_return"] >= 0.9
+
+
+def test_loaded_agent_takes_dict_observations_as_the_env_gives_them(trained):
+    agent = ascent.load(trained["ascent/DictCue-v0"].run_dir)
+    env = gym.make("ascent/DictCue-v0")
+    hits = 0
+    for i in range(50):
+        obs, _ = env.reset(seed=i)
+        a = agent.act(obs, deterministic=True)
+        flat = gym.spaces.flatten(env.observation_space, obs)
+        assert a == agent.act(flat, deterministic=True)
+        hits += int(a) == obs["cue"]
+    assert hits == 50
+    batch = agent.act([env.reset(seed=i)[0] for i in range(4)], deterministic=True)
+    assert batch.shape == (4,)
+
+
+@pytest.mark.parametrize("env_id", ["ascent/DigitMatch-v0", "ascent/BitCopy-v0", "ascent/PixelCue-v0"])
+def test_onnx_export_of_factorised_and_image_policies(trained, env_id, tmp_path):
+    import onnxruntime as ort
+
+    from ascent.export import export
+
+    run_dir = trained[env_id].run_dir
+    agent = ascent.load(run_dir)
+    session = ort.InferenceSession(str(export(run_dir, tmp_path / "p.onnx")))
+    env = gym.make(env_id)
+    obs = np.stack([env.reset(seed=i)[0] for i in range(300)]).reshape(300, -1).astype(np.float32)
+    got = session.run(None, {"obs": obs})[0]
+    want = agent.act(obs, deterministic=True)
+    assert got.shape == want.shape
+    np.testing.assert_array_equal(got.astype(np.int64), want.astype(np.int64))
+    space = env.action_space
+    assert all(space.contains(np.asarray(a).astype(space.dtype)) for a in want[:20])
+
+
+def test_multi_seed_batching_refuses_new_kinds_in_one_line(tmp_path):
+    with pytest.raises(AscentError) as e:
+        ascent.train("ppo", "ascent/DigitMatch-v0", seeds=2, out=tmp_path / "m", steps=256, progress=False)
+    assert "multi_discrete actions" in str(e.value) and "\n" not in str(e.value)
