@@ -133,6 +133,12 @@ class CategoricalHead(nn.Module):
     def forward(self, logits: torch.Tensor) -> Distribution:
         return categorical(logits)
 
+    def log_prob_entropy(self, logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """log pi(a|s) and H[pi(.|s)] from one log-softmax, without a distribution object."""
+        log_p = torch.log_softmax(logits, -1)
+        log_prob = log_p.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+        return log_prob, -(log_p.exp() * log_p).sum(-1)
+
     def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_categorical(logits)
 
@@ -146,6 +152,13 @@ class GaussianHead(nn.Module):
 
     def forward(self, mean: torch.Tensor) -> Distribution:
         return diagonal_gaussian(mean, self.log_std)
+
+    def log_prob_entropy(self, mean: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The closed forms of ``diagonal_gaussian``'s log-prob and entropy, summed over dimensions."""
+        z = (actions - mean) * torch.exp(-self.log_std)
+        log_prob = (-0.5 * z.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.log_std).sum().expand(mean.shape[:-1])
+        return log_prob, entropy
 
     def sample(self, mean: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_gaussian(mean, self.log_std)
@@ -161,6 +174,10 @@ class MultiCategoricalHead(nn.Module):
     def forward(self, logits: torch.Tensor) -> Distribution:
         return multi_categorical(logits, self.nvec)
 
+    def log_prob_entropy(self, logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dist = self(logits)
+        return dist.log_prob(actions), dist.entropy()
+
     def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_multi_categorical(logits, self.nvec)
 
@@ -170,6 +187,10 @@ class BernoulliHead(nn.Module):
 
     def forward(self, logits: torch.Tensor) -> Distribution:
         return independent_bernoulli(logits)
+
+    def log_prob_entropy(self, logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dist = self(logits)
+        return dist.log_prob(actions), dist.entropy()
 
     def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_bernoulli(logits)

@@ -67,6 +67,14 @@ class ActorCritic(nn.Module):
         equal in law to ``dist(obs).sample()`` and its ``log_prob``."""
         return self.head.sample(_forward(self.actor, obs))
 
+    def evaluate_actions(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(log pi(a|s), entropy of pi(.|s), V(s) or None) for normalised observations: what the
+        losses need, by the hook-free forward and closed-form heads (the update's fast path;
+        equal to ``dist(obs).log_prob(actions)``, ``dist(obs).entropy()`` and ``value(obs)``)."""
+        log_prob, entropy = self.head.log_prob_entropy(_forward(self.actor, obs), actions)
+        value = None if self.critic is None else _forward(self.critic, obs).squeeze(-1)
+        return log_prob, entropy, value
+
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """V(s) ``[B]`` for normalised observations."""
         if self.critic is None:

@@ -1,4 +1,4 @@
-"""ascent's native batched CartPole against Gymnasium's, step for step."""
+"""ascent's native batched CartPole and Pendulum against Gymnasium's, step for step."""
 
 import gymnasium as gym
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from ascent.envs import make_env
-from ascent.envs.native import CartPoleTorch
+from ascent.envs.native import CartPoleTorch, PendulumTorch
 from ascent.errors import AscentError
 
 
@@ -19,7 +19,8 @@ def test_dynamics_equal_gymnasium_from_the_same_states():
         env = CartPoleTorch(4000)
         s = states if device_kind == "numpy" else torch.from_numpy(states)
         a = actions if device_kind == "numpy" else torch.from_numpy(actions)
-        new, term = env.dynamics(s, a)
+        new, reward, term = env.dynamics(s, a)
+        assert np.all(np.asarray(reward) == 1.0)
         new = np.asarray(new)
         term = np.asarray(term)
         for i in range(0, 4000, 7):
@@ -66,6 +67,49 @@ def test_native_env_state_round_trip():
     b = [env.step(torch.ones(5, dtype=torch.long)).obs for _ in range(40)]
     for x, y in zip(a, b):
         assert torch.equal(x, y)
+
+
+def test_pendulum_dynamics_equal_gymnasium_from_the_same_states():
+    rng = np.random.default_rng(1)
+    ref = gym.make("Pendulum-v1").unwrapped
+    n = 3000
+    states = np.stack([rng.uniform(-12, 12, n), rng.uniform(-9, 9, n)], -1)  # beyond both wraps and clips
+    actions = rng.uniform(-3, 3, (n, 1)).astype(np.float32)
+    for kind in ("numpy", "torch"):
+        env = PendulumTorch(n)
+        a = env._actions(torch.from_numpy(actions))
+        s = states
+        if kind == "torch":
+            a, s = torch.as_tensor(a), torch.from_numpy(states)
+        new, reward, term = env.dynamics(s, a)
+        obs = np.asarray(env.observe(new)).astype(np.float32)
+        new, reward = np.asarray(new), np.asarray(reward)
+        assert not np.asarray(term).any()
+        for i in range(0, n, 7):
+            ref.state = states[i].copy()
+            want_obs, want_r, terminated, truncated, _ = ref.step(np.clip(actions[i], -2.0, 2.0))
+            np.testing.assert_array_equal(obs[i], want_obs)
+            np.testing.assert_allclose(new[i], ref.state, rtol=1e-15, atol=1e-14)
+            assert np.float32(reward[i]) == np.float32(want_r), (kind, i)
+            assert not terminated and not truncated
+
+
+def test_pendulum_time_limit_autoreset_and_gymnasium_adapter_agree():
+    env = make_env("Pendulum-v1", 2, backend="torch")
+    ref = gym.make("Pendulum-v1")  # TimeLimit(200)
+    env.reset(seed=0)
+    ref.reset(seed=0)
+    ref.unwrapped.state = env.state[0].copy()
+    torque = torch.tensor([[1.5], [-7.0]])  # env 1's torque is clipped to -2
+    for _ in range(200):
+        step = env.step(torque)
+        obs, r, term, trunc, _ = ref.step(np.array([1.5], np.float32))
+        np.testing.assert_array_equal(step.next_obs[0].numpy(), obs)
+        assert float(step.reward[0]) == np.float32(r)
+        assert bool(step.truncated[0]) == trunc and not bool(step.terminated.any())
+    assert trunc and env.steps.tolist() == [0, 0]
+    assert bool((step.obs[:, 2].abs() <= 1.0).all())  # fresh episodes start with |theta_dot| <= 1
+    assert not torch.equal(step.obs, step.next_obs)  # the final observation is kept apart
 
 
 def test_unknown_native_env_is_a_clear_error():

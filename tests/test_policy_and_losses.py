@@ -115,3 +115,29 @@ def test_unsupported_spaces_fail_with_one_line(env_id, word):
         make_env(env_id, 1)
     msg = str(e.value)
     assert word in msg and "supports" in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("spec", [
+    ActionSpec("discrete", n=3),
+    ActionSpec("box", shape=(2,), low=[-1.0, -1.0], high=[1.0, 1.0]),
+    ActionSpec("multi_discrete", nvec=(2, 3)),
+    ActionSpec("multi_binary", n=3),
+])
+def test_evaluate_actions_fast_path_equals_the_distribution(spec):
+    torch.manual_seed(0)
+    policy = ActorCritic(4, spec, log_std_init=-0.3)
+    obs = torch.randn(64, 4)
+    with torch.no_grad():
+        actions = policy.dist(obs).sample()
+    log_prob, entropy, value = policy.evaluate_actions(obs, actions)
+    dist = policy.dist(obs)
+    torch.testing.assert_close(log_prob, dist.log_prob(actions))
+    torch.testing.assert_close(entropy, dist.entropy())
+    torch.testing.assert_close(value, policy.value(obs))
+    # and the gradients that flow through them
+    (log_prob.sum() + entropy.sum()).backward()
+    fast = [p.grad.clone() for p in policy.actor_parameters()]
+    policy.zero_grad()
+    (dist.log_prob(actions).sum() + dist.entropy().sum()).backward()
+    for a, b in zip(fast, [p.grad for p in policy.actor_parameters()]):
+        torch.testing.assert_close(a, b)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, clip_grad, explained_variance, gae_batch
+from ascent.algos.common import Batch, adam, clip_grad, explained_variance, gae_batch
 from ascent.config import A2CConfig
 from ascent.losses import policy_gradient_loss, value_loss
 from ascent.policy import ActorCritic
@@ -19,8 +19,8 @@ Config = A2CConfig
 
 def make_optimizers(policy: ActorCritic, cfg: A2CConfig) -> dict[str, torch.optim.Optimizer]:
     if cfg.optimizer == "rmsprop":
-        return {"all": torch.optim.RMSprop(policy.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)}
-    return {"all": torch.optim.Adam(policy.parameters(), lr=cfg.lr, eps=1e-5)}
+        return {"all": torch.optim.RMSprop(policy.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5, foreach=True)}
+    return {"all": adam(policy.parameters(), lr=cfg.lr, eps=1e-5)}
 
 
 def estimate(rollout: Rollout, cfg: A2CConfig) -> Batch:
@@ -31,11 +31,11 @@ def update(
     policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: A2CConfig, progress: float
 ) -> dict[str, float]:
     opt = optimizers["all"]
-    dist = policy.dist(batch.obs)
-    values = policy.value(batch.obs)
-    pg = policy_gradient_loss(dist.log_prob(batch.actions), batch.advantages)
+    log_probs, entropy, values = policy.evaluate_actions(batch.obs, batch.actions)
+    assert values is not None
+    pg = policy_gradient_loss(log_probs, batch.advantages)
     vf = value_loss(values, batch.returns)
-    entropy = dist.entropy().mean()
+    entropy = entropy.mean()
     total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
     opt.zero_grad(set_to_none=True)
     total.backward()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -11,7 +11,8 @@ from torch import nn
 from ascent.returns import gae
 from ascent.rollout import Rollout
 
-__all__ = ["Batch", "make_batch", "gae_batch", "normalize", "explained_variance", "clip_grad", "minibatches", "gae_estimate"]
+__all__ = ["Batch", "make_batch", "gae_batch", "normalize", "explained_variance", "clip_grad", "clip_grad_tensor",
+           "minibatches", "gae_estimate", "adam"]
 
 
 @dataclass
@@ -76,10 +77,25 @@ def explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
 
 def clip_grad(params: Sequence[nn.Parameter], max_norm: float) -> float:
     """Clips when ``max_norm > 0``; returns the norm before clipping."""
+    return float(clip_grad_tensor(params, max_norm))
+
+
+def clip_grad_tensor(params: Sequence[nn.Parameter], max_norm: float) -> torch.Tensor:
+    """``clip_grad`` with the norm left as a tensor, for loops that read their metrics once."""
     if max_norm > 0:
-        return float(nn.utils.clip_grad_norm_(params, max_norm))
+        return nn.utils.clip_grad_norm_(params, max_norm, foreach=True)
     grads = [p.grad for p in params if p.grad is not None]
-    return float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))) if grads else 0.0
+    if not grads:
+        return torch.zeros(())
+    return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+
+
+def adam(params: Iterable[nn.Parameter], lr: float, eps: float = 1e-8) -> torch.optim.Adam:
+    """Adam with the fused kernel where torch has one (CPU and CUDA): one call updates every
+    parameter, where the default loops over them in Python, a real cost for small networks."""
+    params = list(params)
+    fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in params)
+    return torch.optim.Adam(params, lr=lr, eps=eps, fused=fused)
 
 
 def minibatches(n: int, size: int, device: torch.device) -> Iterator[torch.Tensor]:

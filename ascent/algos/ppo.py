@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, clip_grad, explained_variance, gae_batch, minibatches, normalize
+from ascent.algos.common import Batch, adam, clip_grad_tensor, explained_variance, gae_batch, minibatches, normalize
 from ascent.config import PPOConfig
 from ascent.losses import approx_kl, clipped_surrogate_loss, value_loss
 from ascent.policy import ActorCritic
@@ -18,7 +18,7 @@ Config = PPOConfig
 
 
 def make_optimizers(policy: ActorCritic, cfg: PPOConfig) -> dict[str, torch.optim.Optimizer]:
-    return {"all": torch.optim.Adam(policy.parameters(), lr=cfg.lr, eps=1e-5)}
+    return {"all": adam(policy.parameters(), lr=cfg.lr, eps=1e-5)}
 
 
 def estimate(rollout: Rollout, cfg: PPOConfig) -> Batch:
@@ -35,44 +35,46 @@ def update(
         group["lr"] = lr
     clip = cfg.clip_range * (1.0 - progress) if cfg.anneal_clip else cfg.clip_range
     params = list(policy.parameters())
-    sums = {"pg": 0.0, "vf": 0.0, "ent": 0.0, "kl": 0.0, "clip": 0.0, "grad": 0.0}
+    # Metrics accumulate as tensors and are read once at the end: a .item() per minibatch is a
+    # synchronisation (on CUDA) and a Python round trip (everywhere).
+    sums = torch.zeros(6, device=batch.obs.device)
     steps, stopped = 0, False
+    whole = cfg.minibatch_size >= len(batch)  # one minibatch: the whole batch, no shuffled copy
     for _ in range(cfg.epochs):
-        for idx in minibatches(len(batch), cfg.minibatch_size, batch.obs.device):
-            mb = batch[idx]
+        for idx in [None] if whole else minibatches(len(batch), cfg.minibatch_size, batch.obs.device):
+            mb = batch if idx is None else batch[idx]
             adv = normalize(mb.advantages) if cfg.normalize_advantages else mb.advantages
-            dist = policy.dist(mb.obs)
-            log_probs = dist.log_prob(mb.actions)
+            log_probs, entropy, values = policy.evaluate_actions(mb.obs, mb.actions)
+            assert values is not None
             pg, ratio = clipped_surrogate_loss(log_probs, mb.log_probs, adv, clip)
-            vf = value_loss(policy.value(mb.obs), mb.returns, mb.values, cfg.clip_range_vf)
-            entropy = dist.entropy().mean()
+            vf = value_loss(values, mb.returns, mb.values, cfg.clip_range_vf)
+            entropy = entropy.mean()
             with torch.no_grad():
-                kl = float(approx_kl(log_probs - mb.log_probs))
-            if cfg.target_kl > 0 and kl > 1.5 * cfg.target_kl:
+                kl = approx_kl(log_probs - mb.log_probs)
+            if cfg.target_kl > 0 and float(kl) > 1.5 * cfg.target_kl:
                 stopped = True  # this minibatch already strays too far: stop before stepping
                 break
             loss = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            sums["grad"] += clip_grad(params, cfg.max_grad_norm)
+            grad = clip_grad_tensor(params, cfg.max_grad_norm)
             opt.step()
             steps += 1
-            sums["pg"] += pg.item()
-            sums["vf"] += vf.item()
-            sums["ent"] += entropy.item()
-            sums["kl"] += kl
-            sums["clip"] += float(((ratio - 1.0).abs() > clip).float().mean())
+            with torch.no_grad():
+                clipped = ((ratio - 1.0).abs() > clip).float().mean()
+                sums += torch.stack([pg, vf, entropy, kl, clipped, grad])
         if stopped:
             break
     k = max(steps, 1)
+    pg_mean, vf_mean, ent_mean, kl_mean, clip_mean, grad_mean = (sums / k).tolist()
     return {
-        "loss/policy": sums["pg"] / k,
-        "loss/value": sums["vf"] / k,
-        "policy/entropy": sums["ent"] / k,
-        "policy/approx_kl": sums["kl"] / k,
-        "policy/clip_fraction": sums["clip"] / k,
+        "loss/policy": pg_mean,
+        "loss/value": vf_mean,
+        "policy/entropy": ent_mean,
+        "policy/approx_kl": kl_mean,
+        "policy/clip_fraction": clip_mean,
         "value/explained_variance": explained_variance(batch.values, batch.returns),
-        "grad/norm": sums["grad"] / k,
+        "grad/norm": grad_mean,
         "train/lr": lr,
         "train/clip_range": clip,
         "train/minibatch_steps": float(steps),

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, clip_grad, make_batch, normalize
+from ascent.algos.common import Batch, adam, clip_grad, make_batch, normalize
 from ascent.config import ReinforceConfig
 from ascent.losses import policy_gradient_loss, value_loss
 from ascent.policy import ActorCritic
@@ -19,7 +19,7 @@ Config = ReinforceConfig
 
 
 def make_optimizers(policy: ActorCritic, cfg: ReinforceConfig) -> dict[str, torch.optim.Optimizer]:
-    return {"all": torch.optim.Adam(policy.parameters(), lr=cfg.lr)}
+    return {"all": adam(policy.parameters(), lr=cfg.lr)}
 
 
 def estimate(rollout: Rollout, cfg: ReinforceConfig) -> Batch:
@@ -39,14 +39,14 @@ def estimate(rollout: Rollout, cfg: ReinforceConfig) -> Batch:
 
 
 def losses(policy: ActorCritic, batch: Batch, cfg: ReinforceConfig) -> dict[str, torch.Tensor]:
-    dist = policy.dist(batch.obs)
+    log_probs, entropy, values = policy.evaluate_actions(batch.obs, batch.actions)
     out = {
-        "policy": policy_gradient_loss(dist.log_prob(batch.actions), batch.advantages),
-        "entropy": dist.entropy().mean(),
+        "policy": policy_gradient_loss(log_probs, batch.advantages),
+        "entropy": entropy.mean(),
     }
     out["total"] = out["policy"] - cfg.ent_coef * out["entropy"]
-    if policy.has_critic:
-        out["value"] = value_loss(policy.value(batch.obs), batch.returns)
+    if values is not None:
+        out["value"] = value_loss(values, batch.returns)
         out["total"] = out["total"] + cfg.vf_coef * out["value"]
     return out
 

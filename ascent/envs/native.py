@@ -1,8 +1,9 @@
-"""Native batched environments in torch: thousands of envs stepped as tensors, on CPU or CUDA.
+"""Native batched environments: thousands of envs stepped as arrays, on CPU or CUDA.
 
-``CartPole-v1`` reproduces Gymnasium's dynamics operation for operation in float64 (the same
-Euler step, thresholds, reward and 500-step limit), with same-step autoreset and the true final
-observation. Resets are uniform in [-0.05, 0.05]^4 as in Gymnasium, from the env's own stream.
+``CartPole-v1`` and ``Pendulum-v1`` reproduce Gymnasium's dynamics operation for operation in
+float64 (the same integration step, thresholds, rewards and time limits; for Pendulum also the
+float32 arithmetic Gymnasium does on the torque), with same-step autoreset and the true final
+observation. Resets draw from Gymnasium's ranges, from the env's own stream.
 
 On CPU the arithmetic runs in NumPy (about a microsecond an op where a small torch op costs
 several) and hands torch tensors to the collector; on CUDA it runs in torch. Float32
@@ -22,50 +23,59 @@ from ascent.distributions import ActionSpec
 from ascent.envs import Step
 from ascent.errors import AscentError
 
-__all__ = ["CartPoleTorch", "make_native", "NATIVE_ENVS"]
+__all__ = ["CartPoleTorch", "PendulumTorch", "make_native", "NATIVE_ENVS"]
 
 
-class CartPoleTorch:
-    env_id = "CartPole-v1"
-    reward_threshold: float | None = 475.0
-    obs_dim = 4
+class _NativeEnv:
+    """State ``[N, D]`` in float64, a step counter per env, and same-step autoreset.
+
+    A subclass gives ``state_dim``, ``reset_high`` (resets are uniform in [-high, high]),
+    ``dynamics(state, action) -> (state, reward, terminated)`` and ``observe(state)``.
+    """
+
+    env_id: str
+    reward_threshold: float | None
+    obs_dim: int
     image: dict | None = None
-    action = ActionSpec("discrete", n=2)
+    action: ActionSpec
+    state_dim: int
+    reset_high: tuple[float, ...]
 
-    gravity = 9.8
-    masscart = 1.0
-    masspole = 0.1
-    total_mass = masspole + masscart
-    length = 0.5
-    polemass_length = masspole * length
-    force_mag = 10.0
-    tau = 0.02
-    theta_threshold = 12 * 2 * math.pi / 360
-    x_threshold = 2.4
-
-    def __init__(self, num_envs: int, device: torch.device | str = "cpu", max_episode_steps: int = 500) -> None:
+    def __init__(self, num_envs: int, device: torch.device | str = "cpu", max_episode_steps: int = 0) -> None:
         self.num_envs = num_envs
         self.device = torch.device(device)
-        self.max_episode_steps = max_episode_steps
+        self.max_episode_steps = max_episode_steps or self.default_max_steps
         self.on_cpu = self.device.type == "cpu"
         if self.on_cpu:
             self.rng = np.random.default_rng()
-            self.state: Any = np.zeros((num_envs, 4))
+            self.state: Any = np.zeros((num_envs, self.state_dim))
             self.steps: Any = np.zeros(num_envs, dtype=np.int64)
+            self._high: Any = np.asarray(self.reset_high)
         else:
             self.generator = torch.Generator(device=self.device)
-            self.state = torch.zeros(num_envs, 4, dtype=torch.float64, device=self.device)
+            self.state = torch.zeros(num_envs, self.state_dim, dtype=torch.float64, device=self.device)
             self.steps = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
-        self._reward = torch.ones(num_envs, dtype=torch.float32, device=self.device)
+            self._high = torch.tensor(self.reset_high, dtype=torch.float64, device=self.device)
+
+    default_max_steps = 0
 
     def _draw(self, n: int) -> Any:
         if self.on_cpu:
-            return self.rng.uniform(-0.05, 0.05, size=(n, 4))
-        u = torch.rand(n, 4, dtype=torch.float64, device=self.device, generator=self.generator)
-        return u * 0.1 - 0.05
+            return self.rng.uniform(-self._high, self._high, size=(n, self.state_dim))
+        u = torch.rand(n, self.state_dim, dtype=torch.float64, device=self.device, generator=self.generator)
+        return (u * 2 - 1) * self._high
 
     def _tensor(self, x: Any) -> torch.Tensor:
-        return torch.from_numpy(x.astype(np.float32)) if self.on_cpu else x.float()
+        return torch.from_numpy(np.asarray(x, dtype=np.float32)) if self.on_cpu else x.float()
+
+    def observe(self, state: Any) -> Any:
+        return state
+
+    def dynamics(self, state: Any, action: Any) -> tuple[Any, Any, Any]:
+        raise NotImplementedError
+
+    def _actions(self, actions: torch.Tensor) -> Any:
+        return actions.cpu().numpy() if self.on_cpu else actions.to(self.device)
 
     def reset(self, seed: int | list[int] | None = None) -> torch.Tensor:
         if seed is not None:
@@ -75,42 +85,24 @@ class CartPoleTorch:
                 self.generator.manual_seed(seed if isinstance(seed, int) else hash(tuple(seed)) % 2**63)
         self.state = self._draw(self.num_envs)
         self.steps = self.steps * 0
-        return self._tensor(self.state)
-
-    def dynamics(self, state: Any, action: Any) -> tuple[Any, Any]:
-        """One Euler step of every env from ``state`` [N, 4] (NumPy or torch); returns (state, terminated)."""
-        xp: Any = np if isinstance(state, np.ndarray) else torch
-        x, x_dot, theta, theta_dot = (state[:, i] for i in range(4))
-        force = xp.where(action == 1, self.force_mag, -self.force_mag)
-        costheta = xp.cos(theta)
-        sintheta = xp.sin(theta)
-        temp = (force + self.polemass_length * xp.square(theta_dot) * sintheta) / self.total_mass
-        thetaacc = (self.gravity * sintheta - costheta * temp) / (
-            self.length * (4.0 / 3.0 - self.masspole * xp.square(costheta) / self.total_mass)
-        )
-        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
-        new = xp.stack((x + self.tau * x_dot, x_dot + self.tau * xacc,
-                        theta + self.tau * theta_dot, theta_dot + self.tau * thetaacc), -1)
-        terminated = (xp.abs(new[:, 0]) > self.x_threshold) | (xp.abs(new[:, 2]) > self.theta_threshold)
-        return new, terminated
+        return self._tensor(self.observe(self.state))
 
     def step(self, actions: torch.Tensor) -> Step:
-        a = actions.cpu().numpy() if self.on_cpu else actions.to(self.device)
-        new, terminated = self.dynamics(self.state, a)
+        new, reward, terminated = self.dynamics(self.state, self._actions(actions))
         self.steps = self.steps + 1
         truncated = self.steps >= self.max_episode_steps
         done = terminated | truncated
-        next_obs = self._tensor(new)
+        next_obs = self._tensor(self.observe(new))
         obs = next_obs
         if done.any():
             new = new.copy() if self.on_cpu else new.clone()
             new[done] = self._draw(int(done.sum()))
             self.steps[done] = 0
-            obs = self._tensor(new)
+            obs = self._tensor(self.observe(new))
         self.state = new
         if self.on_cpu:
             terminated, truncated = torch.from_numpy(terminated), torch.from_numpy(truncated)
-        return Step(obs=obs, next_obs=next_obs, reward=self._reward.clone(), terminated=terminated, truncated=truncated)
+        return Step(obs=obs, next_obs=next_obs, reward=self._tensor(reward), terminated=terminated, truncated=truncated)
 
     def get_state(self) -> dict[str, Any]:
         if self.on_cpu:
@@ -133,7 +125,92 @@ class CartPoleTorch:
         pass
 
 
-NATIVE_ENVS: dict[str, type] = {"CartPole-v1": CartPoleTorch}
+class CartPoleTorch(_NativeEnv):
+    env_id = "CartPole-v1"
+    reward_threshold: float | None = 475.0
+    obs_dim = 4
+    action = ActionSpec("discrete", n=2)
+    state_dim = 4
+    reset_high = (0.05, 0.05, 0.05, 0.05)
+    default_max_steps = 500
+
+    gravity = 9.8
+    masscart = 1.0
+    masspole = 0.1
+    total_mass = masspole + masscart
+    length = 0.5
+    polemass_length = masspole * length
+    force_mag = 10.0
+    tau = 0.02
+    theta_threshold = 12 * 2 * math.pi / 360
+    x_threshold = 2.4
+
+    def dynamics(self, state: Any, action: Any) -> tuple[Any, Any, Any]:
+        """One Euler step of every env from ``state`` [N, 4] (NumPy or torch): (state, reward, terminated)."""
+        xp: Any = np if isinstance(state, np.ndarray) else torch
+        x, x_dot, theta, theta_dot = (state[:, i] for i in range(4))
+        force = xp.where(action == 1, self.force_mag, -self.force_mag)
+        costheta = xp.cos(theta)
+        sintheta = xp.sin(theta)
+        temp = (force + self.polemass_length * xp.square(theta_dot) * sintheta) / self.total_mass
+        thetaacc = (self.gravity * sintheta - costheta * temp) / (
+            self.length * (4.0 / 3.0 - self.masspole * xp.square(costheta) / self.total_mass)
+        )
+        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
+        new = xp.stack((x + self.tau * x_dot, x_dot + self.tau * xacc,
+                        theta + self.tau * theta_dot, theta_dot + self.tau * thetaacc), -1)
+        terminated = (xp.abs(new[:, 0]) > self.x_threshold) | (xp.abs(new[:, 2]) > self.theta_threshold)
+        return new, xp.ones_like(x), terminated
+
+
+class PendulumTorch(_NativeEnv):
+    """Gymnasium's Pendulum-v1 (g = 10): state (theta, theta_dot), observation
+    (cos theta, sin theta, theta_dot), reward -(theta^2 + 0.1 theta_dot^2 + 0.001 u^2), 200 steps."""
+
+    env_id = "Pendulum-v1"
+    reward_threshold: float | None = None
+    obs_dim = 3
+    action = ActionSpec("box", shape=(1,), low=[-2.0], high=[2.0])
+    state_dim = 2
+    reset_high = (math.pi, 1.0)
+    default_max_steps = 200
+
+    g = 10.0
+    m = 1.0
+    l = 1.0  # noqa: E741 (Gymnasium's name)
+    dt = 0.05
+    max_speed = 8.0
+    max_torque = 2.0
+
+    def _actions(self, actions: torch.Tensor) -> Any:
+        # As the Gymnasium adapter does: the env receives the float32 action clipped to its bounds.
+        a = actions.reshape(self.num_envs).float()
+        a = a.cpu().numpy() if self.on_cpu else a.to(self.device)
+        return a.clip(-self.max_torque, self.max_torque)
+
+    def observe(self, state: Any) -> Any:
+        xp: Any = np if isinstance(state, np.ndarray) else torch
+        theta, theta_dot = state[:, 0], state[:, 1]
+        return xp.stack((xp.cos(theta), xp.sin(theta), theta_dot), -1)
+
+    def dynamics(self, state: Any, action: Any) -> tuple[Any, Any, Any]:
+        """One step from ``state`` [N, 2] with float32 torques ``action`` [N]: (state, reward, terminated).
+
+        The torque terms stay in float32 before joining the float64 state, as NumPy evaluates
+        Gymnasium's ``0.001 * u**2`` and ``3.0 / (m * l**2) * u`` for a float32 ``u``."""
+        xp: Any = np if isinstance(state, np.ndarray) else torch
+        th, thdot = state[:, 0], state[:, 1]
+        u = action
+        normalized = ((th + math.pi) % (2 * math.pi)) - math.pi
+        costs = normalized**2 + 0.1 * thdot**2 + 0.001 * (u**2)
+        newthdot = thdot + (3 * self.g / (2 * self.l) * xp.sin(th) + 3.0 / (self.m * self.l**2) * u) * self.dt
+        newthdot = newthdot.clip(-self.max_speed, self.max_speed)
+        newth = th + newthdot * self.dt
+        terminated = xp.zeros(th.shape, dtype=bool) if xp is np else torch.zeros_like(th, dtype=torch.bool)
+        return xp.stack((newth, newthdot), -1), -costs, terminated
+
+
+NATIVE_ENVS: dict[str, type] = {"CartPole-v1": CartPoleTorch, "Pendulum-v1": PendulumTorch}
 
 
 def make_native(env_id: str, num_envs: int, device: torch.device | str = "cpu") -> Any:
