@@ -105,10 +105,19 @@ def run_sb3(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshol
             "seconds": solved[1] if solved else None, "sps": model.num_timesteps / train}
 
 
+# The zoo's settings in ascent's field names, for --identical. Where ascent's preset is itself the
+# zoo's (A2C and TRPO on CartPole-v1) the preset is used as it is.
+IDENTICAL = {
+    ("ppo", "CartPole-v1"): dict(num_envs=8, num_steps=32, minibatch_size=256, gae_lambda=0.8, gamma=0.98, epochs=20,
+                                 ent_coef=0.0, lr=0.001, anneal_lr=True, clip_range=0.2, anneal_clip=True),
+}
+
+
 def run_ascent(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshold: float, identical: bool) -> dict:
     from learning_bars import solve
 
-    return solve(algo, env_id, seed, budget, chunk, threshold, {"env_backend": "gymnasium"} if identical else {})
+    sets = {"env_backend": "gymnasium", **IDENTICAL.get((algo, env_id), {})} if identical else {}
+    return solve(algo, env_id, seed, budget, chunk, threshold, sets)
 
 
 def summary(rows: list[dict], key: str) -> str:

@@ -156,7 +156,8 @@ def test_sigterm_saves_and_resumes(tmp_path, cli_env):
 
 
 def test_resume_without_copyable_env_state_starts_fresh_episodes(tmp_path, capsys):
-    sets = {"vector_mode": "async", "num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 1}
+    sets = {"env_backend": "gymnasium", "vector_mode": "async", "num_envs": 2, "num_steps": 128, "minibatch_size": 128,
+            "epochs": 1}
     ascent.train("ppo", "CartPole-v1", seed=0, steps=1024, out=tmp_path / "r", progress=False, overrides=sets,
                  stop_at_steps=512)
     run = ascent.train("ppo", resume=tmp_path / "r", progress=False)
