@@ -19,6 +19,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check ascent benchmarks tests
+	$(BIN)/mypy
 	$(BIN)/python -m pytest
 
 docs: $(STAMP)

@@ -52,7 +52,7 @@ class Agent:
         if isinstance(obs, np.ndarray) and obs.dtype != object and obs.shape[-1:] == (self.policy.obs_dim,):
             return obs  # already flat
         if isinstance(obs, list):
-            return np.stack([gym.spaces.flatten(self._space, o) for o in obs])
+            return np.stack([np.asarray(gym.spaces.flatten(self._space, o)) for o in obs])
         return gym.spaces.flatten(self._space, obs)
 
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:

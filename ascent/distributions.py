@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import nn
@@ -16,7 +17,8 @@ from torch.distributions import Bernoulli, Categorical, Distribution, Independen
 
 __all__ = ["ActionSpec", "make_head", "CategoricalHead", "GaussianHead", "MultiCategoricalHead", "BernoulliHead",
            "MultiCategorical", "categorical", "diagonal_gaussian", "multi_categorical", "independent_bernoulli",
-           "sample_categorical", "sample_gaussian", "sample_multi_categorical", "sample_bernoulli"]
+           "sample_categorical", "sample_gaussian", "sample_multi_categorical", "sample_bernoulli",
+           "categorical_log_prob_entropy", "gaussian_log_prob_entropy"]
 
 
 @dataclass(frozen=True)
@@ -71,9 +73,9 @@ class MultiCategorical(Distribution):
 
     def __init__(self, logits: torch.Tensor, nvec: tuple[int, ...]) -> None:
         self.parts = [Categorical(logits=x, validate_args=False) for x in torch.split(logits, list(nvec), -1)]
-        super().__init__(batch_shape=logits.shape[:-1], event_shape=(len(nvec),), validate_args=False)
+        super().__init__(batch_shape=logits.shape[:-1], event_shape=torch.Size((len(nvec),)), validate_args=False)
 
-    def sample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
+    def sample(self, sample_shape: torch.Size | list[int] | tuple[int, ...] = torch.Size()) -> torch.Tensor:
         return torch.stack([p.sample(sample_shape) for p in self.parts], -1)
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
@@ -127,6 +129,23 @@ def sample_bernoulli(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return bits, log_prob.sum(-1)
 
 
+def categorical_log_prob_entropy(logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """log pi(a|s) and H[pi(.|s)] of ``categorical(logits)`` from one log-softmax."""
+    log_p = torch.log_softmax(logits, -1)
+    log_prob = log_p.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    return log_prob, -(log_p.exp() * log_p).sum(-1)
+
+
+def gaussian_log_prob_entropy(mean: torch.Tensor, log_std: torch.Tensor,
+                              actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The closed forms of ``diagonal_gaussian(mean, log_std)``'s log-prob and entropy, summed over
+    the last dimension (``log_std`` broadcasts against ``mean``)."""
+    z = (actions - mean) * torch.exp(-log_std)
+    log_prob = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1).expand_as(log_prob)
+    return log_prob, entropy
+
+
 class CategoricalHead(nn.Module):
     """Actor outputs are the logits of a Categorical."""
 
@@ -134,10 +153,7 @@ class CategoricalHead(nn.Module):
         return categorical(logits)
 
     def log_prob_entropy(self, logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """log pi(a|s) and H[pi(.|s)] from one log-softmax, without a distribution object."""
-        log_p = torch.log_softmax(logits, -1)
-        log_prob = log_p.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-        return log_prob, -(log_p.exp() * log_p).sum(-1)
+        return categorical_log_prob_entropy(logits, actions)
 
     def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_categorical(logits)
@@ -154,11 +170,7 @@ class GaussianHead(nn.Module):
         return diagonal_gaussian(mean, self.log_std)
 
     def log_prob_entropy(self, mean: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The closed forms of ``diagonal_gaussian``'s log-prob and entropy, summed over dimensions."""
-        z = (actions - mean) * torch.exp(-self.log_std)
-        log_prob = (-0.5 * z.pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.log_std).sum().expand(mean.shape[:-1])
-        return log_prob, entropy
+        return gaussian_log_prob_entropy(mean, self.log_std, actions)
 
     def sample(self, mean: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_gaussian(mean, self.log_std)
@@ -196,7 +208,7 @@ class BernoulliHead(nn.Module):
         return sample_bernoulli(logits)
 
 
-def make_head(spec: ActionSpec, log_std_init: float = 0.0) -> nn.Module:
+def make_head(spec: ActionSpec, log_std_init: float = 0.0) -> Any:
     if spec.kind == "discrete":
         return CategoricalHead()
     if spec.kind == "multi_discrete":

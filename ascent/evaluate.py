@@ -106,7 +106,8 @@ def frame_strip(agent_or_run: Any, out: str, frames: int = 6, every: int = 40, s
     agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
     env = gym.make(agent.env_id, render_mode="rgb_array")
     obs, _ = env.reset(seed=seed)
-    shots, t, done = [], 0, False
+    shots: list[tuple[int, Any]] = []
+    t, done = 0, False
     while not done and len(shots) < frames:
         if t % every == 0:
             shots.append((t, env.render()))

@@ -22,6 +22,10 @@ __all__ = ["DeployedPolicy", "export"]
 
 
 class DeployedPolicy(nn.Module):
+    mean: torch.Tensor
+    std: torch.Tensor
+    log_std: torch.Tensor
+
     def __init__(self, policy: ActorCritic, distribution: bool = False) -> None:
         super().__init__()
         norm = policy.obs_norm

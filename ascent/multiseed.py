@@ -27,7 +27,6 @@ every env step taken, including REINFORCE's steps after an env's first episode.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -37,8 +36,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from ascent.config import Config, make_config, to_toml
-from ascent.distributions import sample_categorical, sample_gaussian
+from ascent.config import make_config, to_toml
+from ascent.distributions import (
+    categorical_log_prob_entropy,
+    gaussian_log_prob_entropy,
+    sample_categorical,
+    sample_gaussian,
+)
 from ascent.envs import make_env
 from ascent.errors import AscentError
 from ascent.logging import CsvLog, Progress
@@ -107,12 +111,8 @@ class BatchedActorCritic(nn.Module):
         # 54 s instead of 43 s for 16 seeds.
         out = self.actor(obs)
         if self.gaussian:
-            std = self.log_std.exp()
-            logp = (-0.5 * ((actions - out) / std).pow(2) - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.log_std).sum(-1).expand_as(logp)
-            return logp, entropy
-        log_p = torch.log_softmax(out, -1)
-        return log_p.gather(-1, actions.unsqueeze(-1)).squeeze(-1), -(log_p.exp() * log_p).sum(-1)
+            return gaussian_log_prob_entropy(out, self.log_std, actions)
+        return categorical_log_prob_entropy(out, actions)
 
     def export(self, k: int, policy: ActorCritic) -> ActorCritic:
         self.actor.unstack(k, policy.actor)
@@ -126,7 +126,7 @@ class BatchedActorCritic(nn.Module):
 
 def _per_seed_clip(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
     """Clip each seed's gradient to ``max_norm`` separately; returns the K norms before clipping."""
-    sq = sum(p.grad.pow(2).reshape(p.shape[0], -1).sum(1) for p in params if p.grad is not None)
+    sq = torch.stack([p.grad.pow(2).reshape(p.shape[0], -1).sum(1) for p in params if p.grad is not None]).sum(0)
     norms = torch.sqrt(sq)
     if max_norm > 0:
         scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
@@ -140,7 +140,7 @@ def _norm_per_seed(x: torch.Tensor) -> torch.Tensor:
     return (x - x.mean(1, keepdim=True)) / (x.std(1, keepdim=True) + 1e-8)
 
 
-def _losses(model: BatchedActorCritic, mb: dict[str, torch.Tensor], cfg: Config, clip: float) -> tuple[torch.Tensor, dict]:
+def _losses(model: BatchedActorCritic, mb: dict[str, torch.Tensor], cfg: Any, clip: float) -> tuple[torch.Tensor, dict]:
     """[K] losses of A2C or PPO for one minibatch of every seed (each seed's own mean)."""
     logp, entropy = model.log_prob_entropy(mb["obs"], mb["actions"])
     values = model.value(mb["obs"])
@@ -226,7 +226,7 @@ def train_seeds(
         env.close()
 
 
-def _run(cfg: Config, seed_list: list[int], env: Any, dev: torch.device, run_dir: Path, show: bool) -> MultiSeedResult:
+def _run(cfg: Any, seed_list: list[int], env: Any, dev: torch.device, run_dir: Path, show: bool) -> MultiSeedResult:
     K, N = len(seed_list), cfg.num_envs
     singles = []
     for s in seed_list:
@@ -244,7 +244,9 @@ def _run(cfg: Config, seed_list: list[int], env: Any, dev: torch.device, run_dir
     torch.manual_seed(seed_list[0] * 7919 + K)
     obs = env.reset(seed=[s * 100_003 + i for s in seed_list for i in range(N)])
     run_dir.mkdir(parents=True, exist_ok=True)
-    logs, up_logs, recents = [], [], []
+    logs: list[CsvLog] = []
+    up_logs: list[CsvLog] = []
+    recents: list[list[float]] = []
     for s in seed_list:
         d = run_dir / f"seed_{s}"
         d.mkdir()
@@ -330,13 +332,13 @@ def _run(cfg: Config, seed_list: list[int], env: Any, dev: torch.device, run_dir
         elapsed = time.perf_counter() - start
         var_y = flat["returns"].var(1, unbiased=False)
         ev = (1 - (flat["returns"] - flat["values"]).var(1, unbiased=False) / var_y).tolist()
-        metrics = {m: v.tolist() for m, v in metrics.items()}
+        metric_lists = {m: v.tolist() for m, v in metrics.items()}
         for k in range(K):
             logs[k].write(pending[k])
             avg = float(np.mean(recents[k][-100:])) if len(recents[k]) >= 100 else float("nan")
             up_logs[k].write([{"update": updates, "step": steps, "episode": episodes[k], "time": round(elapsed, 4),
                                "train/steps_per_second": round(steps / max(elapsed, 1e-9), 1), "rollout/avg100": avg,
-                               **{m: v[k] for m, v in metrics.items()}, "value/explained_variance": ev[k]}])
+                               **{m: v[k] for m, v in metric_lists.items()}, "value/explained_variance": ev[k]}])
         done_avgs = [float(np.mean(r[-100:])) for r in recents if len(r) >= 100]
         bar.update(steps, cfg.total_steps, sum(episodes), float(np.mean(done_avgs)) if done_avgs else None,
                    steps * K / max(elapsed, 1e-9))
@@ -353,7 +355,7 @@ def _run(cfg: Config, seed_list: list[int], env: Any, dev: torch.device, run_dir
 
 
 def _update(model: BatchedActorCritic, opt: torch.optim.Optimizer, params: list[nn.Parameter],
-            flat: dict[str, torch.Tensor], cfg: Config, progress: float) -> dict[str, torch.Tensor]:
+            flat: dict[str, torch.Tensor], cfg: Any, progress: float) -> dict[str, torch.Tensor]:
     K, B = flat["adv"].shape
     lr = cfg.lr * (1 - progress) if getattr(cfg, "anneal_lr", False) else cfg.lr
     for g in opt.param_groups:
@@ -392,7 +394,7 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def _reinforce_update(model: BatchedActorCritic, opt: torch.optim.Optimizer, params: list[nn.Parameter],
-                      flat: dict[str, torch.Tensor], mask: torch.Tensor, cfg: Config) -> dict[str, torch.Tensor]:
+                      flat: dict[str, torch.Tensor], mask: torch.Tensor, cfg: Any) -> dict[str, torch.Tensor]:
     """One REINFORCE step per seed on its complete episodes (``mask``: steps of each env's first one)."""
     m = mask.float()
     adv = flat["adv"]

@@ -70,7 +70,7 @@ class ImageEncoder(nn.Module):
             convs = [nn.Conv2d(c, 16, 3, 1, 1), relu(), nn.Conv2d(16, 32, 3, 2, 1), relu()]
             self.features = 128
         for m in convs:
-            if isinstance(m, nn.Conv2d):
+            if isinstance(m, nn.Conv2d) and m.bias is not None:
                 nn.init.orthogonal_(m.weight, math.sqrt(2))
                 nn.init.zeros_(m.bias)
         self.convs = nn.Sequential(*convs, nn.Flatten())
@@ -97,6 +97,10 @@ class RunningNorm(nn.Module):
     ``normalize`` is part of the policy's forward path so that an exported or reloaded model
     applies exactly the statistics it was trained with.
     """
+
+    mean: torch.Tensor
+    var: torch.Tensor
+    count: torch.Tensor
 
     def __init__(self, shape: Sequence[int], clip: float = 10.0, enabled: bool = True) -> None:
         super().__init__()

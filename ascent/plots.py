@@ -14,7 +14,7 @@ from ascent.logging import read_csv
 __all__ = ["plot_runs", "save_curves", "moving_average"]
 
 
-def moving_average(x: Sequence[float], window: int = 100) -> np.ndarray:
+def moving_average(x: Sequence[float] | np.ndarray, window: int = 100) -> np.ndarray:
     """Mean of the last ``window`` values at each point (fewer at the start)."""
     a = np.asarray(x, dtype=np.float64)
     if a.size == 0:

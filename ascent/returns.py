@@ -26,7 +26,7 @@ import torch
 __all__ = ["discounted_returns", "gae"]
 
 
-def _as_numpy(x: torch.Tensor, dtype: np.dtype) -> np.ndarray:
+def _as_numpy(x: torch.Tensor, dtype: type[np.floating]) -> np.ndarray:
     return x.detach().to("cpu").numpy().astype(dtype, copy=False)
 
 

@@ -277,7 +277,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                show_progress: bool, log_every: int, stop_at_steps: int | None, policy: ActorCritic,
                optimizers: dict[str, Any], collector: Any) -> RunResult:
     target = cfg.target_return if cfg.target_return is not None else env.reward_threshold
-    counters = {"steps": 0, "episodes": 0, "updates": 0, "train_seconds": 0.0}
+    counters: dict[str, Any] = {"steps": 0, "episodes": 0, "updates": 0, "train_seconds": 0.0}
     recent: collections.deque[float] = collections.deque(maxlen=100)
     all_returns: list[float] = []
 
@@ -415,9 +415,9 @@ def save_model(run_dir: Path, policy: ActorCritic, cfg: Config, env: Any, dev: t
 
 
 def _rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    np_state = np.random.get_state()
+    np_state: Any = np.random.get_state()  # the legacy tuple
     py_state = random.getstate()
-    tensors = {"rng.torch": torch.get_rng_state()}
+    tensors: dict[str, torch.Tensor] = {"rng.torch": torch.get_rng_state()}
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         tensors["rng.cuda"] = torch.cuda.get_rng_state()
     return tensors, {

@@ -47,7 +47,7 @@ def action_spec(space: gym.Space) -> ActionSpec:
     if isinstance(space, gym.spaces.MultiBinary):
         if len(space.shape) != 1:
             raise AscentError(f"unsupported action space {space}; ascent supports a flat MultiBinary(n)")
-        return ActionSpec("multi_binary", n=int(space.n))
+        return ActionSpec("multi_binary", n=int(space.shape[0]))
     if isinstance(space, gym.spaces.Box) and np.issubdtype(space.dtype, np.floating):
         return ActionSpec(
             "box",
@@ -85,7 +85,8 @@ def observation_layout(space: gym.Space) -> tuple[int, dict | None, bool]:
     one-hot, Dict keys in sorted order); uint8 images keep their shape for the CNN encoder.
     """
     if is_image(space):
-        return int(np.prod(space.shape)), {"shape": list(space.shape), "layout": image_layout(space.shape)}, False
+        shape = tuple(space.shape or ())
+        return int(np.prod(shape)), {"shape": list(shape), "layout": image_layout(shape)}, False
     if isinstance(space, gym.spaces.Box):
         return int(np.prod(space.shape)), None, False
     if _flattenable(space):
@@ -144,7 +145,7 @@ class GymnasiumVecEnv:
         return torch.from_numpy(np.asarray(obs, dtype=np.float32).reshape(self.num_envs, -1)).to(self.device)
 
     def reset(self, seed: int | list[int] | None = None) -> torch.Tensor:
-        obs, _ = self.vec.reset(seed=seed)
+        obs, _ = self.vec.reset(seed=seed)  # type: ignore[arg-type]  # a list seeds env i with seed[i]
         self._check_finite(obs, None)
         return self._obs(obs)
 
@@ -187,7 +188,7 @@ class GymnasiumVecEnv:
         if self.vector_mode != "sync":
             return None
         states = []
-        for env in self.vec.envs:
+        for env in self.vec.envs:  # type: ignore[attr-defined]  # a SyncVectorEnv (checked above)
             s = _env_state(env)
             if s is None:
                 return None
@@ -195,7 +196,7 @@ class GymnasiumVecEnv:
         return {"envs": states, "steps": self._steps}
 
     def set_state(self, state: dict[str, Any]) -> None:
-        for env, s in zip(self.vec.envs, state["envs"]):
+        for env, s in zip(self.vec.envs, state["envs"]):  # type: ignore[attr-defined]
             _set_env_state(env, s)
         self._steps = state["steps"]
 
@@ -235,7 +236,7 @@ def _env_state(env: gym.Env) -> dict[str, Any] | None:
 
 
 def _set_env_state(env: gym.Env, state: dict[str, Any]) -> None:
-    e = env
+    e: Any = env
     for w in state["wrappers"]:
         for k, v in w.items():
             setattr(e, k, _decode(v))

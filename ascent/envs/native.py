@@ -185,8 +185,9 @@ class PendulumTorch(_NativeEnv):
     def _actions(self, actions: torch.Tensor) -> Any:
         # As the Gymnasium adapter does: the env receives the float32 action clipped to its bounds.
         a = actions.reshape(self.num_envs).float()
-        a = a.cpu().numpy() if self.on_cpu else a.to(self.device)
-        return a.clip(-self.max_torque, self.max_torque)
+        if self.on_cpu:
+            return a.cpu().numpy().clip(-self.max_torque, self.max_torque)
+        return a.to(self.device).clip(-self.max_torque, self.max_torque)
 
     def observe(self, state: Any) -> Any:
         xp: Any = np if isinstance(state, np.ndarray) else torch

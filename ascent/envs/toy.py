@@ -45,7 +45,7 @@ class TabularMDP(gym.Env):
         self._s = 0
 
     def _obs(self) -> np.ndarray:
-        o = np.zeros(self.observation_space.shape, np.float32)
+        o = np.zeros(self.P.shape[0], np.float32)
         o[self._s] = 1.0
         return o
 
@@ -179,7 +179,7 @@ class PixelCue(_OneStep):
         self.action_space = gym.spaces.Discrete(2)
 
     def _draw(self) -> np.ndarray:
-        img = np.zeros(self.observation_space.shape, np.uint8)
+        img = np.zeros((self.size, self.size, 1), np.uint8)
         self._right = int(self.np_random.integers(0, 2))
         half = self.size // 2
         x = int(self.np_random.integers(0, half - 1)) + half * self._right
