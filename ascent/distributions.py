@@ -176,7 +176,15 @@ class GaussianHead(nn.Module):
         return sample_gaussian(mean, self.log_std)
 
 
-class MultiCategoricalHead(nn.Module):
+class _DistributionHead(nn.Module):
+    """A head whose log-prob and entropy come from its distribution object (no closed form)."""
+
+    def log_prob_entropy(self, params: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dist = self(params)
+        return dist.log_prob(actions), dist.entropy()
+
+
+class MultiCategoricalHead(_DistributionHead):
     """Actor outputs are the concatenated logits of one Categorical per MultiDiscrete component."""
 
     def __init__(self, nvec: tuple[int, ...]) -> None:
@@ -186,23 +194,15 @@ class MultiCategoricalHead(nn.Module):
     def forward(self, logits: torch.Tensor) -> Distribution:
         return multi_categorical(logits, self.nvec)
 
-    def log_prob_entropy(self, logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        dist = self(logits)
-        return dist.log_prob(actions), dist.entropy()
-
     def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_multi_categorical(logits, self.nvec)
 
 
-class BernoulliHead(nn.Module):
+class BernoulliHead(_DistributionHead):
     """Actor outputs are one logit per MultiBinary bit."""
 
     def forward(self, logits: torch.Tensor) -> Distribution:
         return independent_bernoulli(logits)
-
-    def log_prob_entropy(self, logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        dist = self(logits)
-        return dist.log_prob(actions), dist.entropy()
 
     def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_bernoulli(logits)

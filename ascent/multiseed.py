@@ -217,8 +217,8 @@ def train_seeds(
         raise AscentError(f"run directory {run_dir} is not empty; choose another --out")
     env = make_env(cfg.env_id, K * N, backend=cfg.env_backend, vector_mode=cfg.vector_mode, device=dev)
     try:
-        if env.action.kind not in ("discrete", "box") or getattr(env, "image", None) is not None:
-            what = "image observations" if getattr(env, "image", None) else f"{env.action.kind} actions"
+        if env.action.kind not in ("discrete", "box") or env.image is not None:
+            what = "image observations" if env.image is not None else f"{env.action.kind} actions"
             raise AscentError(f"batched multi-seed training supports vector observations with Discrete or Box "
                               f"actions, not {what}; run {cfg.env_id} once per seed")
         return _run(cfg, seed_list, env, dev, run_dir, progress)

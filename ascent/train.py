@@ -239,7 +239,7 @@ def train(
     env = make_env(cfg.env_id, 1 if cfg.backend == "ray" else cfg.num_envs, backend=cfg.env_backend,
                    vector_mode=cfg.vector_mode, device=dev)
     try:
-        check_observations(cfg, getattr(env, "image", None))
+        check_observations(cfg, env.image)
         if run_dir is None:
             run_dir = _prepare_run_dir(out, cfg, force)
             (run_dir / "config.toml").write_text(to_toml(cfg))
@@ -257,7 +257,7 @@ def _seed_everything(seed: int) -> None:
 def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
           show_progress: bool, log_every: int, stop_at_steps: int | None = None) -> RunResult:
     _seed_everything(cfg.seed)
-    policy = build_policy(cfg, env.obs_dim, env.action, getattr(env, "image", None)).to(dev)
+    policy = build_policy(cfg, env.obs_dim, env.action, env.image).to(dev)
     optimizers = module.make_optimizers(policy, cfg)
     if cfg.backend == "ray":
         from ascent.distributed.ray_collector import RayCollector
@@ -406,8 +406,8 @@ def save_model(run_dir: Path, policy: ActorCritic, cfg: Config, env: Any, dev: t
         "env_id": cfg.env_id,
         "obs_dim": env.obs_dim,
         "action": env.action.to_dict(),
-        "image": getattr(env, "image", None),
-        "flatten_obs": bool(getattr(env, "flatten_obs", False)),
+        "image": env.image,
+        "flatten_obs": env.flatten_obs,
         "config": to_dict(cfg),
         "versions": _versions(dev),
     }

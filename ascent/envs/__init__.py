@@ -32,6 +32,7 @@ class BatchedEnv(Protocol):
     num_envs: int
     obs_dim: int  # width of the flat float observation
     image: dict | None  # {"shape", "layout"} when that vector is an image's pixels
+    flatten_obs: bool  # whether the env's own observations (Dict, Tuple, Discrete, ...) are flattened to it
     action: ActionSpec
     env_id: str
     reward_threshold: float | None

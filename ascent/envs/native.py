@@ -37,9 +37,11 @@ class _NativeEnv:
     reward_threshold: float | None
     obs_dim: int
     image: dict | None = None
+    flatten_obs = False
     action: ActionSpec
     state_dim: int
     reset_high: tuple[float, ...]
+    default_max_steps: int  # the registered env's time limit
 
     def __init__(self, num_envs: int, device: torch.device | str = "cpu", max_episode_steps: int = 0) -> None:
         self.num_envs = num_envs
@@ -56,8 +58,6 @@ class _NativeEnv:
             self.state = torch.zeros(num_envs, self.state_dim, dtype=torch.float64, device=self.device)
             self.steps = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
             self._high = torch.tensor(self.reset_high, dtype=torch.float64, device=self.device)
-
-    default_max_steps = 0
 
     def _draw(self, n: int) -> Any:
         if self.on_cpu:
