@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, adam, clip_grad, explained_variance, gae_batch
+from ascent.algos.common import Batch, adam, clip_grads, explained_variance, gae_batch, rmsprop
 from ascent.config import A2CConfig
 from ascent.losses import policy_gradient_loss, value_loss
 from ascent.policy import ActorCritic
@@ -19,7 +19,7 @@ Config = A2CConfig
 
 def make_optimizers(policy: ActorCritic, cfg: A2CConfig) -> dict[str, torch.optim.Optimizer]:
     if cfg.optimizer == "rmsprop":
-        return {"all": torch.optim.RMSprop(policy.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5, foreach=True)}
+        return {"all": rmsprop(policy.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)}
     return {"all": adam(policy.parameters(), lr=cfg.lr, eps=1e-5)}
 
 
@@ -39,7 +39,7 @@ def update(
     total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
     opt.zero_grad(set_to_none=True)
     total.backward()
-    grad_norm = clip_grad(list(policy.parameters()), cfg.max_grad_norm)
+    grad_norm = float(clip_grads(opt, cfg.max_grad_norm))
     opt.step()
     return {
         "loss/total": total.item(),

@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
+from ascent.optim import FlatAdam, FlatRMSprop, clip_grads, flat_optimizer_supported
 from ascent.returns import gae
 from ascent.rollout import Rollout
 
-__all__ = ["Batch", "make_batch", "gae_batch", "normalize", "explained_variance", "clip_grad", "clip_grad_tensor",
-           "minibatches", "gae_estimate", "adam"]
+__all__ = ["Batch", "make_batch", "gae_batch", "normalize", "explained_variance", "clip_grads",
+           "minibatches", "gae_estimate", "adam", "rmsprop"]
 
 
 @dataclass
@@ -75,27 +76,21 @@ def explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
     return float("nan") if float(var) == 0 else float(1 - (target - pred).var(unbiased=False) / var)
 
 
-def clip_grad(params: Sequence[nn.Parameter], max_norm: float) -> float:
-    """Clips when ``max_norm > 0``; returns the norm before clipping."""
-    return float(clip_grad_tensor(params, max_norm))
-
-
-def clip_grad_tensor(params: Sequence[nn.Parameter], max_norm: float) -> torch.Tensor:
-    """``clip_grad`` with the norm left as a tensor, for loops that read their metrics once."""
-    if max_norm > 0:
-        return nn.utils.clip_grad_norm_(params, max_norm, foreach=True)
-    grads = [p.grad for p in params if p.grad is not None]
-    if not grads:
-        return torch.zeros(())
-    return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
-
-
-def adam(params: Iterable[nn.Parameter], lr: float, eps: float = 1e-8) -> torch.optim.Adam:
-    """Adam with the fused kernel where torch has one (CPU and CUDA): one call updates every
-    parameter, where the default loops over them in Python, a real cost for small networks."""
+def adam(params: Iterable[nn.Parameter], lr: float, eps: float = 1e-8) -> torch.optim.Optimizer:
+    """Adam over one flat buffer (``ascent.optim``) where the parameters allow it, else torch's
+    fused Adam: either way one kernel updates every parameter."""
     params = list(params)
-    fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in params)
-    return torch.optim.Adam(params, lr=lr, eps=eps, fused=fused)
+    if flat_optimizer_supported(params):
+        return FlatAdam(params, lr=lr, eps=eps)
+    return torch.optim.Adam(params, lr=lr, eps=eps)
+
+
+def rmsprop(params: Iterable[nn.Parameter], lr: float, alpha: float = 0.99, eps: float = 1e-8) -> torch.optim.Optimizer:
+    """RMSprop (no momentum, not centred) over one flat buffer where the parameters allow it."""
+    params = list(params)
+    if flat_optimizer_supported(params):
+        return FlatRMSprop(params, lr=lr, alpha=alpha, eps=eps)
+    return torch.optim.RMSprop(params, lr=lr, alpha=alpha, eps=eps, foreach=True)
 
 
 def minibatches(n: int, size: int, device: torch.device) -> Iterator[torch.Tensor]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, adam, clip_grad_tensor, explained_variance, gae_batch, minibatches, normalize
+from ascent.algos.common import Batch, adam, clip_grads, explained_variance, gae_batch, minibatches, normalize
 from ascent.config import PPOConfig
 from ascent.losses import approx_kl, clipped_surrogate_loss, value_loss
 from ascent.policy import ActorCritic
@@ -34,7 +34,6 @@ def update(
     for group in opt.param_groups:
         group["lr"] = lr
     clip = cfg.clip_range * (1.0 - progress) if cfg.anneal_clip else cfg.clip_range
-    params = list(policy.parameters())
     # Metrics accumulate as tensors and are read once at the end: a .item() per minibatch is a
     # synchronisation (on CUDA) and a Python round trip (everywhere).
     sums = torch.zeros(6, device=batch.obs.device)
@@ -57,7 +56,7 @@ def update(
             loss = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            grad = clip_grad_tensor(params, cfg.max_grad_norm)
+            grad = clip_grads(opt, cfg.max_grad_norm)
             opt.step()
             steps += 1
             with torch.no_grad():

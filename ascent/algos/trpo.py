@@ -14,7 +14,7 @@ import torch
 from torch.distributions import kl_divergence
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
-from ascent.algos.common import Batch, explained_variance, gae_batch, minibatches
+from ascent.algos.common import Batch, adam, explained_variance, gae_batch, minibatches
 from ascent.config import TRPOConfig
 from ascent.losses import value_loss
 from ascent.policy import ActorCritic
@@ -45,7 +45,7 @@ def conjugate_gradient(
 
 
 def make_optimizers(policy: ActorCritic, cfg: TRPOConfig) -> dict[str, torch.optim.Optimizer]:
-    return {"critic": torch.optim.Adam(policy.critic_parameters(), lr=cfg.lr)}
+    return {"critic": adam(policy.critic_parameters(), lr=cfg.lr)}
 
 
 def estimate(rollout: Rollout, cfg: TRPOConfig) -> Batch:

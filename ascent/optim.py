@@ -1,0 +1,179 @@
+"""Adam and RMSprop over one flat buffer: the optimisers for small networks.
+
+A 2x64 actor-critic has a dozen parameter tensors, and on a CPU each tensor op costs a few
+microseconds of dispatch whatever its size. ``torch.optim``'s step, ``zero_grad`` and
+``clip_grad_norm_`` walk those tensors in Python (grouping, state lookups, per-tensor norms), which
+measured ~300 µs per minibatch step here, more than the arithmetic of the network's backward pass.
+These optimisers move every parameter into one contiguous buffer (each ``nn.Parameter`` becomes a
+view of it, so modules, ``state_dict`` and autograd see no difference) and keep every ``.grad`` a
+view of one gradient buffer, which autograd accumulates into in place. Then zeroing, clipping and
+the update are each one or two ops on one tensor, whatever the number of layers.
+
+The arithmetic is torch's own: Adam is ``torch._fused_adam_`` (the kernel behind
+``Adam(fused=True)``) on the flat tensors; RMSprop is the same three in-place ops as
+``torch.optim.RMSprop``'s. One difference from ``torch.optim``: a parameter that got no gradient in
+a backward pass has a zero gradient here, not ``None``, so it is stepped with zero (its moments
+decay). Every algorithm in ascent gives every parameter of its optimiser a gradient each step.
+
+If something outside the optimiser rebinds a parameter's storage or gradient (``module.to()``,
+``vector_to_parameters``, ``module.zero_grad()`` setting grads to ``None``), the next ``step`` or
+``zero_grad`` notices and moves the parameters back into the buffers, keeping their current values.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import torch
+from torch import nn
+
+__all__ = ["FlatAdam", "FlatRMSprop", "clip_grads", "flat_optimizer_supported"]
+
+
+def flat_optimizer_supported(params: Iterable[nn.Parameter]) -> bool:
+    """One buffer needs one device and one floating dtype, and the fused kernel CPU or CUDA."""
+    params = list(params)
+    if not params:
+        return False
+    dev, dtype = params[0].device, params[0].dtype
+    return dev.type in ("cpu", "cuda") and dtype.is_floating_point and all(
+        p.device == dev and p.dtype == dtype and not p.is_sparse for p in params
+    )
+
+
+class _FlatOptimizer(torch.optim.Optimizer):
+    """The flat buffers and their upkeep; subclasses define ``_update``.
+
+    Optimiser state (moments) lives under the first parameter as flat tensors, so the base class's
+    ``state_dict`` and ``load_state_dict`` (and with them checkpoints and exact resume) work as is.
+    """
+
+    def __init__(self, params: Iterable[nn.Parameter], defaults: dict) -> None:
+        params = list(params)
+        if not flat_optimizer_supported(params):
+            raise ValueError("a flat optimiser needs parameters of one floating dtype on one CPU or CUDA device")
+        super().__init__(params, defaults)
+        if len(self.param_groups) != 1:
+            raise ValueError("a flat optimiser takes one parameter group")
+        self._params: list[nn.Parameter] = list(self.param_groups[0]["params"])
+        numel = sum(p.numel() for p in self._params)
+        self.flat = torch.empty(numel, device=self._params[0].device, dtype=self._params[0].dtype)
+        self.flat_grad = torch.zeros_like(self.flat)
+        self._bind()
+
+    def _bind(self) -> None:
+        """Copy each parameter's current value (and gradient) into the buffers and make it a view."""
+        offset = 0
+        with torch.no_grad():
+            for p in self._params:
+                n = p.numel()
+                self.flat[offset:offset + n].copy_(p.detach().reshape(-1))
+                grad = self.flat_grad[offset:offset + n]
+                if p.grad is not None:
+                    grad.copy_(p.grad.reshape(-1))
+                else:
+                    grad.zero_()
+                p.data = self.flat[offset:offset + n].view_as(p)
+                p.grad = grad.view_as(p)
+                offset += n
+        self._param_ptrs = [p.data_ptr() for p in self._params]
+        self._grad_ptrs = [g.data_ptr() for g in (p.grad for p in self._params) if g is not None]
+
+    def _ensure_bound(self) -> None:
+        for p, pp, gp in zip(self._params, self._param_ptrs, self._grad_ptrs):
+            if p.data_ptr() != pp or p.grad is None or p.grad.data_ptr() != gp:
+                self._bind()
+                return
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        saved = state_dict.get("state", {})
+        flat_sized = all(t.numel() == self.flat.numel() for k, t in saved.get(0, {}).items() if k != "step")
+        if set(saved) - {0} or not flat_sized:
+            raise ValueError("the saved optimiser state is per parameter, not one flat buffer (a checkpoint "
+                             "written before ascent's flat optimisers); start the run afresh")
+        super().load_state_dict(state_dict)
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """Zero the gradient buffer (``set_to_none`` is ignored: the gradients stay views of it)."""
+        self._ensure_bound()
+        self.flat_grad.zero_()
+
+    def clip_grad_norm(self, max_norm: float) -> torch.Tensor:
+        """``nn.utils.clip_grad_norm_`` on the gradient buffer: scale the gradients to a total L2 norm
+        of at most ``max_norm`` (``max_norm <= 0``: no clipping); return the norm before."""
+        self._ensure_bound()
+        norm = torch.linalg.vector_norm(self.flat_grad)
+        if max_norm > 0:
+            # The same coefficient as torch's: max_norm / (norm + 1e-6), capped at 1.
+            self.flat_grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+        return norm
+
+    @torch.no_grad()
+    def step(self, closure: None = None) -> None:  # type: ignore[override]
+        if closure is not None:
+            raise ValueError("flat optimisers take no closure")
+        self._ensure_bound()
+        state = self.state[self._params[0]]
+        if not state:
+            state.update(self._init_state())
+        self._update(self.param_groups[0], state)
+
+    def _init_state(self) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def _update(self, group: dict, state: dict) -> None:
+        raise NotImplementedError
+
+
+class FlatAdam(_FlatOptimizer):
+    """Adam (Kingma & Ba, 2015) with torch's bias correction, fused into one kernel on one buffer."""
+
+    def __init__(self, params: Iterable[nn.Parameter], lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps})
+
+    def _init_state(self) -> dict[str, torch.Tensor]:
+        # The step count is a float32 tensor on the parameters' device, as fused Adam keeps it.
+        return {"step": torch.zeros((), dtype=torch.float32, device=self.flat.device),
+                "exp_avg": torch.zeros_like(self.flat), "exp_avg_sq": torch.zeros_like(self.flat)}
+
+    def _update(self, group: dict, state: dict) -> None:
+        beta1, beta2 = group["betas"]
+        state["step"] += 1  # the kernel reads the count already advanced, as torch.optim.Adam leaves it
+        torch._fused_adam_(  # type: ignore[attr-defined]
+            [self.flat], [self.flat_grad], [state["exp_avg"]], [state["exp_avg_sq"]], [], [state["step"]],
+            lr=float(group["lr"]), beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"],
+            amsgrad=False, maximize=False,
+        )
+
+
+class FlatRMSprop(_FlatOptimizer):
+    """RMSprop without momentum or centring (``torch.optim.RMSprop``'s defaults), on one buffer."""
+
+    def __init__(self, params: Iterable[nn.Parameter], lr: float = 1e-2, alpha: float = 0.99,
+                 eps: float = 1e-8) -> None:
+        super().__init__(params, {"lr": lr, "alpha": alpha, "eps": eps})
+
+    def _init_state(self) -> dict[str, torch.Tensor]:
+        return {"step": torch.zeros((), dtype=torch.float32), "square_avg": torch.zeros_like(self.flat)}
+
+    def _update(self, group: dict, state: dict) -> None:
+        # The ops of torch.optim.RMSprop, in its order, so the two agree to the last bit.
+        state["step"] += 1
+        square_avg = state["square_avg"]
+        square_avg.mul_(group["alpha"]).addcmul_(self.flat_grad, self.flat_grad, value=1 - group["alpha"])
+        self.flat.addcdiv_(self.flat_grad, square_avg.sqrt().add_(group["eps"]), value=-group["lr"])
+
+
+def clip_grads(opt: torch.optim.Optimizer, max_norm: float) -> torch.Tensor:
+    """Clip the gradients of everything ``opt`` steps to a total L2 norm of ``max_norm`` (no clipping
+    when ``max_norm <= 0``); return the norm before clipping, as a tensor."""
+    if isinstance(opt, _FlatOptimizer):
+        return opt.clip_grad_norm(max_norm)
+    params = [p for group in opt.param_groups for p in group["params"]]
+    if max_norm > 0:
+        return nn.utils.clip_grad_norm_(params, max_norm, foreach=True)
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
