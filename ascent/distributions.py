@@ -8,6 +8,7 @@ without knowing which kind it has. Heads return plain ``torch.distributions`` ob
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,7 +19,8 @@ from torch.distributions import Bernoulli, Categorical, Distribution, Independen
 __all__ = ["ActionSpec", "make_head", "CategoricalHead", "GaussianHead", "MultiCategoricalHead", "BernoulliHead",
            "MultiCategorical", "categorical", "diagonal_gaussian", "multi_categorical", "independent_bernoulli",
            "sample_categorical", "sample_gaussian", "sample_multi_categorical", "sample_bernoulli",
-           "categorical_log_prob_entropy", "gaussian_log_prob_entropy"]
+           "categorical_log_prob_entropy", "gaussian_log_prob_entropy", "categorical_log_prob_entropy_vjp",
+           "gaussian_log_prob_entropy_vjp", "LogProbEntropyVJP"]
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,53 @@ def gaussian_log_prob_entropy(mean: torch.Tensor, log_std: torch.Tensor,
     return log_prob, entropy
 
 
+LogProbEntropyVJP = Callable[[torch.Tensor, "torch.Tensor | None"],
+                             tuple[torch.Tensor, list[tuple[nn.Parameter, torch.Tensor]]]]
+"""``vjp(grad_log_prob, grad_entropy)`` -> (d / d actor output, [(head parameter, its gradient)])."""
+
+
+def categorical_log_prob_entropy_vjp(logits: torch.Tensor, actions: torch.Tensor
+                                     ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
+    """``categorical_log_prob_entropy`` and its vector-Jacobian product in closed form:
+    d log pi(a) / d logits = onehot(a) - p, and dH / d logits = -p * (log p + H)."""
+    log_p = torch.log_softmax(logits, -1)
+    p = log_p.exp()
+    index = actions.long().unsqueeze(-1)
+    log_prob = log_p.gather(-1, index).squeeze(-1)
+    entropy = -(p * log_p).sum(-1)
+
+    def vjp(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None) -> tuple[torch.Tensor, list]:
+        g = g_log_prob.unsqueeze(-1)
+        if g_entropy is not None:
+            g = g + g_entropy.unsqueeze(-1) * (log_p + entropy.unsqueeze(-1))
+        g_logits = -p * g
+        g_logits.scatter_add_(-1, index, g_log_prob.unsqueeze(-1))
+        return g_logits, []
+
+    return log_prob, entropy, vjp
+
+
+def gaussian_log_prob_entropy_vjp(mean: torch.Tensor, log_std: nn.Parameter, actions: torch.Tensor
+                                  ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
+    """``gaussian_log_prob_entropy`` and its vector-Jacobian product in closed form: with
+    z = (a - mu) / sigma, d log pi / d mu = z / sigma, d log pi / d log sigma = z^2 - 1, and
+    dH / d log sigma = 1 per dimension."""
+    inv_std = torch.exp(-log_std)
+    z = (actions - mean) * inv_std
+    log_prob = (-0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1).expand_as(log_prob)
+
+    def vjp(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None) -> tuple[torch.Tensor, list]:
+        g = g_log_prob.unsqueeze(-1)
+        g_mean = g * z * inv_std
+        g_log_std = (g * (z.square() - 1.0)).reshape(-1, z.shape[-1]).sum(0)
+        if g_entropy is not None:
+            g_log_std = g_log_std + g_entropy.sum()
+        return g_mean, [(log_std, g_log_std.reshape(log_std.shape))]
+
+    return log_prob, entropy, vjp
+
+
 class CategoricalHead(nn.Module):
     """Actor outputs are the logits of a Categorical."""
 
@@ -154,6 +203,10 @@ class CategoricalHead(nn.Module):
 
     def log_prob_entropy(self, logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return categorical_log_prob_entropy(logits, actions)
+
+    def log_prob_entropy_vjp(self, logits: torch.Tensor, actions: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
+        return categorical_log_prob_entropy_vjp(logits, actions)
 
     def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_categorical(logits)
@@ -172,6 +225,10 @@ class GaussianHead(nn.Module):
     def log_prob_entropy(self, mean: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return gaussian_log_prob_entropy(mean, self.log_std, actions)
 
+    def log_prob_entropy_vjp(self, mean: torch.Tensor, actions: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
+        return gaussian_log_prob_entropy_vjp(mean, self.log_std, actions)
+
     def sample(self, mean: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_gaussian(mean, self.log_std)
 
@@ -182,6 +239,25 @@ class _DistributionHead(nn.Module):
     def log_prob_entropy(self, params: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         dist = self(params)
         return dist.log_prob(actions), dist.entropy()
+
+    def log_prob_entropy_vjp(self, params: torch.Tensor, actions: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
+        """Without a closed form the product comes from autograd, through the distribution."""
+        x = params.detach().requires_grad_()
+        with torch.enable_grad():
+            log_prob, entropy = self.log_prob_entropy(x, actions)
+        own = list(self.parameters())
+
+        def vjp(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None) -> tuple[torch.Tensor, list]:
+            outputs, grads = [log_prob], [g_log_prob]
+            if g_entropy is not None:
+                outputs.append(entropy)
+                grads.append(g_entropy)
+            found = torch.autograd.grad(outputs, [x, *own], grads, allow_unused=True)
+            g_params = found[0] if found[0] is not None else torch.zeros_like(x)
+            return g_params, [(p, g) for p, g in zip(own, found[1:]) if g is not None]
+
+        return log_prob.detach(), entropy.detach(), vjp
 
 
 class MultiCategoricalHead(_DistributionHead):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -11,7 +11,10 @@ from torch.distributions import Distribution
 from ascent.distributions import ActionSpec, make_head
 from ascent.networks import ImageEncoder, RunningNorm, mlp
 
-__all__ = ["ActorCritic"]
+__all__ = ["ActorCritic", "Backward"]
+
+Backward = Callable[[torch.Tensor, "torch.Tensor | None", "torch.Tensor | None"], None]
+"""``backward(g_log_prob, g_entropy, g_value)`` of ``ActorCritic.evaluate_actions_vjp``."""
 
 
 class ActorCritic(nn.Module):
@@ -74,6 +77,35 @@ class ActorCritic(nn.Module):
         log_prob, entropy = self.head.log_prob_entropy(_forward(self.actor, obs), actions)
         value = None if self.critic is None else _forward(self.critic, obs).squeeze(-1)
         return log_prob, entropy, value
+
+    def evaluate_actions_vjp(self, obs: torch.Tensor, actions: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, Backward]:
+        """``evaluate_actions`` (detached) and ``backward(g_log_prob, g_entropy, g_value)``, which
+        accumulates into the parameters' ``.grad`` the gradient of any loss whose derivatives with
+        respect to log pi(a|s), the entropy and V(s) are those tensors (``None``: no such term).
+
+        The head's part of the chain rule is in closed form (``log_prob_entropy_vjp``), so autograd
+        runs only through the networks; the losses supply their own derivatives
+        (``ascent.losses.*_grad``). The result equals ``backward()`` of the composed loss.
+        """
+        out = _forward(self.actor, obs)
+        value = None if self.critic is None else _forward(self.critic, obs).squeeze(-1)
+        with torch.no_grad():
+            log_prob, entropy, head_vjp = self.head.log_prob_entropy_vjp(out.detach(), actions)
+
+        def backward(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None, g_value: torch.Tensor | None) -> None:
+            with torch.no_grad():
+                g_out, head_grads = head_vjp(g_log_prob, g_entropy)
+            roots, grads = [out], [g_out]
+            for param, grad in head_grads:
+                roots.append(param)
+                grads.append(grad)
+            if value is not None and g_value is not None:
+                roots.append(value)
+                grads.append(g_value)
+            torch.autograd.backward(roots, grads)
+
+        return log_prob, entropy, None if value is None else value.detach(), backward
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """V(s) ``[B]`` for normalised observations."""

@@ -10,7 +10,7 @@ import torch
 
 from ascent.algos.common import Batch, adam, clip_grads, explained_variance, gae_batch, minibatches, normalize
 from ascent.config import PPOConfig
-from ascent.losses import approx_kl, clipped_surrogate_loss, value_loss
+from ascent.losses import approx_kl, clipped_surrogate_loss_grad, value_loss_grad
 from ascent.policy import ActorCritic
 from ascent.rollout import Rollout
 
@@ -43,19 +43,21 @@ def update(
         for idx in [None] if whole else minibatches(len(batch), cfg.minibatch_size, batch.obs.device):
             mb = batch if idx is None else batch[idx]
             adv = normalize(mb.advantages) if cfg.normalize_advantages else mb.advantages
-            log_probs, entropy, values = policy.evaluate_actions(mb.obs, mb.actions)
+            # the losses and their derivatives in closed form; autograd runs only through the networks
+            log_probs, entropy, values, backward = policy.evaluate_actions_vjp(mb.obs, mb.actions)
             assert values is not None
-            pg, ratio = clipped_surrogate_loss(log_probs, mb.log_probs, adv, clip)
-            vf = value_loss(values, mb.returns, mb.values, cfg.clip_range_vf)
-            entropy = entropy.mean()
             with torch.no_grad():
+                pg, ratio, g_log_probs = clipped_surrogate_loss_grad(log_probs, mb.log_probs, adv, clip)
+                vf, g_values = value_loss_grad(values, mb.returns, mb.values, cfg.clip_range_vf)
+                entropy = entropy.mean()
                 kl = approx_kl(log_probs - mb.log_probs)
             if cfg.target_kl > 0 and float(kl) > 1.5 * cfg.target_kl:
                 stopped = True  # this minibatch already strays too far: stop before stepping
                 break
-            loss = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
+            # loss = pg + vf_coef * vf - ent_coef * mean(entropy)
+            g_entropy = torch.full_like(log_probs, -cfg.ent_coef / len(log_probs)) if cfg.ent_coef else None
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            backward(g_log_probs, g_entropy, cfg.vf_coef * g_values)
             grad = clip_grads(opt, cfg.max_grad_norm)
             opt.step()
             steps += 1
