@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 __all__ = ["policy_gradient_loss", "clipped_surrogate_loss", "value_loss", "approx_kl",
-           "clipped_surrogate_loss_grad", "value_loss_grad"]
+           "policy_gradient_loss_grad", "clipped_surrogate_loss_grad", "value_loss_grad"]
 
 
 def _mean(x: torch.Tensor, dim: int | None) -> torch.Tensor:
@@ -53,6 +53,12 @@ def approx_kl(log_ratio: torch.Tensor, dim: int | None = None) -> torch.Tensor:
 # The same two losses with their gradients in closed form. PPO's update takes these instead of
 # autograd through the loss: on a CPU each autograd node costs microseconds of bookkeeping, and the
 # loss has more nodes than the networks. Tests hold them equal to autograd of the definitions above.
+
+
+def policy_gradient_loss_grad(log_probs: torch.Tensor, advantages: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``policy_gradient_loss`` (flat ``[B]``) and d loss / d log_probs = -A / B."""
+    adv = advantages.detach()
+    return -(log_probs * adv).mean(), adv * (-1.0 / adv.numel())
 
 
 def clipped_surrogate_loss_grad(

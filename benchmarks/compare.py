@@ -9,8 +9,9 @@ stochastic policy on a separate env; "solved" at mean >= 475 (CartPole-v1) or >=
 (Pendulum-v1). Reported: env steps and training wall time at the first solve (evaluation
 excluded) and training steps/s. SB3 runs one ``learn()`` over the whole budget with a callback
 that pauses the clock to evaluate, so its learning-rate and clip schedules see the true budget.
-``--identical`` gives ascent the zoo's own settings (and Gymnasium's envs) for a pure
-implementation-speed ratio; without it ascent uses its presets. One torch thread each.
+``--identical`` gives ascent the zoo's own settings for a pure implementation-speed ratio, with
+Gymnasium's envs (``--env-backend gymnasium``, the default) or ascent's native batched env of the
+same dynamics (``--env-backend torch``); without it ascent uses its presets. One torch thread each.
 """
 
 from __future__ import annotations
@@ -113,10 +114,11 @@ IDENTICAL = {
 }
 
 
-def run_ascent(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshold: float, identical: bool) -> dict:
+def run_ascent(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshold: float, identical: bool,
+               env_backend: str) -> dict:
     from learning_bars import solve
 
-    sets = {"env_backend": "gymnasium", **IDENTICAL.get((algo, env_id), {})} if identical else {}
+    sets = {"env_backend": env_backend, **IDENTICAL.get((algo, env_id), {})} if identical else {}
     return solve(algo, env_id, seed, budget, chunk, threshold, sets)
 
 
@@ -133,18 +135,25 @@ def main() -> None:
     ap.add_argument("--env", default="CartPole-v1")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--identical", action="store_true")
+    ap.add_argument("--env-backend", choices=("gymnasium", "torch"), default="gymnasium",
+                    help="ascent's env implementation under --identical")
     args = ap.parse_args()
     torch.set_num_threads(1)
     budget, chunk, thr = BUDGET[args.env], CHUNK[args.algo], THRESHOLD[args.env]
     res: dict[str, list[dict]] = {"SB3 zoo": [], "ascent": []}
     for seed in range(args.seeds):
         res["SB3 zoo"].append(run_sb3(args.algo, args.env, seed, budget, chunk, thr))
-        res["ascent"].append(run_ascent(args.algo, args.env, seed, budget, chunk, thr, args.identical))
+        res["ascent"].append(run_ascent(args.algo, args.env, seed, budget, chunk, thr, args.identical,
+                                         args.env_backend))
         print(f"seed {seed}: SB3 {res['SB3 zoo'][-1]}  ascent {res['ascent'][-1]}", flush=True)
-    mode = "identical hyperparameters" if args.identical else "each at its best (ascent preset vs SB3 zoo)"
+    mode = "each at its best (ascent preset vs SB3 zoo)"
+    if args.identical:
+        mode = ("identical hyperparameters" if args.env_backend == "gymnasium" else
+                "identical hyperparameters, ascent on its native env (Gymnasium's dynamics)")
     lines = [f"**{args.algo.upper()} on {args.env}, {mode}** — "
              f"`python benchmarks/compare.py --algo {args.algo} --env {args.env} --seeds {args.seeds}"
-             f"{' --identical' if args.identical else ''}`", "",
+             f"{' --identical' if args.identical else ''}"
+             f"{' --env-backend torch' if args.identical and args.env_backend == 'torch' else ''}`", "",
              "| library | solved | env steps at solve, median (min–max) | train s at solve, median (min–max) "
              "| training steps/s, median |", "|---|---|---|---|---|"]
     for name, rows in res.items():

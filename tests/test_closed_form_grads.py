@@ -7,11 +7,18 @@ import copy
 import pytest
 import torch
 
-from ascent.algos import ppo
+from ascent.algos import a2c, ppo
 from ascent.algos.common import Batch
-from ascent.config import PPOConfig
+from ascent.config import A2CConfig, PPOConfig
 from ascent.distributions import ActionSpec
-from ascent.losses import clipped_surrogate_loss, clipped_surrogate_loss_grad, value_loss, value_loss_grad
+from ascent.losses import (
+    clipped_surrogate_loss,
+    clipped_surrogate_loss_grad,
+    policy_gradient_loss,
+    policy_gradient_loss_grad,
+    value_loss,
+    value_loss_grad,
+)
 from ascent.policy import ActorCritic
 
 SPECS = {
@@ -45,6 +52,14 @@ def test_clipped_surrogate_gradient(clip: float) -> None:
     assert torch.allclose(grad, ref_grad, rtol=1e-6, atol=1e-9)
     assert torch.allclose(ratio, torch.exp(new - old))
     assert (grad == 0).sum() > 40  # clipped samples were exercised
+
+
+def test_policy_gradient_loss_gradient() -> None:
+    gen = torch.Generator().manual_seed(5)
+    log_probs, adv = torch.randn(100, generator=gen), torch.randn(100, generator=gen)
+    loss, grad = policy_gradient_loss_grad(log_probs, adv)
+    ref_loss, ref_grad = _autograd(lambda x: policy_gradient_loss(x, adv), log_probs)
+    assert torch.allclose(loss, ref_loss) and torch.allclose(grad, ref_grad)
 
 
 @pytest.mark.parametrize("clip", [0.0, 0.2])
@@ -126,3 +141,27 @@ def test_ppo_update_equals_autograd_ppo(kind: str) -> None:
         assert torch.allclose(p, q, rtol=1e-5, atol=1e-6), name
     moved = max(float((p - q).detach().abs().max()) for p, q in zip(policy.parameters(), start.parameters()))
     assert moved > 2 * cfg.lr  # the update did move the policy, so the equality says something
+
+
+@pytest.mark.parametrize("kind", ["discrete", "box"])
+def test_a2c_update_equals_autograd_a2c(kind: str) -> None:
+    torch.manual_seed(6)
+    policy = ActorCritic(4, SPECS[kind])
+    ref, start = copy.deepcopy(policy), copy.deepcopy(policy)
+    cfg = A2CConfig(env_id="CartPole-v1", ent_coef=0.01, lr=1e-2)
+    obs = torch.randn(40, 4)
+    with torch.no_grad():
+        actions, log_probs = policy.sample(obs)
+    batch = Batch(obs, actions, log_probs, torch.randn(40), torch.randn(40), torch.randn(40))
+    metrics = a2c.update(policy, a2c.make_optimizers(policy, cfg), batch, cfg, progress=0.0)
+    ref_opt = torch.optim.RMSprop(ref.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)
+    lp, ent, v = ref.evaluate_actions(obs, actions)
+    assert v is not None
+    loss = policy_gradient_loss(lp, batch.advantages) + cfg.vf_coef * value_loss(v, batch.returns) - cfg.ent_coef * ent.mean()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(list(ref.parameters()), cfg.max_grad_norm)
+    ref_opt.step()
+    assert metrics["loss/total"] == pytest.approx(float(loss), rel=1e-5)
+    for (name, p), q in zip(policy.named_parameters(), ref.parameters()):
+        assert torch.allclose(p, q, rtol=1e-5, atol=1e-6), name
+    assert max(float((p - q).detach().abs().max()) for p, q in zip(policy.parameters(), start.parameters())) > cfg.lr

@@ -10,7 +10,7 @@ import torch
 
 from ascent.algos.common import Batch, adam, clip_grads, explained_variance, gae_batch, rmsprop
 from ascent.config import A2CConfig
-from ascent.losses import policy_gradient_loss, value_loss
+from ascent.losses import policy_gradient_loss_grad, value_loss_grad
 from ascent.policy import ActorCritic
 from ascent.rollout import Rollout
 
@@ -31,21 +31,25 @@ def update(
     policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: A2CConfig, progress: float
 ) -> dict[str, float]:
     opt = optimizers["all"]
-    log_probs, entropy, values = policy.evaluate_actions(batch.obs, batch.actions)
+    # the losses and their derivatives in closed form; autograd runs only through the networks
+    log_probs, entropy, values, backward = policy.evaluate_actions_vjp(batch.obs, batch.actions)
     assert values is not None
-    pg = policy_gradient_loss(log_probs, batch.advantages)
-    vf = value_loss(values, batch.returns)
-    entropy = entropy.mean()
-    total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
+    with torch.no_grad():
+        pg, g_log_probs = policy_gradient_loss_grad(log_probs, batch.advantages)
+        vf, g_values = value_loss_grad(values, batch.returns)
+        entropy = entropy.mean()
+        total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
+    g_entropy = torch.full_like(log_probs, -cfg.ent_coef / len(log_probs)) if cfg.ent_coef else None
     opt.zero_grad(set_to_none=True)
-    total.backward()
-    grad_norm = float(clip_grads(opt, cfg.max_grad_norm))
+    backward(g_log_probs, g_entropy, cfg.vf_coef * g_values)
+    grad_norm = clip_grads(opt, cfg.max_grad_norm)
     opt.step()
+    total_, pg_, vf_, ent_, grad_ = torch.stack([total, pg, vf, entropy, grad_norm]).tolist()  # one read
     return {
-        "loss/total": total.item(),
-        "loss/policy": pg.item(),
-        "loss/value": vf.item(),
-        "policy/entropy": entropy.item(),
+        "loss/total": total_,
+        "loss/policy": pg_,
+        "loss/value": vf_,
+        "policy/entropy": ent_,
         "value/explained_variance": explained_variance(batch.values, batch.returns),
-        "grad/norm": grad_norm,
+        "grad/norm": grad_,
     }
