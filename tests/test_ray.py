@@ -42,7 +42,7 @@ def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd):
         pid = self.pids()[1]
 
         def kill():
-            time.sleep(2.0)
+            time.sleep(1.0)
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
 
@@ -50,11 +50,11 @@ def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd):
 
     ray_collector.RayCollector.__init__ = init_and_schedule_kill
     try:
-        run = ascent.train("ppo", "CartPole-v1", seed=1, steps=40_000, out=tmp_path / "k", progress=False,
+        run = ascent.train("ppo", "CartPole-v1", seed=1, steps=200_000, out=tmp_path / "k", progress=False,
                            target=float("inf"), overrides={"backend": "ray", "workers": 2})
     finally:
         ray_collector.RayCollector.__init__ = original
-    assert killed and run.steps >= 40_000
+    assert killed and run.steps >= 200_000
     err = capfd.readouterr().err
     assert "worker 1 died during collection" in err
     last = (tmp_path / "k" / "updates.csv").read_text().splitlines()[-1].split(",")
