@@ -132,19 +132,18 @@ def sample_bernoulli(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def categorical_log_prob_entropy(logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """log pi(a|s) and H[pi(.|s)] of ``categorical(logits)`` from one log-softmax."""
-    log_p = torch.log_softmax(logits, -1)
-    log_prob = log_p.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-    return log_prob, -(log_p.exp() * log_p).sum(-1)
+    """log pi(a|s) and H[pi(.|s)] of ``categorical(logits)`` from one log-softmax (differentiable;
+    the forward half of ``categorical_log_prob_entropy_vjp``)."""
+    log_prob, entropy, _ = categorical_log_prob_entropy_vjp(logits, actions)
+    return log_prob, entropy
 
 
 def gaussian_log_prob_entropy(mean: torch.Tensor, log_std: torch.Tensor,
                               actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The closed forms of ``diagonal_gaussian(mean, log_std)``'s log-prob and entropy, summed over
-    the last dimension (``log_std`` broadcasts against ``mean``)."""
-    z = (actions - mean) * torch.exp(-log_std)
-    log_prob = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-    entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1).expand_as(log_prob)
+    the last dimension (``log_std`` broadcasts against ``mean``; differentiable; the forward half
+    of ``gaussian_log_prob_entropy_vjp``)."""
+    log_prob, entropy, _ = gaussian_log_prob_entropy_vjp(mean, log_std, actions)
     return log_prob, entropy
 
 
@@ -174,7 +173,7 @@ def categorical_log_prob_entropy_vjp(logits: torch.Tensor, actions: torch.Tensor
     return log_prob, entropy, vjp
 
 
-def gaussian_log_prob_entropy_vjp(mean: torch.Tensor, log_std: nn.Parameter, actions: torch.Tensor
+def gaussian_log_prob_entropy_vjp(mean: torch.Tensor, log_std: torch.Tensor, actions: torch.Tensor
                                   ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
     """``gaussian_log_prob_entropy`` and its vector-Jacobian product in closed form: with
     z = (a - mu) / sigma, d log pi / d mu = z / sigma, d log pi / d log sigma = z^2 - 1, and

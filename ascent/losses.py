@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 __all__ = ["policy_gradient_loss", "clipped_surrogate_loss", "value_loss", "approx_kl",
-           "policy_gradient_loss_grad", "clipped_surrogate_loss_grad", "value_loss_grad"]
+           "policy_gradient_loss_grad", "clipped_surrogate_loss_grad", "value_loss_grad", "entropy_bonus_grad"]
 
 
 def _mean(x: torch.Tensor, dim: int | None) -> torch.Tensor:
@@ -95,4 +95,10 @@ def value_loss_grad(
         grad = torch.where(sq > sq_clipped, err, torch.where(sq < sq_clipped, g_clipped, 0.5 * (err + g_clipped)))
         return torch.maximum(sq, sq_clipped).mean(), grad * scale
     return err.square().mean(), err * scale
+
+
+def entropy_bonus_grad(entropy: torch.Tensor, coef: float) -> torch.Tensor | None:
+    """d(-coef * mean(entropy)) / d entropy for a flat ``[B]`` entropy; None when ``coef`` is 0 (no
+    such term, so ``ActorCritic.evaluate_actions_vjp``'s backward skips it)."""
+    return torch.full_like(entropy, -coef / entropy.numel()) if coef else None
 

@@ -64,6 +64,7 @@ class _FlatOptimizer(torch.optim.Optimizer):
     def _bind(self) -> None:
         """Copy each parameter's current value (and gradient) into the buffers and make it a view."""
         offset = 0
+        self._param_ptrs, self._grad_ptrs = [], []
         with torch.no_grad():
             for p in self._params:
                 n = p.numel()
@@ -75,9 +76,9 @@ class _FlatOptimizer(torch.optim.Optimizer):
                     grad.zero_()
                 p.data = self.flat[offset:offset + n].view_as(p)
                 p.grad = grad.view_as(p)
+                self._param_ptrs.append(p.data_ptr())
+                self._grad_ptrs.append(grad.data_ptr())
                 offset += n
-        self._param_ptrs = [p.data_ptr() for p in self._params]
-        self._grad_ptrs = [g.data_ptr() for g in (p.grad for p in self._params) if g is not None]
 
     def _ensure_bound(self) -> None:
         for p, pp, gp in zip(self._params, self._param_ptrs, self._grad_ptrs):

@@ -10,7 +10,7 @@ import torch
 
 from ascent.algos.common import Batch, adam, clip_grads, explained_variance, gae_batch, rmsprop
 from ascent.config import A2CConfig
-from ascent.losses import policy_gradient_loss_grad, value_loss_grad
+from ascent.losses import entropy_bonus_grad, policy_gradient_loss_grad, value_loss_grad
 from ascent.policy import ActorCritic
 from ascent.rollout import Rollout
 
@@ -32,14 +32,14 @@ def update(
 ) -> dict[str, float]:
     opt = optimizers["all"]
     # the losses and their derivatives in closed form; autograd runs only through the networks
-    log_probs, entropy, values, backward = policy.evaluate_actions_vjp(batch.obs, batch.actions)
+    log_probs, entropies, values, backward = policy.evaluate_actions_vjp(batch.obs, batch.actions)
     assert values is not None
     with torch.no_grad():
         pg, g_log_probs = policy_gradient_loss_grad(log_probs, batch.advantages)
         vf, g_values = value_loss_grad(values, batch.returns)
-        entropy = entropy.mean()
+        entropy = entropies.mean()
         total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
-    g_entropy = torch.full_like(log_probs, -cfg.ent_coef / len(log_probs)) if cfg.ent_coef else None
+    g_entropy = entropy_bonus_grad(entropies, cfg.ent_coef)
     opt.zero_grad(set_to_none=True)
     backward(g_log_probs, g_entropy, cfg.vf_coef * g_values)
     grad_norm = clip_grads(opt, cfg.max_grad_norm)

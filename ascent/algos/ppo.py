@@ -10,7 +10,7 @@ import torch
 
 from ascent.algos.common import Batch, adam, clip_grads, explained_variance, gae_batch, minibatches, normalize
 from ascent.config import PPOConfig
-from ascent.losses import approx_kl, clipped_surrogate_loss_grad, value_loss_grad
+from ascent.losses import approx_kl, clipped_surrogate_loss_grad, entropy_bonus_grad, value_loss_grad
 from ascent.policy import ActorCritic
 from ascent.rollout import Rollout
 
@@ -39,23 +39,28 @@ def update(
     sums = torch.zeros(6, device=batch.obs.device)
     steps, stopped = 0, False
     whole = cfg.minibatch_size >= len(batch)  # one minibatch: the whole batch, no shuffled copy
+    # every epoch of a whole-batch update sees the same advantages: standardise them once
+    whole_adv = normalize(batch.advantages) if whole and cfg.normalize_advantages else batch.advantages
     for _ in range(cfg.epochs):
         for idx in [None] if whole else minibatches(len(batch), cfg.minibatch_size, batch.obs.device):
             mb = batch if idx is None else batch[idx]
-            adv = normalize(mb.advantages) if cfg.normalize_advantages else mb.advantages
+            if idx is None:
+                adv = whole_adv
+            else:
+                adv = normalize(mb.advantages) if cfg.normalize_advantages else mb.advantages
             # the losses and their derivatives in closed form; autograd runs only through the networks
-            log_probs, entropy, values, backward = policy.evaluate_actions_vjp(mb.obs, mb.actions)
+            log_probs, entropies, values, backward = policy.evaluate_actions_vjp(mb.obs, mb.actions)
             assert values is not None
             with torch.no_grad():
                 pg, ratio, g_log_probs = clipped_surrogate_loss_grad(log_probs, mb.log_probs, adv, clip)
                 vf, g_values = value_loss_grad(values, mb.returns, mb.values, cfg.clip_range_vf)
-                entropy = entropy.mean()
+                entropy = entropies.mean()
                 kl = approx_kl(log_probs - mb.log_probs)
             if cfg.target_kl > 0 and float(kl) > 1.5 * cfg.target_kl:
                 stopped = True  # this minibatch already strays too far: stop before stepping
                 break
             # loss = pg + vf_coef * vf - ent_coef * mean(entropy)
-            g_entropy = torch.full_like(log_probs, -cfg.ent_coef / len(log_probs)) if cfg.ent_coef else None
+            g_entropy = entropy_bonus_grad(entropies, cfg.ent_coef)
             opt.zero_grad(set_to_none=True)
             backward(g_log_probs, g_entropy, cfg.vf_coef * g_values)
             grad = clip_grads(opt, cfg.max_grad_norm)
