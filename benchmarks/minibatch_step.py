@@ -6,7 +6,8 @@
 - ``torch.optim + autograd``: the loss composed from ``ascent.losses``, ``backward()``, torch's
   ``clip_grad_norm_`` and fused ``Adam`` (how ascent's PPO update worked before the flat optimisers);
 - ``flat + autograd``: the same loss and backward, ``ascent.optim.FlatAdam`` and its clipping;
-- ``flat + closed form``: ascent's PPO update now (``evaluate_actions_vjp`` and the ``*_grad`` losses);
+- ``flat + closed form``: ascent's PPO update itself (``ascent.algos.ppo.update``, ``--steps`` epochs
+  of one whole-batch minibatch: ``evaluate_actions_vjp`` and the ``*_grad`` losses);
 - ``flat + torch.compile``: the autograd loss compiled by ``torch.compile`` (compile time reported
   separately), with the flat optimiser.
 
@@ -25,15 +26,11 @@ from pathlib import Path
 
 import torch
 
-from ascent.algos.common import clip_grads, normalize
+from ascent.algos import ppo
+from ascent.algos.common import Batch, clip_grads, normalize
+from ascent.config import PPOConfig
 from ascent.distributions import ActionSpec
-from ascent.losses import (
-    approx_kl,
-    clipped_surrogate_loss,
-    clipped_surrogate_loss_grad,
-    value_loss,
-    value_loss_grad,
-)
+from ascent.losses import approx_kl, clipped_surrogate_loss, value_loss
 from ascent.optim import FlatAdam
 from ascent.policy import ActorCritic
 
@@ -65,21 +62,6 @@ def autograd_loss(policy: ActorCritic, d: dict) -> tuple[torch.Tensor, torch.Ten
     return pg + 0.5 * vf, metrics
 
 
-def closed_form_step(policy: ActorCritic, opt: torch.optim.Optimizer, d: dict) -> None:
-    adv = normalize(d["advantages"])
-    log_probs, entropy, values, backward = policy.evaluate_actions_vjp(d["obs"], d["actions"])
-    assert values is not None
-    with torch.no_grad():
-        pg, ratio, g_log_probs = clipped_surrogate_loss_grad(log_probs, d["old_log_probs"], adv, 0.2)
-        vf, g_values = value_loss_grad(values, d["returns"], d["values"], 0.0)
-        torch.stack([pg, vf, entropy.mean(), approx_kl(log_probs - d["old_log_probs"]),
-                     ((ratio - 1).abs() > 0.2).float().mean()])
-    opt.zero_grad()
-    backward(g_log_probs, None, 0.5 * g_values)
-    clip_grads(opt, 0.5)
-    opt.step()
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=256)
@@ -91,16 +73,28 @@ def main() -> None:
     torch.manual_seed(0)
     base = ActorCritic(4, ActionSpec("discrete", 2))
     d = make_data(args.batch)
+    # each variant runs ``args.steps`` minibatch steps per call
     variants: dict[str, Callable[[], None]] = {}
+
+    def repeat(step: Callable[[], None]) -> Callable[[], None]:
+        def run() -> None:
+            for _ in range(args.steps):
+                step()
+        return run
+
     p1 = copy.deepcopy(base)
     o1 = torch.optim.Adam(p1.parameters(), lr=1e-3, eps=1e-5, fused=True)
-    variants["torch.optim + autograd"] = lambda: autograd_step(p1, o1, d)
+    variants["torch.optim + autograd"] = repeat(lambda: autograd_step(p1, o1, d))
     p2 = copy.deepcopy(base)
     o2 = FlatAdam(p2.parameters(), lr=1e-3, eps=1e-5)
-    variants["flat + autograd"] = lambda: autograd_step(p2, o2, d)
+    variants["flat + autograd"] = repeat(lambda: autograd_step(p2, o2, d))
+    # the same loss terms as autograd_loss: clip 0.2, vf_coef 0.5, no entropy bonus, clip at 0.5
+    cfg = PPOConfig(env_id="CartPole-v1", epochs=args.steps, minibatch_size=args.batch, lr=1e-3, clip_range=0.2,
+                    vf_coef=0.5, ent_coef=0.0, max_grad_norm=0.5, anneal_lr=False, anneal_clip=False)
     p3 = copy.deepcopy(base)
-    o3 = FlatAdam(p3.parameters(), lr=1e-3, eps=1e-5)
-    variants["flat + closed form (ascent)"] = lambda: closed_form_step(p3, o3, d)
+    opts3 = ppo.make_optimizers(p3, cfg)
+    batch = Batch(d["obs"], d["actions"], d["old_log_probs"], d["advantages"], d["returns"], d["values"])
+    variants["flat + closed form (ascent's ppo.update)"] = lambda: ppo.update(p3, opts3, batch, cfg, 0.0)
     compile_s = None
     if not args.no_compile:
         p4 = copy.deepcopy(base)
@@ -109,16 +103,14 @@ def main() -> None:
         t = time.perf_counter()
         autograd_step(p4, o4, d, compiled)
         compile_s = time.perf_counter() - t
-        variants["flat + torch.compile"] = lambda: autograd_step(p4, o4, d, compiled)
+        variants["flat + torch.compile"] = repeat(lambda: autograd_step(p4, o4, d, compiled))
     for f in variants.values():  # warm up
-        for _ in range(30):
-            f()
+        f()
     times: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(args.rounds):
         for name, f in variants.items():
             t = time.perf_counter()
-            for _ in range(args.steps):
-                f()
+            f()
             times[name].append((time.perf_counter() - t) / args.steps * 1e6)
     ref = statistics.median(times["torch.optim + autograd"])
     cmd = f"python benchmarks/minibatch_step.py --batch {args.batch}" + (" --no-compile" if args.no_compile else "")
