@@ -26,6 +26,7 @@ from collections.abc import Iterable
 
 import torch
 from torch import nn
+from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimizer_pre_hooks
 
 __all__ = ["FlatAdam", "FlatRMSprop", "clip_grads", "flat_optimizer_supported"]
 
@@ -52,6 +53,8 @@ class _FlatOptimizer(torch.optim.Optimizer):
         params = list(params)
         if not flat_optimizer_supported(params):
             raise ValueError("a flat optimiser needs parameters of one floating dtype on one CPU or CUDA device")
+        # the order of the parameters in the buffer, which a saved state must share
+        defaults = {**defaults, "layout": [list(p.shape) for p in params]}
         super().__init__(params, defaults)
         if len(self.param_groups) != 1:
             raise ValueError("a flat optimiser takes one parameter group")
@@ -84,7 +87,13 @@ class _FlatOptimizer(torch.optim.Optimizer):
         for p, pp, gp in zip(self._params, self._param_ptrs, self._grad_ptrs):
             if p.data_ptr() != pp or p.grad is None or p.grad.data_ptr() != gp:
                 self._bind()
-                return
+                break
+        self._bound_since_step = True
+
+    def _ensure_bound_once(self) -> None:
+        # clipping sits between zero_grad and step, which both check: once a step is enough there
+        if not getattr(self, "_bound_since_step", False):
+            self._ensure_bound()
 
     def load_state_dict(self, state_dict: dict) -> None:
         saved = state_dict.get("state", {})
@@ -92,6 +101,10 @@ class _FlatOptimizer(torch.optim.Optimizer):
         if set(saved) - {0} or not flat_sized:
             raise ValueError("the saved optimiser state is per parameter, not one flat buffer (a checkpoint "
                              "written before ascent's flat optimisers); start the run afresh")
+        groups = state_dict.get("param_groups", [{}])
+        if not groups or groups[0].get("layout") != self.param_groups[0]["layout"]:
+            raise ValueError("the saved optimiser state orders the parameters differently from this policy's "
+                             "(a checkpoint from another ascent version or network); start the run afresh")
         super().load_state_dict(state_dict)
 
     def zero_grad(self, set_to_none: bool = True) -> None:
@@ -109,15 +122,25 @@ class _FlatOptimizer(torch.optim.Optimizer):
             self.flat_grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
         return norm
 
-    @torch.no_grad()
     def step(self, closure: None = None) -> None:  # type: ignore[override]
         if closure is not None:
             raise ValueError("flat optimisers take no closure")
+        for pre_hook in (*_global_optimizer_pre_hooks.values(), *self._optimizer_step_pre_hooks.values()):
+            pre_hook(self, (), {})
         self._ensure_bound()
         state = self.state[self._params[0]]
         if not state:
             state.update(self._init_state())
+        # flat and flat_grad are plain tensors outside autograd: the update needs no no_grad()
         self._update(self.param_groups[0], state)
+        self._bound_since_step = False
+        for post_hook in (*self._optimizer_step_post_hooks.values(), *_global_optimizer_post_hooks.values()):
+            post_hook(self, (), {})
+
+    # torch.optim wraps an optimiser's step in a profiler range (record_function), which measured
+    # ~70 µs per call here, longer than the update itself; marked as already wrapped, this step
+    # runs the step hooks itself.
+    step.hooked = True  # type: ignore[attr-defined]
 
     def _init_state(self) -> dict[str, torch.Tensor]:
         raise NotImplementedError

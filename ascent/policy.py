@@ -10,6 +10,7 @@ from torch.distributions import Distribution
 
 from ascent.distributions import ActionSpec, make_head
 from ascent.networks import ImageEncoder, RunningNorm, mlp
+from ascent.stacked import StackedActorCritic, stacked_layer_order
 
 __all__ = ["ActorCritic", "Backward"]
 
@@ -50,12 +51,19 @@ class ActorCritic(nn.Module):
         self.actor = self._net(hidden, action.param_dim, activation, 0.01)
         self.head = make_head(action, log_std_init)
         self.critic = self._net(hidden, 1, activation, 1.0) if critic else None
+        self._stacked: tuple[list[nn.Parameter], tuple[int, ...], StackedActorCritic | None] | None = None
 
     def _net(self, hidden: Sequence[int], out_dim: int, activation: str, out_gain: float) -> nn.Sequential:
         if self.image is None:
             return mlp(self.obs_dim, hidden, out_dim, activation, out_gain=out_gain)
         encoder = ImageEncoder(self.image["shape"], self.image["layout"])
         return nn.Sequential(encoder, *mlp(encoder.features, hidden, out_dim, activation, out_gain=out_gain))
+
+    def __getstate__(self) -> dict:
+        # the stacked views point into an optimiser's buffers: a copy rebuilds its own
+        state = self.__dict__.copy()
+        state["_stacked"] = None
+        return state
 
     @property
     def has_critic(self) -> bool:
@@ -88,6 +96,9 @@ class ActorCritic(nn.Module):
         runs only through the networks; the losses supply their own derivatives
         (``ascent.losses.*_grad``). The result equals ``backward()`` of the composed loss.
         """
+        stacked = self._stacked_networks()
+        if stacked is not None:
+            return self._stacked_evaluate_actions_vjp(stacked, obs, actions)
         out = _forward(self.actor, obs)
         value = None if self.critic is None else _forward(self.critic, obs).squeeze(-1)
         with torch.no_grad():
@@ -106,6 +117,47 @@ class ActorCritic(nn.Module):
             torch.autograd.backward(roots, grads)
 
         return log_prob, entropy, None if value is None else value.detach(), backward
+
+    def stacked_parameters(self) -> list[nn.Parameter]:
+        """Every parameter, each hidden layer's actor and critic weights (and biases) adjacent where
+        the two MLPs have the same hidden layers: in this order a flat optimiser's buffer lets
+        ``evaluate_actions_vjp`` run both networks as one stacked network (``ascent.stacked``)."""
+        order = None if self.image is not None else stacked_layer_order(self.actor, self.critic)
+        if order is None:
+            return list(self.parameters())
+        seen = {id(p) for p in order}
+        return order + [p for p in self.parameters() if id(p) not in seen]
+
+    def _stacked_networks(self) -> StackedActorCritic | None:
+        if self.critic is None or self.image is not None:
+            return None
+        if self._stacked is None:
+            self._stacked = ([*self.actor.parameters(), *self.critic.parameters()], (), None)
+        params, key, stacked = self._stacked
+        # the views over the optimiser's buffers stay valid until a parameter or gradient moves
+        now = StackedActorCritic.key(params)
+        if now != key:
+            stacked = StackedActorCritic.build(self.actor, self.critic)
+            self._stacked = (params, now, stacked)
+        return stacked
+
+    def _stacked_evaluate_actions_vjp(self, stacked: StackedActorCritic, obs: torch.Tensor, actions: torch.Tensor
+                                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, Backward]:
+        with torch.no_grad():
+            out, value, hidden = stacked.forward(obs)
+            log_prob, entropy, head_vjp = self.head.log_prob_entropy_vjp(out, actions)
+
+        def backward(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None, g_value: torch.Tensor | None) -> None:
+            with torch.no_grad():
+                g_out, head_grads = head_vjp(g_log_prob, g_entropy)
+                stacked.backward(hidden, g_out, g_value)
+                for param, grad in head_grads:
+                    if param.grad is None:
+                        param.grad = grad.clone()
+                    else:
+                        param.grad.add_(grad)
+
+        return log_prob, entropy, value, backward
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """V(s) ``[B]`` for normalised observations."""

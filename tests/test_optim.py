@@ -129,3 +129,13 @@ def test_per_parameter_state_is_refused_in_one_line() -> None:
     _train(ref, ref_opt, 1)
     with pytest.raises(ValueError, match="per parameter, not one flat buffer"):
         FlatAdam(policy.parameters()).load_state_dict(ref_opt.state_dict())
+
+
+def test_step_hooks_run_around_the_flat_step() -> None:
+    policy, _ = _pair()
+    opt = FlatAdam(policy.parameters(), lr=1e-2)
+    seen: list[str] = []
+    opt.register_step_pre_hook(lambda o, args, kwargs: seen.append("pre"))
+    opt.register_step_post_hook(lambda o, args, kwargs: seen.append("post"))
+    _train(policy, opt, 2)
+    assert seen == ["pre", "post", "pre", "post"]

@@ -19,8 +19,8 @@ Config = A2CConfig
 
 def make_optimizers(policy: ActorCritic, cfg: A2CConfig) -> dict[str, torch.optim.Optimizer]:
     if cfg.optimizer == "rmsprop":
-        return {"all": rmsprop(policy.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)}
-    return {"all": adam(policy.parameters(), lr=cfg.lr, eps=1e-5)}
+        return {"all": rmsprop(policy.stacked_parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)}
+    return {"all": adam(policy.stacked_parameters(), lr=cfg.lr, eps=1e-5)}
 
 
 def estimate(rollout: Rollout, cfg: A2CConfig) -> Batch:

@@ -18,7 +18,7 @@ Config = PPOConfig
 
 
 def make_optimizers(policy: ActorCritic, cfg: PPOConfig) -> dict[str, torch.optim.Optimizer]:
-    return {"all": adam(policy.parameters(), lr=cfg.lr, eps=1e-5)}
+    return {"all": adam(policy.stacked_parameters(), lr=cfg.lr, eps=1e-5)}
 
 
 def estimate(rollout: Rollout, cfg: PPOConfig) -> Batch:
