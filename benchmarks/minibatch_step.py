@@ -7,7 +7,8 @@
   ``clip_grad_norm_`` and fused ``Adam`` (how ascent's PPO update worked before the flat optimisers);
 - ``flat + autograd``: the same loss and backward, ``ascent.optim.FlatAdam`` and its clipping;
 - ``flat + closed form``: ascent's PPO update itself (``ascent.algos.ppo.update``, ``--steps`` epochs
-  of one whole-batch minibatch: ``evaluate_actions_vjp`` and the ``*_grad`` losses);
+  of one whole-batch minibatch: ``evaluate_actions_vjp`` on the stacked actor-critic and the
+  ``*_grad`` losses);
 - ``flat + torch.compile``: the autograd loss compiled by ``torch.compile`` (compile time reported
   separately), with the flat optimiser.
 
