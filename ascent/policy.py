@@ -92,9 +92,11 @@ class ActorCritic(nn.Module):
         accumulates into the parameters' ``.grad`` the gradient of any loss whose derivatives with
         respect to log pi(a|s), the entropy and V(s) are those tensors (``None``: no such term).
 
-        The head's part of the chain rule is in closed form (``log_prob_entropy_vjp``), so autograd
-        runs only through the networks; the losses supply their own derivatives
-        (``ascent.losses.*_grad``). The result equals ``backward()`` of the composed loss.
+        The head's part of the chain rule is in closed form (``log_prob_entropy_vjp``) and the
+        losses supply their own derivatives (``ascent.losses.*_grad``). When a flat optimiser holds
+        the parameters in ``stacked_parameters()`` order, the two networks run as one stacked
+        network with the backward pass written out (``ascent.stacked``); otherwise autograd runs
+        through the networks. Either way the result equals ``backward()`` of the composed loss.
         """
         stacked = self._stacked_networks()
         if stacked is not None:
