@@ -62,6 +62,7 @@ class _FlatOptimizer(torch.optim.Optimizer):
         numel = sum(p.numel() for p in self._params)
         self.flat = torch.empty(numel, device=self._params[0].device, dtype=self._params[0].dtype)
         self.flat_grad = torch.zeros_like(self.flat)
+        self._bound_since_step = False  # whether zero_grad has checked the bindings since the last step
         self._bind()
 
     def _bind(self) -> None:
@@ -92,7 +93,7 @@ class _FlatOptimizer(torch.optim.Optimizer):
 
     def _ensure_bound_once(self) -> None:
         # clipping sits between zero_grad and step, which both check: once a step is enough there
-        if not getattr(self, "_bound_since_step", False):
+        if not self._bound_since_step:
             self._ensure_bound()
 
     def load_state_dict(self, state_dict: dict) -> None:

@@ -124,14 +124,14 @@ class ActorCritic(nn.Module):
         """Every parameter, each hidden layer's actor and critic weights (and biases) adjacent where
         the two MLPs have the same hidden layers: in this order a flat optimiser's buffer lets
         ``evaluate_actions_vjp`` run both networks as one stacked network (``ascent.stacked``)."""
-        order = None if self.image is not None else stacked_layer_order(self.actor, self.critic)
+        order = stacked_layer_order(self.actor, self.critic)  # None for image encoders, no critic, ...
         if order is None:
             return list(self.parameters())
         seen = {id(p) for p in order}
         return order + [p for p in self.parameters() if id(p) not in seen]
 
     def _stacked_networks(self) -> StackedActorCritic | None:
-        if self.critic is None or self.image is not None:
+        if self.critic is None:
             return None
         if self._stacked is None:
             self._stacked = ([*self.actor.parameters(), *self.critic.parameters()], (), None)
