@@ -8,9 +8,10 @@ import torch
 from torch import nn
 from torch.distributions import Distribution
 
-from ascent.distributions import ActionSpec, make_head
+from ascent.distributions import ActionSpec, CategoricalHead, make_head
+from ascent.kernels import ActorCriticStepKernel, CategoricalSampleKernel, load
 from ascent.networks import ImageEncoder, RunningNorm, mlp
-from ascent.stacked import StackedActorCritic, stacked_layer_order
+from ascent.stacked import StackedActorCritic, mlp_layers, stacked_layer_order
 
 __all__ = ["ActorCritic", "Backward"]
 
@@ -52,6 +53,8 @@ class ActorCritic(nn.Module):
         self.head = make_head(action, log_std_init)
         self.critic = self._net(hidden, 1, activation, 1.0) if critic else None
         self._stacked: tuple[list[nn.Parameter], tuple[int, ...], StackedActorCritic | None] | None = None
+        self._kernel: tuple[StackedActorCritic, ActorCriticStepKernel] | None = None
+        self._sampler: CategoricalSampleKernel | bool | None = None  # False: none can be had
 
     def _net(self, hidden: Sequence[int], out_dim: int, activation: str, out_gain: float) -> nn.Sequential:
         if self.image is None:
@@ -63,6 +66,8 @@ class ActorCritic(nn.Module):
         # the stacked views point into an optimiser's buffers: a copy rebuilds its own
         state = self.__dict__.copy()
         state["_stacked"] = None
+        state["_kernel"] = None
+        state["_sampler"] = None
         return state
 
     @property
@@ -76,7 +81,24 @@ class ActorCritic(nn.Module):
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(action, log pi(action|s)) for normalised observations: the collector's fast path,
         equal in law to ``dist(obs).sample()`` and its ``log_prob``."""
+        sampler = self._sample_kernel()
+        if sampler is not None and obs.dtype == torch.float32 and obs.device.type == "cpu":
+            p = sampler.params[0]
+            if p.dtype == torch.float32 and p.device.type == "cpu" and not torch.is_grad_enabled():
+                return sampler(obs)
         return self.head.sample(_forward(self.actor, obs))
+
+    def _sample_kernel(self) -> CategoricalSampleKernel | None:
+        """The compiled sampler (``ascent.kernels``) for a Categorical MLP actor, or None."""
+        if self._sampler is None:
+            split = mlp_layers(self.actor)
+            self._sampler = False
+            if isinstance(self.head, CategoricalHead) and split is not None and load() is not None:
+                try:
+                    self._sampler = CategoricalSampleKernel(*split)
+                except ValueError:  # not float32 on the CPU
+                    pass
+        return self._sampler or None
 
     def evaluate_actions(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(log pi(a|s), entropy of pi(.|s), V(s) or None) for normalised observations: what the
@@ -142,6 +164,25 @@ class ActorCritic(nn.Module):
             stacked = StackedActorCritic.build(self.actor, self.critic)
             self._stacked = (params, now, stacked)
         return stacked
+
+    def step_kernel(self) -> ActorCriticStepKernel | None:
+        """The compiled whole-minibatch gradient (``ascent.kernels``) for this policy, or None.
+
+        It covers a Categorical policy whose networks run stacked (``stacked_parameters()`` order
+        in a flat optimiser) in float32 on the CPU, and it needs a C compiler the first time; PPO
+        and A2C call it when it is there and take ``evaluate_actions_vjp`` otherwise.
+        """
+        if not isinstance(self.head, CategoricalHead) or load() is None:
+            return None
+        stacked = self._stacked_networks()
+        if stacked is None or stacked.weights[0].dtype != torch.float32 or stacked.weights[0].device.type != "cpu":
+            return None
+        if self._kernel is None or self._kernel[0] is not stacked:
+            actor = (stacked.actor_w, stacked.actor_b, stacked.g_actor_w, stacked.g_actor_b)
+            critic = (stacked.critic_w, stacked.critic_b, stacked.g_critic_w, stacked.g_critic_b)
+            self._kernel = (stacked, ActorCriticStepKernel(stacked.weights, stacked.biases, stacked.grad_weights,
+                                                           stacked.grad_biases, actor, critic, stacked.activation))
+        return self._kernel[1]
 
     def _stacked_evaluate_actions_vjp(self, stacked: StackedActorCritic, obs: torch.Tensor, actions: torch.Tensor
                                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, Backward]:

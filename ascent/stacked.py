@@ -24,7 +24,7 @@ from typing import cast
 import torch
 from torch import nn
 
-__all__ = ["StackedActorCritic", "stacked_view", "stacked_layer_order"]
+__all__ = ["StackedActorCritic", "stacked_view", "stacked_layer_order", "mlp_layers"]
 
 # The activation's derivative from its *output*: tanh' = 1 - tanh^2; relu' = [relu > 0].
 _ACTIVATIONS: dict[type[nn.Module], tuple[Callable[[torch.Tensor], torch.Tensor],
@@ -34,7 +34,7 @@ _ACTIVATIONS: dict[type[nn.Module], tuple[Callable[[torch.Tensor], torch.Tensor]
 }
 
 
-def _split(net: nn.Sequential) -> tuple[list[nn.Linear], type[nn.Module]] | None:
+def mlp_layers(net: nn.Sequential) -> tuple[list[nn.Linear], type[nn.Module]] | None:
     """(linear layers, activation type) of an ``mlp()``: Linear, act, ..., Linear; else None."""
     layers = list(net)
     if len(layers) < 3 or len(layers) % 2 == 0:
@@ -55,7 +55,7 @@ def stacked_layer_order(actor: nn.Sequential, critic: nn.Sequential | None) -> l
     networks are not two ``mlp()``s with the same hidden layers and activation."""
     if critic is None:
         return None
-    a, c = _split(actor), _split(critic)
+    a, c = mlp_layers(actor), mlp_layers(critic)
     if a is None or c is None or a[1] is not c[1] or len(a[0]) != len(c[0]):
         return None
     hidden_a, hidden_c = a[0][:-1], c[0][:-1]
@@ -106,6 +106,7 @@ class StackedActorCritic:
         self.critic_w, self.critic_b = critic_out.weight.detach(), critic_out.bias.detach()
         self.g_actor_w, self.g_actor_b = _grad(actor_out.weight), _grad(actor_out.bias)
         self.g_critic_w, self.g_critic_b = _grad(critic_out.weight), _grad(critic_out.bias)
+        self.activation = activation
         self.act, self.act_backward = _ACTIVATIONS[activation]
 
     @staticmethod

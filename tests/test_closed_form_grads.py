@@ -120,8 +120,25 @@ def _autograd_ppo_step(policy: ActorCritic, opt: torch.optim.Optimizer, batch: B
     opt.step()
 
 
-@pytest.mark.parametrize("kind", ["discrete", "box"])
-def test_ppo_update_equals_autograd_ppo(kind: str) -> None:
+def _choose_path(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """"tensor": the stacked tensor code; "kernel": the compiled minibatch gradient (ascent.kernels)."""
+    if path == "tensor":
+        monkeypatch.setenv("ASCENT_KERNELS", "0")
+
+
+def _tolerance(path: str, lr: float) -> float:
+    # Adam and RMSprop divide by the gradient's own scale, so a float-rounding difference in a
+    # near-zero gradient moves its parameter by a visible fraction of lr: the kernel rounds
+    # differently from autograd (its sums run in double), the tensor code almost bitwise the same.
+    return 1e-6 if path == "tensor" else 1e-2 * lr
+
+
+PATHS = [("discrete", "tensor"), ("discrete", "kernel"), ("box", "tensor")]
+
+
+@pytest.mark.parametrize(("kind", "path"), PATHS)
+def test_ppo_update_equals_autograd_ppo(kind: str, path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    _choose_path(path, monkeypatch)
     torch.manual_seed(4)
     policy = ActorCritic(4, SPECS[kind])
     ref, start = copy.deepcopy(policy), copy.deepcopy(policy)
@@ -133,18 +150,21 @@ def test_ppo_update_equals_autograd_ppo(kind: str) -> None:
         # a perturbed policy collected the data, so ratios leave the clip range
         old_log_probs = old_log_probs + 0.3 * torch.randn(256)
     batch = Batch(obs, actions, old_log_probs, torch.randn(256), torch.randn(256), torch.randn(256))
-    ppo.update(policy, ppo.make_optimizers(policy, cfg), batch, cfg, progress=0.0)
+    opts = ppo.make_optimizers(policy, cfg)
+    assert (policy.step_kernel() is not None) == (path == "kernel")
+    ppo.update(policy, opts, batch, cfg, progress=0.0)
     ref_opt = torch.optim.Adam(ref.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     for _ in range(cfg.epochs):
         _autograd_ppo_step(ref, ref_opt, batch, cfg)
     for (name, p), q in zip(policy.named_parameters(), ref.parameters()):
-        assert torch.allclose(p, q, rtol=1e-5, atol=1e-6), name
+        assert torch.allclose(p, q, rtol=1e-5, atol=_tolerance(path, cfg.lr)), name
     moved = max(float((p - q).detach().abs().max()) for p, q in zip(policy.parameters(), start.parameters()))
     assert moved > 2 * cfg.lr  # the update did move the policy, so the equality says something
 
 
-@pytest.mark.parametrize("kind", ["discrete", "box"])
-def test_a2c_update_equals_autograd_a2c(kind: str) -> None:
+@pytest.mark.parametrize(("kind", "path"), PATHS)
+def test_a2c_update_equals_autograd_a2c(kind: str, path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    _choose_path(path, monkeypatch)
     torch.manual_seed(6)
     policy = ActorCritic(4, SPECS[kind])
     ref, start = copy.deepcopy(policy), copy.deepcopy(policy)
@@ -153,7 +173,9 @@ def test_a2c_update_equals_autograd_a2c(kind: str) -> None:
     with torch.no_grad():
         actions, log_probs = policy.sample(obs)
     batch = Batch(obs, actions, log_probs, torch.randn(40), torch.randn(40), torch.randn(40))
-    metrics = a2c.update(policy, a2c.make_optimizers(policy, cfg), batch, cfg, progress=0.0)
+    opts = a2c.make_optimizers(policy, cfg)
+    assert (policy.step_kernel() is not None) == (path == "kernel")
+    metrics = a2c.update(policy, opts, batch, cfg, progress=0.0)
     ref_opt = torch.optim.RMSprop(ref.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)
     lp, ent, v = ref.evaluate_actions(obs, actions)
     assert v is not None
@@ -163,5 +185,5 @@ def test_a2c_update_equals_autograd_a2c(kind: str) -> None:
     ref_opt.step()
     assert metrics["loss/total"] == pytest.approx(float(loss), rel=1e-5)
     for (name, p), q in zip(policy.named_parameters(), ref.parameters()):
-        assert torch.allclose(p, q, rtol=1e-5, atol=1e-6), name
+        assert torch.allclose(p, q, rtol=1e-5, atol=_tolerance(path, cfg.lr)), name
     assert max(float((p - q).detach().abs().max()) for p, q in zip(policy.parameters(), start.parameters())) > cfg.lr

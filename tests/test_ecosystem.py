@@ -84,4 +84,8 @@ def test_video_of_one_cartpole_episode(runs, tmp_path, cli_env):
     assert len(mp4s) == 1
     frames = iio.imread(mp4s[0])
     assert frames.ndim == 4 and frames.shape[0] >= 9 and frames.shape[-1] == 3
-    assert (tmp_path / "strip.png").stat().st_size > 5000
+    strip = iio.imread(tmp_path / "strip.png")
+    episode_steps = frames.shape[0] - 1  # the video has the reset frame and one per step
+    panels = min(6, -(-episode_steps // 40))  # a frame every 40 steps, at most 6
+    assert strip.shape[1] == pytest.approx(270 * panels, abs=3)  # 3 inches at 90 dpi per panel
+    assert strip[..., :3].std() > 10  # rendered frames, not a blank canvas

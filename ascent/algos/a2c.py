@@ -31,17 +31,22 @@ def update(
     policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: A2CConfig, progress: float
 ) -> dict[str, float]:
     opt = optimizers["all"]
-    # the losses and their derivatives in closed form; autograd runs only through the networks
-    log_probs, entropies, values, backward = policy.evaluate_actions_vjp(batch.obs, batch.actions)
-    assert values is not None
-    with torch.no_grad():
-        pg, g_log_probs = policy_gradient_loss_grad(log_probs, batch.advantages)
-        vf, g_values = value_loss_grad(values, batch.returns)
-        entropy = entropies.mean()
-        total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
-    g_entropy = entropy_bonus_grad(entropies, cfg.ent_coef)
     opt.zero_grad(set_to_none=True)
-    backward(g_log_probs, g_entropy, cfg.vf_coef * g_values)
+    kernel = policy.step_kernel()  # the compiled minibatch gradient, where it covers this policy
+    if kernel is not None:
+        # advantages were standardised over the batch (if configured) by estimate()
+        pg, vf, entropy = kernel(batch.obs, batch.actions, batch.log_probs, batch.advantages, batch.returns,
+                                 batch.values, ppo_clip=None, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)[:3]
+    else:
+        # the losses and their derivatives in closed form; autograd runs only through the networks
+        log_probs, entropies, values, backward = policy.evaluate_actions_vjp(batch.obs, batch.actions)
+        assert values is not None
+        with torch.no_grad():
+            pg, g_log_probs = policy_gradient_loss_grad(log_probs, batch.advantages)
+            vf, g_values = value_loss_grad(values, batch.returns)
+            entropy = entropies.mean()
+        backward(g_log_probs, entropy_bonus_grad(entropies, cfg.ent_coef), cfg.vf_coef * g_values)
+    total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
     grad_norm = clip_grads(opt, cfg.max_grad_norm)
     opt.step()
     total_, pg_, vf_, ent_, grad_ = torch.stack([total, pg, vf, entropy, grad_norm]).tolist()  # one read

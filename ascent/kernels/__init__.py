@@ -1,0 +1,249 @@
+"""Compiled CPU kernels: one actor-critic minibatch gradient (``actor_critic_step.c``) in one call.
+
+The C source is compiled on first use with the system's C compiler into a per-user cache
+(``$ASCENT_KERNEL_CACHE``, default ``~/.cache/ascent/kernels``) and loaded with ctypes; its
+matmuls call the BLAS ``sgemm_`` that torch's own CPU library exports (its loops otherwise). It is
+an accelerator, never a requirement: without a compiler, with ``ASCENT_KERNELS=0``, or for any
+network, head, device or dtype it does not cover, ``load()`` or ``ActorCritic.step_kernel()``
+returns None and the algorithms take the tensor code (``ascent.stacked`` and the closed-form
+losses), which the tests hold it equal to.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+from torch import nn
+
+__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel"]
+
+_SOURCE = Path(__file__).with_name("actor_critic_step.c")
+_FLAGS = ["-O3", "-shared", "-fPIC"]
+# tuned for this CPU (AVX2/AVX-512 for the elementwise loops), so the cache is keyed by the CPU too
+_NATIVE = ["-march=native"]
+_P = ctypes.c_void_p
+
+
+class _StepArgs(ctypes.Structure):
+    # the field order and types of ``step_args`` in actor_critic_step.c
+    _fields_ = [
+        ("sgemm", _P),
+        ("batch", ctypes.c_int32), ("obs_dim", ctypes.c_int32), ("num_layers", ctypes.c_int32),
+        ("num_actions", ctypes.c_int32), ("activation", ctypes.c_int32), ("policy_loss", ctypes.c_int32),
+        ("normalize_advantages", ctypes.c_int32),
+        ("widths", _P), ("weights", _P), ("biases", _P), ("grad_weights", _P), ("grad_biases", _P),
+        ("actor_w", _P), ("actor_b", _P), ("critic_w", _P), ("critic_b", _P),
+        ("grad_actor_w", _P), ("grad_actor_b", _P), ("grad_critic_w", _P), ("grad_critic_b", _P),
+        ("obs", _P), ("actions", _P), ("old_log_probs", _P), ("advantages", _P), ("returns", _P), ("old_values", _P),
+        ("clip", ctypes.c_float), ("clip_vf", ctypes.c_float), ("vf_coef", ctypes.c_float), ("ent_coef", ctypes.c_float),
+        ("metrics", _P),
+    ]
+
+
+class _SampleArgs(ctypes.Structure):
+    # the field order and types of ``sample_args`` in actor_critic_step.c
+    _fields_ = [
+        ("sgemm", _P), ("batch", ctypes.c_int32), ("num_linear", ctypes.c_int32), ("activation", ctypes.c_int32),
+        ("sizes", _P), ("weights", _P), ("biases", _P), ("obs", _P), ("uniforms", _P),
+        ("actions", _P), ("log_probs", _P),
+    ]
+
+
+_loaded: tuple[ctypes.CDLL, int | None] | None = None
+_failed = False
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("ASCENT_KERNEL_CACHE", Path.home() / ".cache" / "ascent" / "kernels"))
+
+
+def _compile() -> Path | None:
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if compiler is None:
+        return None
+    source = _SOURCE.read_bytes()
+    key = " ".join([compiler, *_FLAGS, *_NATIVE, sys.platform, platform.machine(), _cpu_flags()])
+    target = _cache_dir() / f"actor_critic_step-{hashlib.sha256(source + key.encode()).hexdigest()[:16]}.so"
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # compile beside the target and rename: another process never loads a half-written library
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        for flags in ([*_FLAGS, *_NATIVE], _FLAGS):  # a compiler without -march=native gets the plain build
+            done = subprocess.run([compiler, *flags, "-o", tmp, str(_SOURCE), "-lm"], capture_output=True, timeout=120)
+            if done.returncode == 0:
+                os.replace(tmp, target)
+                return target
+        return None
+    except (OSError, subprocess.SubprocessError):
+        return None
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        return platform.processor()
+
+
+def _torch_sgemm() -> int | None:
+    """The address of ``sgemm_`` in torch's CPU library (MKL on x86 Linux wheels), if exported."""
+    lib_dir = Path(torch.__file__).parent / "lib"
+    for name in ("libtorch_cpu.so", "libtorch_cpu.dylib"):
+        if (lib_dir / name).exists():
+            try:
+                return ctypes.cast(ctypes.CDLL(str(lib_dir / name)).sgemm_, _P).value
+            except (OSError, AttributeError):
+                return None
+    return None
+
+
+def load() -> tuple[ctypes.CDLL, int | None] | None:
+    """(the compiled library, sgemm's address or None), or None where no kernel can be had."""
+    global _loaded, _failed
+    if os.environ.get("ASCENT_KERNELS", "1") == "0":
+        return None
+    if _loaded is None and not _failed:
+        try:
+            path = _compile()
+            lib = None if path is None else ctypes.CDLL(str(path))
+        except OSError:
+            lib = None
+        if lib is None:
+            _failed = True
+            return None
+        lib.ascent_actor_critic_step.argtypes = [ctypes.POINTER(_StepArgs)]
+        lib.ascent_actor_critic_step.restype = ctypes.c_int
+        lib.ascent_categorical_sample.argtypes = [ctypes.POINTER(_SampleArgs)]
+        lib.ascent_categorical_sample.restype = ctypes.c_int
+        _loaded = (lib, _torch_sgemm())
+    return _loaded
+
+
+def _addresses(tensors: list[torch.Tensor]) -> ctypes.Array:
+    return (_P * len(tensors))(*[t.data_ptr() for t in tensors])
+
+
+class ActorCriticStepKernel:
+    """``__call__`` accumulates into a stacked actor-critic's gradients the gradient of
+    pg + vf_coef * value loss - ent_coef * mean entropy for a Categorical policy, and returns
+    [policy loss, value loss, mean entropy, approx KL, clip fraction] (a float32 tensor).
+
+    ``weights``/``biases``/``grad_*`` are ``StackedActorCritic``'s views: float32, CPU, each
+    layer's two networks contiguous; the output layers are the actor's and the critic's Linear.
+    """
+
+    def __init__(self, weights: list[torch.Tensor], biases: list[torch.Tensor], grad_weights: list[torch.Tensor],
+                 grad_biases: list[torch.Tensor], actor_out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+                 critic_out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+                 activation: type[nn.Module]) -> None:
+        loaded = load()
+        if loaded is None:
+            raise RuntimeError("the compiled kernel is not available (see ascent.kernels.load)")
+        self._fn = loaded[0].ascent_actor_critic_step
+        tensors = [*weights, *biases, *grad_weights, *grad_biases, *actor_out, *critic_out]
+        if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in tensors):
+            raise ValueError("the kernel takes float32 CPU tensors")
+        self._keep = tensors  # the struct holds their addresses
+        self.widths = (ctypes.c_int32 * len(weights))(*[w.shape[1] for w in weights])
+        self._arrays = [_addresses(x) for x in (weights, biases, grad_weights, grad_biases)]
+        args = _StepArgs()
+        args.sgemm = loaded[1]
+        args.obs_dim = weights[0].shape[2]
+        args.num_layers = len(weights)
+        args.num_actions = actor_out[0].shape[0]
+        args.activation = 0 if activation is nn.Tanh else 1
+        args.widths = ctypes.cast(self.widths, _P)
+        args.weights, args.biases, args.grad_weights, args.grad_biases = (ctypes.cast(a, _P) for a in self._arrays)
+        (args.actor_w, args.actor_b, args.grad_actor_w, args.grad_actor_b) = (t.data_ptr() for t in actor_out)
+        (args.critic_w, args.critic_b, args.grad_critic_w, args.grad_critic_b) = (t.data_ptr() for t in critic_out)
+        self._args = args
+        self._ref = ctypes.byref(args)
+
+    def __call__(self, obs: torch.Tensor, actions: torch.Tensor, old_log_probs: torch.Tensor,
+                 advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor, *,
+                 ppo_clip: float | None, clip_vf: float = 0.0, vf_coef: float = 0.5, ent_coef: float = 0.0,
+                 normalize_advantages: bool = False) -> torch.Tensor:
+        """``ppo_clip``: PPO's clipped surrogate with that epsilon; None: -mean(log pi(a|s) A)."""
+        batch = obs.shape[0]
+        if obs.shape[1:] != (self._args.obs_dim,) or batch == 0:
+            raise ValueError(f"obs of shape {tuple(obs.shape)} for a network over {self._args.obs_dim} features")
+        data = [obs.detach().to(torch.float32).contiguous(), actions.detach().to(torch.int64).reshape(batch).contiguous()]
+        data += [x.detach().to(torch.float32).reshape(batch).contiguous()
+                 for x in (old_log_probs, advantages, returns, old_values)]
+        metrics = torch.empty(5)
+        a = self._args
+        a.batch = batch
+        a.policy_loss = 0 if ppo_clip is None else 1
+        a.normalize_advantages = int(normalize_advantages)
+        a.clip, a.clip_vf, a.vf_coef, a.ent_coef = (0.0 if ppo_clip is None else ppo_clip), clip_vf, vf_coef, ent_coef
+        a.obs, a.actions, a.old_log_probs, a.advantages, a.returns, a.old_values = (t.data_ptr() for t in data)
+        a.metrics = metrics.data_ptr()
+        status = self._fn(self._ref)
+        if status == 2:
+            raise ValueError(f"an action outside [0, {a.num_actions}) for a Categorical policy over {a.num_actions} actions")
+        if status != 0:
+            raise MemoryError("the actor-critic kernel could not allocate its scratch memory")
+        return metrics
+
+
+class CategoricalSampleKernel:
+    """``__call__(obs)`` -> (action, log pi(action|s)) of an MLP actor with a Categorical head, one
+    call instead of a dozen tensor ops; the uniforms come from ``torch.rand``, so torch's generator
+    draws the randomness exactly as ``ascent.distributions.sample_categorical`` does."""
+
+    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module]) -> None:
+        loaded = load()
+        if loaded is None:
+            raise RuntimeError("the compiled kernel is not available (see ascent.kernels.load)")
+        self._fn = loaded[0].ascent_categorical_sample
+        self.params = [t for lin in linears for t in (lin.weight, lin.bias)]
+        if any(p is None or p.dtype != torch.float32 or p.device.type != "cpu" for p in self.params):
+            raise ValueError("the kernel takes float32 CPU tensors")
+        self.num_actions = linears[-1].out_features
+        self.obs_dim = linears[0].in_features
+        self._sizes = (ctypes.c_int32 * (len(linears) + 1))(linears[0].in_features, *[x.out_features for x in linears])
+        self._weights = (_P * len(linears))()
+        self._biases = (_P * len(linears))()
+        args = _SampleArgs()
+        args.sgemm = loaded[1]
+        args.num_linear = len(linears)
+        args.activation = 0 if activation is nn.Tanh else 1
+        args.sizes = ctypes.cast(self._sizes, _P)
+        args.weights, args.biases = ctypes.cast(self._weights, _P), ctypes.cast(self._biases, _P)
+        self._args = args
+        self._ref = ctypes.byref(args)
+
+    def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if obs.dim() != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"obs of shape {tuple(obs.shape)} for an actor over {self.obs_dim} features")
+        obs = obs.detach().to(torch.float32).contiguous()
+        # the parameters' current storage: an optimiser may have moved them since the last call
+        for i in range(len(self._weights)):
+            self._weights[i] = self.params[2 * i].data_ptr()
+            self._biases[i] = self.params[2 * i + 1].data_ptr()
+        batch = obs.shape[0]
+        uniforms = torch.rand(batch, self.num_actions)
+        actions = torch.empty(batch, dtype=torch.int64)
+        log_probs = torch.empty(batch)
+        a = self._args
+        a.batch = batch
+        a.obs, a.uniforms, a.actions, a.log_probs = obs.data_ptr(), uniforms.data_ptr(), actions.data_ptr(), log_probs.data_ptr()
+        if self._fn(self._ref) != 0:
+            raise MemoryError("the sampling kernel could not allocate its scratch memory")
+        return actions, log_probs

@@ -1,0 +1,318 @@
+/* One actor-critic loss gradient for a Categorical policy, forward and backward in one call.
+ *
+ * The same arithmetic as ascent/stacked.py (the two MLPs as one stacked network) followed by the
+ * closed-form Categorical head and losses of ascent/distributions.py and ascent/losses.py: on a
+ * CPU, one minibatch of a 2x64 actor-critic costs more in per-op dispatch (about 60 tensor ops of
+ * 1-5 us each) than in arithmetic, so here the matmuls go straight to BLAS and everything between
+ * them is one loop. ascent/kernels/__init__.py compiles this file and tests/test_kernels.py holds
+ * it equal to the tensor code it replaces.
+ *
+ * Layout (all float32, row-major, contiguous): hidden layer l has weights [2][H_l][H_{l-1}] and
+ * biases [2][H_l], row 0 the actor's and row 1 the critic's (H_0 = D, the observation width);
+ * the actor's output layer is Wa [A][H_L], ba [A]; the critic's wc [H_L], bc [1]. Gradients have
+ * the same layout and are accumulated into (+=), as backward() does.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* Fortran BLAS sgemm_ (column-major), taken from the BLAS torch itself links; NULL: loops below. */
+typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, const int *, const float *,
+                         const float *, const int *, const float *, const int *, const float *, float *,
+                         const int *);
+
+/* tanh as the rational function Eigen and XLA use (odd degree-13 numerator, even degree-6
+ * denominator, input clamped to +-7.9988 where it rounds to +-1): a few float ulps from tanhf,
+ * branch-free, so the compiler vectorises the loops that call it. libm's tanhf is a scalar call
+ * costing about as much as the whole rest of the step. */
+static inline float fast_tanh(float x) {
+    const float c = 7.99881172180175781f;
+    const float xc = x < -c ? -c : x > c ? c : x;
+    const float x2 = xc * xc;
+    float p = -2.76076847742355e-16f;
+    p = p * x2 + 2.00018790482477e-13f;
+    p = p * x2 + -8.60467152213735e-11f;
+    p = p * x2 + 5.12229709037114e-08f;
+    p = p * x2 + 1.48572235717979e-05f;
+    p = p * x2 + 6.37261928875436e-04f;
+    p = p * x2 + 4.89352455891786e-03f;
+    p = p * xc;
+    float q = 1.19825839466702e-06f;
+    q = q * x2 + 1.18534705686654e-04f;
+    q = q * x2 + 2.26843463243900e-03f;
+    q = q * x2 + 4.89352518554385e-03f;
+    const float t = p / q;
+    /* below 4e-4 the rational form loses relative precision; tanh(x) = x there to float precision */
+    return (x < 0.0004f && x > -0.0004f) ? x : t;
+}
+
+/* Row-major C[M][N] = alpha op(A)[M][K] op(B)[K][N] + beta C. A row-major matrix is its own
+ * transpose in column-major order, so C^T = op(B)^T op(A)^T is one column-major call with the
+ * operands swapped and the transpose flags unchanged. */
+static void gemm(sgemm_fn sgemm, int ta, int tb, int M, int N, int K, float alpha, const float *A, int lda,
+                 const float *B, int ldb, float beta, float *C, int ldc) {
+    if (M == 0 || N == 0) return;
+    if (sgemm) {
+        const char ca = ta ? 'T' : 'N', cb = tb ? 'T' : 'N';
+        sgemm(&cb, &ca, &N, &M, &K, &alpha, B, &ldb, A, &lda, &beta, C, &ldc);
+        return;
+    }
+    for (int i = 0; i < M; i++) {
+        float *c = C + (size_t)i * ldc;
+        for (int j = 0; j < N; j++) c[j] = beta == 0.0f ? 0.0f : beta * c[j];
+        for (int k = 0; k < K; k++) {
+            const float a = alpha * (ta ? A[(size_t)k * lda + i] : A[(size_t)i * lda + k]);
+            if (tb) {
+                for (int j = 0; j < N; j++) c[j] += a * B[(size_t)j * ldb + k];
+            } else {
+                const float *b = B + (size_t)k * ldb;
+                for (int j = 0; j < N; j++) c[j] += a * b[j];
+            }
+        }
+    }
+}
+
+/* Everything one call needs; ascent/kernels/__init__.py fills the same struct with ctypes. */
+typedef struct {
+    sgemm_fn sgemm;
+    int32_t batch, obs_dim, num_layers, num_actions, activation; /* activation: 0 tanh, 1 relu */
+    int32_t policy_loss;                                         /* 0 -mean(logp A), 1 PPO clipped */
+    int32_t normalize_advantages;
+    const int32_t *widths;                                       /* [num_layers] hidden widths */
+    const float *const *weights;                                 /* [num_layers] stacked [2][H][H_in] */
+    const float *const *biases;                                  /* [num_layers] stacked [2][H] */
+    float *const *grad_weights;
+    float *const *grad_biases;
+    const float *actor_w, *actor_b, *critic_w, *critic_b;
+    float *grad_actor_w, *grad_actor_b, *grad_critic_w, *grad_critic_b;
+    const float *obs;        /* [B][D] */
+    const int64_t *actions;  /* [B] */
+    const float *old_log_probs, *advantages, *returns, *old_values; /* [B] */
+    float clip, clip_vf, vf_coef, ent_coef;
+    float *metrics; /* out: policy loss, value loss, mean entropy, approx KL, clip fraction */
+} step_args;
+
+/* 0: done; 1: out of memory; 2: an action outside [0, num_actions). */
+int ascent_actor_critic_step(const step_args *a) {
+    const int B = a->batch, D = a->obs_dim, L = a->num_layers, A = a->num_actions;
+    const int HL = a->widths[L - 1];
+    int Hmax = D;
+    size_t hidden_size = 0;
+    for (int l = 0; l < L; l++) {
+        if (a->widths[l] > Hmax) Hmax = a->widths[l];
+        hidden_size += (size_t)2 * B * a->widths[l];
+    }
+    /* activations of every hidden layer, then the head's and the backward pass's scratch */
+    float *mem = malloc(sizeof(float) * (hidden_size + (size_t)4 * B * Hmax + (size_t)2 * B * A + 3 * (size_t)B));
+    if (!mem) return 1;
+    float **hidden = malloc(sizeof(float *) * L);
+    if (!hidden) { free(mem); return 1; }
+    float *p = mem;
+    for (int l = 0; l < L; l++) { hidden[l] = p; p += (size_t)2 * B * a->widths[l]; }
+    float *g_h = p; p += (size_t)2 * B * Hmax;
+    float *g_prev = p; p += (size_t)2 * B * Hmax;
+    float *logits = p; p += (size_t)B * A;
+    float *g_logits = p; p += (size_t)B * A;
+    float *value = p; p += B;
+    float *g_value = p; p += B;
+    float *adv = p;
+
+    /* forward: z = h W^T + b, h = act(z), for the actor (k = 0) and the critic (k = 1) */
+    for (int l = 0; l < L; l++) {
+        const int H = a->widths[l], Hin = l ? a->widths[l - 1] : D;
+        for (int k = 0; k < 2; k++) {
+            const float *in = l ? hidden[l - 1] + (size_t)k * B * Hin : a->obs;
+            float *h = hidden[l] + (size_t)k * B * H;
+            const float *bias = a->biases[l] + (size_t)k * H;
+            gemm(a->sgemm, 0, 1, B, H, Hin, 1.0f, in, Hin, a->weights[l] + (size_t)k * H * Hin, Hin, 0.0f, h, H);
+            for (int i = 0; i < B; i++) {
+                float *row = h + (size_t)i * H;
+                if (a->activation == 0)
+                    for (int j = 0; j < H; j++) row[j] = fast_tanh(row[j] + bias[j]);
+                else
+                    for (int j = 0; j < H; j++) { const float z = row[j] + bias[j]; row[j] = z > 0.0f ? z : 0.0f; }
+            }
+        }
+    }
+    const float *top_actor = hidden[L - 1], *top_critic = hidden[L - 1] + (size_t)B * HL;
+    gemm(a->sgemm, 0, 1, B, A, HL, 1.0f, top_actor, HL, a->actor_w, HL, 0.0f, logits, A);
+    for (int i = 0; i < B; i++) {
+        double v = a->critic_b[0];
+        for (int j = 0; j < HL; j++) v += (double)top_critic[(size_t)i * HL + j] * a->critic_w[j];
+        value[i] = (float)v;
+    }
+
+    /* advantages, standardised over this minibatch as ascent.algos.common.normalize does */
+    double mean = 0.0, var = 0.0;
+    for (int i = 0; i < B; i++) mean += a->advantages[i];
+    mean /= B;
+    for (int i = 0; i < B; i++) { const double d = a->advantages[i] - mean; var += d * d; }
+    const double scale = !a->normalize_advantages ? 1.0 : B < 2 ? 1.0 : 1.0 / (sqrt(var / (B - 1)) + 1e-8);
+    for (int i = 0; i < B; i++)
+        adv[i] = a->normalize_advantages ? (float)((a->advantages[i] - mean) * scale) : a->advantages[i];
+
+    /* Categorical head and losses, per sample: the closed forms of ascent/losses.py */
+    double sum_pg = 0.0, sum_vf = 0.0, sum_ent = 0.0, sum_kl = 0.0, sum_clipped = 0.0;
+    const float inv_b = 1.0f / (float)B, g_ent = -a->ent_coef / (float)B;
+    for (int i = 0; i < B; i++) {
+        const float *l_i = logits + (size_t)i * A;
+        float *g_i = g_logits + (size_t)i * A;
+        float m = l_i[0];
+        for (int j = 1; j < A; j++) m = l_i[j] > m ? l_i[j] : m;
+        double s = 0.0;
+        for (int j = 0; j < A; j++) s += exp((double)(l_i[j] - m));
+        const float lse = m + (float)log(s);
+        const int64_t act = a->actions[i];
+        if (act < 0 || act >= A) { free(hidden); free(mem); return 2; }
+        float entropy = 0.0f;
+        for (int j = 0; j < A; j++) {
+            const float logp_j = l_i[j] - lse;
+            const float p_j = expf(logp_j);
+            g_i[j] = p_j;  /* the probabilities, for now */
+            entropy -= p_j * logp_j;
+        }
+        const float log_prob = l_i[act] - lse;
+        float g_log_prob;
+        if (a->policy_loss == 1) {
+            const float log_ratio = log_prob - a->old_log_probs[i];
+            const float ratio = expf(log_ratio);
+            const float lo = 1.0f - a->clip, hi = 1.0f + a->clip;
+            const float clipped_ratio = ratio < lo ? lo : ratio > hi ? hi : ratio;
+            const float unclipped = ratio * adv[i], clipped = clipped_ratio * adv[i];
+            /* the min passes r A on where it takes the unclipped term (or the two are equal) */
+            const int live = unclipped <= clipped || clipped_ratio == ratio;
+            g_log_prob = live ? unclipped * -inv_b : 0.0f;
+            sum_pg -= unclipped < clipped ? unclipped : clipped;
+            sum_kl += (ratio - 1.0f) - log_ratio;
+            sum_clipped += fabsf(ratio - 1.0f) > a->clip;
+        } else {
+            g_log_prob = -adv[i] * inv_b;
+            sum_pg -= log_prob * adv[i];
+        }
+        sum_ent += entropy;
+        /* d log p_a / d l_j = [j = a] - p_j; d H / d l_j = -p_j (log p_j + H) */
+        for (int j = 0; j < A; j++) {
+            const float p_j = g_i[j];
+            float g = g_log_prob * ((j == act) - p_j);
+            if (g_ent != 0.0f) g += g_ent * -p_j * ((l_i[j] - lse) + entropy);
+            g_i[j] = g;
+        }
+        /* value loss: squared error, or PPO's pessimistic clipped variant */
+        const float err = value[i] - a->returns[i];
+        float g_v;
+        if (a->clip_vf > 0.0f) {
+            const float delta = value[i] - a->old_values[i];
+            const float d = delta < -a->clip_vf ? -a->clip_vf : delta > a->clip_vf ? a->clip_vf : delta;
+            const float err_clipped = a->old_values[i] + d - a->returns[i];
+            const float sq = err * err, sq_clipped = err_clipped * err_clipped;
+            const float g_clipped = fabsf(delta) <= a->clip_vf ? err_clipped : 0.0f;
+            g_v = sq > sq_clipped ? err : sq < sq_clipped ? g_clipped : 0.5f * (err + g_clipped);
+            sum_vf += sq > sq_clipped ? sq : sq_clipped;
+        } else {
+            g_v = err;
+            sum_vf += err * err;
+        }
+        g_value[i] = a->vf_coef * g_v * (2.0f * inv_b);
+    }
+    a->metrics[0] = (float)(sum_pg / B);
+    a->metrics[1] = (float)(sum_vf / B);
+    a->metrics[2] = (float)(sum_ent / B);
+    a->metrics[3] = (float)(sum_kl / B);
+    a->metrics[4] = (float)(sum_clipped / B);
+
+    /* backward through the output layers */
+    gemm(a->sgemm, 1, 0, A, HL, B, 1.0f, g_logits, A, top_actor, HL, 1.0f, a->grad_actor_w, HL);
+    gemm(a->sgemm, 1, 0, 1, HL, B, 1.0f, g_value, 1, top_critic, HL, 1.0f, a->grad_critic_w, HL);
+    double gb_c = 0.0;
+    for (int i = 0; i < B; i++) {
+        gb_c += g_value[i];
+        for (int j = 0; j < A; j++) a->grad_actor_b[j] += g_logits[(size_t)i * A + j];
+    }
+    a->grad_critic_b[0] += (float)gb_c;
+    gemm(a->sgemm, 0, 0, B, HL, A, 1.0f, g_logits, A, a->actor_w, HL, 0.0f, g_h, HL);
+    for (int i = 0; i < B; i++)
+        for (int j = 0; j < HL; j++) g_h[(size_t)(B + i) * HL + j] = g_value[i] * a->critic_w[j];
+
+    /* and through the hidden layers: g_z = g_h act'(z), dW += g_z^T h_in, db += sum g_z, g_h = g_z W */
+    for (int l = L - 1; l >= 0; l--) {
+        const int H = a->widths[l], Hin = l ? a->widths[l - 1] : D;
+        const float *h = hidden[l];
+        for (size_t e = 0; e < (size_t)2 * B * H; e++)
+            g_h[e] *= a->activation == 0 ? 1.0f - h[e] * h[e] : (h[e] > 0.0f ? 1.0f : 0.0f);
+        for (int k = 0; k < 2; k++) {
+            const float *g_z = g_h + (size_t)k * B * H;
+            const float *in = l ? hidden[l - 1] + (size_t)k * B * Hin : a->obs;
+            gemm(a->sgemm, 1, 0, H, Hin, B, 1.0f, g_z, H, in, Hin, 1.0f, a->grad_weights[l] + (size_t)k * H * Hin, Hin);
+            float *gb = a->grad_biases[l] + (size_t)k * H;
+            for (int i = 0; i < B; i++)
+                for (int j = 0; j < H; j++) gb[j] += g_z[(size_t)i * H + j];
+            if (l)
+                gemm(a->sgemm, 0, 0, B, Hin, H, 1.0f, g_z, H, a->weights[l] + (size_t)k * H * Hin, Hin, 0.0f,
+                     g_prev + (size_t)k * B * Hin, Hin);
+        }
+        float *t = g_h; g_h = g_prev; g_prev = t;
+    }
+    free(hidden);
+    free(mem);
+    return 0;
+}
+
+/* The collector's per-step call: the actor MLP's forward pass on a few observations and a
+ * Categorical sample by the Gumbel-max trick, from uniforms torch drew (so torch's generator,
+ * seeding and all, still decides every action), as ascent.distributions.sample_categorical. */
+typedef struct {
+    sgemm_fn sgemm;
+    int32_t batch, num_linear, activation;
+    const int32_t *sizes;             /* [num_linear + 1]: input width, hidden widths, actions */
+    const float *const *weights;      /* [num_linear] each [sizes[l + 1]][sizes[l]] */
+    const float *const *biases;       /* [num_linear] */
+    const float *obs;                 /* [B][sizes[0]] */
+    const float *uniforms;            /* [B][actions], in [0, 1) */
+    int64_t *actions;                 /* out [B] */
+    float *log_probs;                 /* out [B] */
+} sample_args;
+
+int ascent_categorical_sample(const sample_args *a) {
+    const int B = a->batch, L = a->num_linear, A = a->sizes[L];
+    int wmax = 0;
+    for (int l = 1; l <= L; l++) wmax = a->sizes[l] > wmax ? a->sizes[l] : wmax;
+    float *mem = malloc(sizeof(float) * (size_t)2 * B * wmax);
+    if (!mem) return 1;
+    float *cur = mem, *next = mem + (size_t)B * wmax;
+    const float *in = a->obs;
+    for (int l = 0; l < L; l++) {
+        const int n_in = a->sizes[l], n_out = a->sizes[l + 1];
+        gemm(a->sgemm, 0, 1, B, n_out, n_in, 1.0f, in, n_in, a->weights[l], n_in, 0.0f, cur, n_out);
+        const float *bias = a->biases[l];
+        for (int i = 0; i < B; i++) {
+            float *row = cur + (size_t)i * n_out;
+            for (int j = 0; j < n_out; j++) {
+                const float z = row[j] + bias[j];
+                row[j] = l == L - 1 ? z : a->activation == 0 ? fast_tanh(z) : (z > 0.0f ? z : 0.0f);
+            }
+        }
+        in = cur;
+        float *t = cur; cur = next; next = t;
+    }
+    const float tiny = 1.17549435e-38f; /* torch.finfo(float32).tiny, the uniforms' floor */
+    for (int i = 0; i < B; i++) {
+        const float *l_i = in + (size_t)i * A, *u_i = a->uniforms + (size_t)i * A;
+        float m = l_i[0];
+        for (int j = 1; j < A; j++) m = l_i[j] > m ? l_i[j] : m;
+        double s = 0.0;
+        for (int j = 0; j < A; j++) s += exp((double)(l_i[j] - m));
+        const float lse = m + (float)log(s);
+        int best = 0;
+        float best_score = 0.0f;
+        for (int j = 0; j < A; j++) {
+            const float u = u_i[j] < tiny ? tiny : u_i[j];
+            const float score = (l_i[j] - lse) - logf(-logf(u));
+            if (j == 0 || score > best_score) { best = j; best_score = score; }
+        }
+        a->actions[i] = best;
+        a->log_probs[i] = l_i[best] - lse;
+    }
+    free(mem);
+    return 0;
+}

@@ -1,0 +1,188 @@
+"""The compiled minibatch gradient equals autograd through the readable losses and networks, and
+everything it does not cover falls back to the tensor code."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+import ascent.kernels as kernels
+from ascent.algos import ppo
+from ascent.algos.common import Batch, adam
+from ascent.config import PPOConfig
+from ascent.distributions import ActionSpec, sample_categorical
+from ascent.losses import approx_kl, clipped_surrogate_loss, policy_gradient_loss, value_loss
+from ascent.policy import ActorCritic
+
+B = 96
+
+
+def _data(policy: ActorCritic, n_actions: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(B, policy.obs_dim, generator=g)
+    actions = torch.randint(0, n_actions, (B,), generator=g)
+    with torch.no_grad():
+        log_probs, _, values = policy.evaluate_actions(obs, actions)
+    assert values is not None
+    old_log_probs = log_probs + 0.3 * torch.randn(B, generator=g)  # ratios leave the clip range
+    old_values = values + 0.2 * torch.randn(B, generator=g)
+    return obs, actions, old_log_probs, torch.randn(B, generator=g), torch.randn(B, generator=g), old_values
+
+
+def _reference(policy: ActorCritic, data: tuple[torch.Tensor, ...], ppo_clip: float | None, clip_vf: float,
+               vf_coef: float, ent_coef: float, normalize: bool) -> tuple[list[torch.Tensor], list[float]]:
+    obs, actions, old_log_probs, adv, returns, old_values = data
+    ref = copy.deepcopy(policy)
+    if normalize:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    log_probs, entropy, values = ref.evaluate_actions(obs, actions)
+    assert values is not None
+    if ppo_clip is None:
+        pg, kl, clipped = policy_gradient_loss(log_probs, adv), torch.tensor(0.0), torch.tensor(0.0)
+    else:
+        pg, ratio = clipped_surrogate_loss(log_probs, old_log_probs, adv, ppo_clip)
+        kl = approx_kl(log_probs - old_log_probs)
+        clipped = ((ratio - 1).abs() > ppo_clip).float().mean()
+    vf = value_loss(values, returns, old_values, clip_vf)
+    (pg + vf_coef * vf - ent_coef * entropy.mean()).backward()
+    pg, vf, entropy = pg.detach(), vf.detach(), entropy.detach()
+    grads = [p.grad for p in ref.stacked_parameters()]
+    assert all(g is not None for g in grads)
+    return grads, [float(pg), float(vf), float(entropy.mean()), float(kl), float(clipped)]  # type: ignore[misc]
+
+
+CASES = [  # (hidden, activation, actions, ppo clip, value clip, vf_coef, ent_coef, normalise)
+    ((64, 64), "tanh", 2, 0.2, 0.0, 0.5, 0.0, True),
+    ((64, 64), "tanh", 3, 0.1, 0.3, 1.0, 0.01, True),
+    ((32,), "relu", 4, 0.2, 0.0, 0.5, 0.05, False),
+    ((16, 24, 8), "tanh", 2, None, 0.0, 0.25, 0.01, False),
+    ((64, 64), "relu", 2, None, 0.0, 0.5, 0.0, True),
+]
+
+
+@pytest.mark.parametrize(("hidden", "activation", "n", "clip", "clip_vf", "vf_coef", "ent_coef", "normalize"), CASES)
+def test_kernel_gradient_and_metrics_equal_autograd(hidden: tuple[int, ...], activation: str, n: int,
+                                                     clip: float | None, clip_vf: float, vf_coef: float,
+                                                     ent_coef: float, normalize: bool) -> None:
+    torch.manual_seed(1)
+    policy = ActorCritic(5, ActionSpec("discrete", n), hidden=hidden, activation=activation)
+    with torch.no_grad():  # the init's 0.01 output gain makes the actor's gradients tiny: widen them
+        policy.actor[-1].weight.mul_(30)
+    data = _data(policy, n)
+    want, want_metrics = _reference(policy, data, clip, clip_vf, vf_coef, ent_coef, normalize)
+    opt = adam(policy.stacked_parameters(), lr=1e-3)
+    kernel = policy.step_kernel()
+    assert kernel is not None
+    opt.zero_grad()
+    metrics = kernel(*data, ppo_clip=clip, clip_vf=clip_vf, vf_coef=vf_coef, ent_coef=ent_coef,
+                     normalize_advantages=normalize)
+    for p, g in zip(policy.stacked_parameters(), want):
+        assert p.grad is not None
+        assert torch.allclose(p.grad, g, rtol=1e-4, atol=1e-6 * float(g.abs().max())), p.shape
+    assert metrics.tolist() == pytest.approx(want_metrics, rel=1e-5, abs=1e-6)
+
+
+def test_kernel_accumulates_into_existing_gradients() -> None:
+    torch.manual_seed(2)
+    policy = ActorCritic(4, ActionSpec("discrete", 2))
+    opt = adam(policy.stacked_parameters(), lr=1e-3)
+    kernel = policy.step_kernel()
+    assert kernel is not None
+    data = _data(policy, 2)
+    opt.zero_grad()
+    kernel(*data, ppo_clip=0.2)
+    once = [p.grad.clone() for p in policy.stacked_parameters()]  # type: ignore[union-attr]
+    kernel(*data, ppo_clip=0.2)
+    for p, g in zip(policy.stacked_parameters(), once):
+        assert torch.allclose(p.grad, 2 * g)  # type: ignore[arg-type]
+
+
+def test_kernel_refuses_an_action_out_of_range() -> None:
+    policy = ActorCritic(4, ActionSpec("discrete", 2))
+    adam(policy.stacked_parameters(), lr=1e-3)
+    kernel = policy.step_kernel()
+    assert kernel is not None
+    obs, actions, *rest = _data(policy, 2)
+    actions[7] = 2
+    with pytest.raises(ValueError, match=r"outside \[0, 2\)"):
+        kernel(obs, actions, *rest, ppo_clip=0.2)
+
+
+def test_what_the_kernel_does_not_cover_takes_the_tensor_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    box = ActorCritic(4, ActionSpec("box", shape=(1,), low=[-1.0], high=[1.0]))
+    adam(box.stacked_parameters(), lr=1e-3)
+    assert box.step_kernel() is None  # a Gaussian head
+    unstacked = ActorCritic(4, ActionSpec("discrete", 2))
+    torch.optim.Adam(unstacked.parameters())
+    assert unstacked.step_kernel() is None  # not in a flat buffer: no stacked network
+    elu = ActorCritic(4, ActionSpec("discrete", 2), activation="elu")
+    adam(elu.stacked_parameters(), lr=1e-3)
+    assert elu.step_kernel() is None
+    wide = ActorCritic(4, ActionSpec("discrete", 2)).double()
+    adam(wide.stacked_parameters(), lr=1e-3)
+    assert wide.step_kernel() is None  # float64
+    monkeypatch.setenv("ASCENT_KERNELS", "0")
+    policy = ActorCritic(4, ActionSpec("discrete", 2))
+    adam(policy.stacked_parameters(), lr=1e-3)
+    assert policy.step_kernel() is None
+
+
+def test_no_compiler_means_no_kernel_and_training_still_runs(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    monkeypatch.setattr(kernels, "_loaded", None)
+    monkeypatch.setattr(kernels, "_failed", False)
+    monkeypatch.setenv("ASCENT_KERNEL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+    assert kernels.load() is None
+    assert not list((tmp_path / "cache").glob("*"))  # no half-written library left behind
+    policy = ActorCritic(4, ActionSpec("discrete", 2))
+    cfg = PPOConfig(env_id="CartPole-v1", epochs=1)
+    opts = ppo.make_optimizers(policy, cfg)
+    assert policy.step_kernel() is None
+    obs, actions, log_probs, adv, returns, values = _data(policy, 2)
+    metrics = ppo.update(policy, opts, Batch(obs, actions, log_probs, adv, returns, values), cfg, progress=0.0)
+    assert metrics["train/minibatch_steps"] == -(-B // cfg.minibatch_size)  # every minibatch stepped
+
+
+def test_compiled_library_is_cached(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    monkeypatch.setenv("ASCENT_KERNEL_CACHE", str(tmp_path))
+    first = kernels._compile()
+    assert first is not None and first.parent == tmp_path
+    stamp = first.stat().st_mtime_ns
+    assert kernels._compile() == first and first.stat().st_mtime_ns == stamp  # not rebuilt
+
+
+@pytest.mark.parametrize(("hidden", "activation", "n"), [((64, 64), "tanh", 2), ((32,), "relu", 5)])
+def test_kernel_sample_draws_what_sample_categorical_draws(hidden: tuple[int, ...], activation: str, n: int) -> None:
+    torch.manual_seed(3)
+    policy = ActorCritic(4, ActionSpec("discrete", n), hidden=hidden, activation=activation)
+    with torch.no_grad():
+        policy.actor[-1].weight.mul_(100)  # confident logits, so the draws differ from uniform
+    assert policy._sample_kernel() is not None
+    obs = torch.randn(500, 4)
+    with torch.no_grad():
+        torch.manual_seed(11)
+        actions, log_probs = policy.sample(obs)
+        torch.manual_seed(11)
+        want_actions, want_log_probs = sample_categorical(policy.actor(obs))
+    assert torch.equal(actions, want_actions)  # the same uniforms pick the same actions
+    assert torch.allclose(log_probs, want_log_probs, atol=1e-5)
+    assert len(set(actions.tolist())) > 1
+
+
+def test_sample_with_gradients_or_off_the_kernel_takes_the_tensor_path() -> None:
+    policy = ActorCritic(4, ActionSpec("discrete", 2))
+    obs = torch.randn(8, 4)
+    _, log_probs = policy.sample(obs)  # gradients on: the kernel's outputs would have none
+    assert log_probs.requires_grad
+    assert ActorCritic(4, ActionSpec("discrete", 2), activation="elu")._sample_kernel() is None
+    assert ActorCritic(4, ActionSpec("box", shape=(1,), low=[-1.0], high=[1.0]))._sample_kernel() is None
+    with torch.no_grad():
+        policy.sample(obs)
+    assert policy._sampler
+    assert copy.deepcopy(policy)._sampler is None  # copies build their own
+    policy.double()
+    with torch.no_grad():
+        _, log_probs = policy.sample(obs.double())  # float64 parameters: the tensor path
+    assert log_probs.dtype == torch.float64
