@@ -110,10 +110,13 @@ class RunningNorm(nn.Module):
         self.register_buffer("var", torch.ones(tuple(shape), dtype=torch.float64))
         self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
 
-    @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
-        if not self.enabled:
-            return
+        # checked before entering no_grad, whose context costs more than a disabled update
+        if self.enabled:
+            with torch.no_grad():
+                self._update(x)
+
+    def _update(self, x: torch.Tensor) -> None:
         x = x.reshape(-1, *self.mean.shape).to(torch.float64)
         n = x.shape[0]
         batch_mean = x.mean(0)

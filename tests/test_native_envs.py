@@ -32,6 +32,33 @@ def test_dynamics_equal_gymnasium_from_the_same_states():
             assert bool(term[i]) == terminated and reward == 1.0
 
 
+def test_compiled_step_equals_gymnasium_bit_for_bit():
+    from ascent.kernels import cartpole_step
+
+    assert cartpole_step() is not None  # CPU CartPole steps through the kernel
+    rng = np.random.default_rng(1)
+    ref = gym.make("CartPole-v1").unwrapped
+    states = rng.uniform(-1, 1, (4000, 4)) * np.array([2.6, 3.0, 0.25, 3.0])
+    actions = rng.integers(0, 2, 4000)
+    env = CartPoleTorch(4000)
+    env.reset(seed=0)
+    env.state = states.copy()
+    step = env.step(torch.from_numpy(actions))
+    for i in range(4000):
+        ref.state = states[i].copy()
+        ref.steps_beyond_terminated = None
+        obs, _, terminated, _, _ = ref.step(int(actions[i]))
+        np.testing.assert_array_equal(step.next_obs[i].numpy(), obs)
+        assert bool(step.terminated[i]) == terminated and not bool(step.truncated[i])
+        if not terminated:  # (a terminated env was reset in the same step)
+            np.testing.assert_array_equal(env.state[i], ref.state)  # libm's sin and cos, as math's
+            np.testing.assert_array_equal(step.obs[i].numpy(), obs)
+        else:
+            assert float(step.obs[i].abs().max()) <= 0.05
+    assert 0 < int(step.terminated.sum()) < 4000
+    assert torch.equal(step.reward, torch.ones(4000))
+
+
 def test_time_limit_and_same_step_autoreset_with_final_observation():
     env = CartPoleTorch(3)
     env.reset(seed=0)

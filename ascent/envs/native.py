@@ -22,6 +22,7 @@ import torch
 from ascent.distributions import ActionSpec
 from ascent.envs import Step
 from ascent.errors import AscentError
+from ascent.kernels import cartpole_step
 
 __all__ = ["CartPoleTorch", "PendulumTorch", "make_native", "NATIVE_ENVS"]
 
@@ -133,6 +134,11 @@ class CartPoleTorch(_NativeEnv):
     state_dim = 4
     reset_high = (0.05, 0.05, 0.05, 0.05)
     default_max_steps = 500
+    _kernel: Any = None  # the compiled step (ascent.kernels), looked up on the first step
+    _bound: Any = None  # (state, steps, their addresses) as last handed to the kernel
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in ("_kernel", "_bound")}
 
     gravity = 9.8
     masscart = 1.0
@@ -161,6 +167,37 @@ class CartPoleTorch(_NativeEnv):
                         theta + self.tau * theta_dot, theta_dot + self.tau * thetaacc), -1)
         terminated = (xp.abs(new[:, 0]) > self.x_threshold) | (xp.abs(new[:, 2]) > self.theta_threshold)
         return new, xp.ones_like(x), terminated
+
+    def step(self, actions: torch.Tensor) -> Step:
+        if self._kernel is None:
+            self._kernel = (cartpole_step() if self.on_cpu else None) or False  # False: none to be had
+        kernel = self._kernel
+        if not kernel:
+            return super().step(actions)
+        # the same step in one compiled call (ascent.kernels), in place on the state: on a few envs
+        # the NumPy version's thirty array ops cost more than the collector's policy
+        n = self.num_envs
+        acts = actions.to("cpu", torch.int64).contiguous()
+        next_obs = torch.empty(n, 4)
+        terminated = torch.empty(n, dtype=torch.bool)
+        truncated = torch.empty(n, dtype=torch.bool)
+        if acts.numel() != n:
+            raise ValueError(f"{acts.numel()} actions for {n} envs")
+        if self._bound is None or self._bound[0] is not self.state or self._bound[1] is not self.steps:
+            # the kernel writes through raw pointers: the arrays must be what it reads them as
+            self.state = np.ascontiguousarray(self.state, dtype=np.float64)
+            self.steps = np.ascontiguousarray(self.steps, dtype=np.int64)
+            self._bound = (self.state, self.steps, self.state.ctypes.data, self.steps.ctypes.data)
+        done = kernel(n, self._bound[2], acts.data_ptr(), self._bound[3], self.max_episode_steps,
+                      next_obs.data_ptr(), terminated.data_ptr(), truncated.data_ptr())
+        obs = next_obs
+        if done:
+            ended = (terminated | truncated).numpy()
+            self.state[ended] = self._draw(done)
+            self.steps[ended] = 0
+            obs = next_obs.clone()
+            obs[torch.from_numpy(ended)] = torch.from_numpy(self.state[ended].astype(np.float32))
+        return Step(obs=obs, next_obs=next_obs, reward=torch.ones(n), terminated=terminated, truncated=truncated)
 
 
 class PendulumTorch(_NativeEnv):

@@ -1,4 +1,5 @@
-"""Compiled CPU kernels: one actor-critic minibatch gradient (``actor_critic_step.c``) in one call.
+"""Compiled CPU kernels (``actor_critic_step.c``): an actor-critic's whole minibatch gradient, the
+collector's Categorical sample, and CartPole-v1's step, each in one call.
 
 The C source is compiled on first use with the system's C compiler into a per-user cache
 (``$ASCENT_KERNEL_CACHE``, default ``~/.cache/ascent/kernels``) and loaded with ctypes; its
@@ -20,14 +21,16 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
 
-__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel"]
+__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "cartpole_step"]
 
 _SOURCE = Path(__file__).with_name("actor_critic_step.c")
-_FLAGS = ["-O3", "-shared", "-fPIC"]
+# no fused multiply-adds: the CartPole step must round as Gymnasium's Python floats do
+_FLAGS = ["-O3", "-shared", "-fPIC", "-ffp-contract=off"]
 # tuned for this CPU (AVX2/AVX-512 for the elementwise loops), so the cache is keyed by the CPU too
 _NATIVE = ["-march=native"]
 _P = ctypes.c_void_p
@@ -131,8 +134,26 @@ def load() -> tuple[ctypes.CDLL, int | None] | None:
         lib.ascent_actor_critic_step.restype = ctypes.c_int
         lib.ascent_categorical_sample.argtypes = [ctypes.POINTER(_SampleArgs)]
         lib.ascent_categorical_sample.restype = ctypes.c_int
+        lib.ascent_cartpole_step.argtypes = [ctypes.c_int, _P, _P, _P, ctypes.c_int64, _P, _P, _P]
+        lib.ascent_cartpole_step.restype = ctypes.c_int
         _loaded = (lib, _torch_sgemm())
     return _loaded
+
+
+def cartpole_step() -> Any | None:
+    """``fn(n, state, actions, steps, max_steps, next_obs, terminated, truncated) -> number done``,
+    CartPole-v1's step over raw buffers (see actor_critic_step.c), or None without the library."""
+    loaded = load()
+    return None if loaded is None else loaded[0].ascent_cartpole_step
+
+
+def _as(t: torch.Tensor, dtype: torch.dtype, numel: int) -> torch.Tensor:
+    """``t`` as a contiguous CPU tensor of ``dtype`` whose memory the kernel may read."""
+    if t.numel() != numel:
+        raise ValueError(f"a tensor of shape {tuple(t.shape)} where the kernel expects {numel} elements")
+    if t.dtype is not dtype or t.device.type != "cpu" or not t.is_contiguous():
+        t = t.to("cpu", dtype).contiguous()
+    return t
 
 
 def _addresses(tensors: list[torch.Tensor]) -> ctypes.Array:
@@ -183,16 +204,18 @@ class ActorCriticStepKernel:
         batch = obs.shape[0]
         if obs.shape[1:] != (self._args.obs_dim,) or batch == 0:
             raise ValueError(f"obs of shape {tuple(obs.shape)} for a network over {self._args.obs_dim} features")
-        data = [obs.detach().to(torch.float32).contiguous(), actions.detach().to(torch.int64).reshape(batch).contiguous()]
-        data += [x.detach().to(torch.float32).reshape(batch).contiguous()
-                 for x in (old_log_probs, advantages, returns, old_values)]
+        # the minibatch's tensors as the kernel reads them (copied only when they are not already)
+        data = (_as(obs, torch.float32, obs.numel()), _as(actions, torch.int64, batch),
+                _as(old_log_probs, torch.float32, batch), _as(advantages, torch.float32, batch),
+                _as(returns, torch.float32, batch), _as(old_values, torch.float32, batch))
         metrics = torch.empty(5)
         a = self._args
         a.batch = batch
         a.policy_loss = 0 if ppo_clip is None else 1
-        a.normalize_advantages = int(normalize_advantages)
-        a.clip, a.clip_vf, a.vf_coef, a.ent_coef = (0.0 if ppo_clip is None else ppo_clip), clip_vf, vf_coef, ent_coef
-        a.obs, a.actions, a.old_log_probs, a.advantages, a.returns, a.old_values = (t.data_ptr() for t in data)
+        a.normalize_advantages = normalize_advantages
+        a.clip = 0.0 if ppo_clip is None else ppo_clip
+        a.clip_vf, a.vf_coef, a.ent_coef = clip_vf, vf_coef, ent_coef
+        a.obs, a.actions, a.old_log_probs, a.advantages, a.returns, a.old_values = [t.data_ptr() for t in data]
         a.metrics = metrics.data_ptr()
         status = self._fn(self._ref)
         if status == 2:

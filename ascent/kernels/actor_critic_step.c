@@ -12,6 +12,7 @@
  * the actor's output layer is Wa [A][H_L], ba [A]; the critic's wc [H_L], bc [1]. Gradients have
  * the same layout and are accumulated into (+=), as backward() does.
  */
+#define _USE_MATH_DEFINES
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -315,4 +316,37 @@ int ascent_categorical_sample(const sample_args *a) {
     }
     free(mem);
     return 0;
+}
+
+/* One step of n CartPole-v1 envs, in place: Gymnasium's Euler step operation for operation in
+ * double (libm's sin and cos, as Gymnasium's math.sin and math.cos; built with
+ * -ffp-contract=off, so no multiply-add is fused and every rounding is Python's), its
+ * termination test, and the time limit. Writes the float32 observation that followed each
+ * action; returns how many envs are done (the caller resets those). */
+int ascent_cartpole_step(int n, double *state, const int64_t *actions, int64_t *steps, int64_t max_steps,
+                         float *next_obs, uint8_t *terminated, uint8_t *truncated) {
+    const double gravity = 9.8, masspole = 0.1, total_mass = 0.1 + 1.0, length = 0.5;
+    const double polemass_length = 0.1 * 0.5, force_mag = 10.0, tau = 0.02;
+    const double theta_threshold = 12 * 2 * M_PI / 360, x_threshold = 2.4;
+    int done = 0;
+    for (int i = 0; i < n; i++) {
+        double *s = state + (size_t)4 * i;
+        const double x = s[0], x_dot = s[1], theta = s[2], theta_dot = s[3];
+        const double force = actions[i] == 1 ? force_mag : -force_mag;
+        const double costheta = cos(theta), sintheta = sin(theta);
+        const double temp = (force + polemass_length * (theta_dot * theta_dot) * sintheta) / total_mass;
+        const double thetaacc = (gravity * sintheta - costheta * temp)
+                                / (length * (4.0 / 3.0 - masspole * (costheta * costheta) / total_mass));
+        const double xacc = temp - polemass_length * thetaacc * costheta / total_mass;
+        s[0] = x + tau * x_dot;
+        s[1] = x_dot + tau * xacc;
+        s[2] = theta + tau * theta_dot;
+        s[3] = theta_dot + tau * thetaacc;
+        for (int j = 0; j < 4; j++) next_obs[(size_t)4 * i + j] = (float)s[j];
+        terminated[i] = s[0] < -x_threshold || s[0] > x_threshold || s[2] < -theta_threshold || s[2] > theta_threshold;
+        steps[i] += 1;
+        truncated[i] = steps[i] >= max_steps;
+        done += terminated[i] || truncated[i];
+    }
+    return done;
 }
