@@ -54,7 +54,7 @@ class ActorCritic(nn.Module):
         self.critic = self._net(hidden, 1, activation, 1.0) if critic else None
         self._stacked: tuple[list[nn.Parameter], tuple[int, ...], StackedActorCritic | None] | None = None
         self._kernel: tuple[StackedActorCritic, ActorCriticStepKernel] | None = None
-        self._sampler: CategoricalSampleKernel | bool | None = None  # False: none can be had
+        self._sampler: CategoricalSampleKernel | bool | None = None  # False: none can be had (None: not looked up)
 
     def _net(self, hidden: Sequence[int], out_dim: int, activation: str, out_gain: float) -> nn.Sequential:
         if self.image is None:
@@ -98,7 +98,7 @@ class ActorCritic(nn.Module):
                     self._sampler = CategoricalSampleKernel(*split)
                 except ValueError:  # not float32 on the CPU
                     pass
-        return self._sampler or None
+        return self._sampler if isinstance(self._sampler, CategoricalSampleKernel) else None
 
     def evaluate_actions(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(log pi(a|s), entropy of pi(.|s), V(s) or None) for normalised observations: what the

@@ -10,8 +10,8 @@ import torch
 
 from ascent.algos.common import Batch, adam, clip_grads, explained_variance, gae_batch, minibatches, normalize
 from ascent.config import PPOConfig
-from ascent.losses import approx_kl, clipped_surrogate_loss_grad, entropy_bonus_grad, value_loss_grad
 from ascent.kernels import ActorCriticStepKernel
+from ascent.losses import approx_kl, clipped_surrogate_loss_grad, entropy_bonus_grad, value_loss_grad
 from ascent.policy import ActorCritic
 from ascent.rollout import Rollout
 
