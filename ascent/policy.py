@@ -206,7 +206,7 @@ class ActorCritic(nn.Module):
         """V(s) ``[B]`` for normalised observations."""
         if self.critic is None:
             raise RuntimeError("this policy has no critic (baseline='none')")
-        return self.critic(obs).squeeze(-1)
+        return _forward(self.critic, obs).squeeze(-1)
 
     def actor_parameters(self) -> list[nn.Parameter]:
         return [*self.actor.parameters(), *self.head.parameters()]

@@ -177,13 +177,15 @@ def add_values(policy: ActorCritic, rollout: Rollout) -> Rollout:
         rollout.values = torch.zeros(T, N, device=rollout.rewards.device)
         rollout.next_values = torch.zeros(T, N, device=rollout.rewards.device)
         return rollout
-    values = policy.value(rollout.obs.reshape(T * N, -1)).reshape(T, N)
-    last = policy.value(rollout.next_obs[-1])
-    next_values = torch.cat([values[1:], last[None]], 0)
     dones = rollout.dones
-    if bool(dones.any()):
-        # After an episode end obs[t + 1] is a reset observation; use the true final one.
-        next_values = next_values.clone()
-        next_values[dones] = policy.value(rollout.next_obs[dones])
+    final = rollout.next_obs[dones]  # the true final observations, where an episode ended
+    # one critic pass over every observation whose value is needed: each step's, the one after
+    # the last step, and the final ones (after an episode end, obs[t + 1] is a reset observation)
+    every = torch.cat([rollout.obs.reshape(T * N, -1), rollout.next_obs[-1], final])
+    v = policy.value(every)
+    values = v[:T * N].reshape(T, N)
+    next_values = torch.cat([values[1:], v[T * N:T * N + N][None]], 0)
+    if final.shape[0]:
+        next_values[dones] = v[T * N + N:]
     rollout.values, rollout.next_values = values, next_values
     return rollout

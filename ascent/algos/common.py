@@ -37,6 +37,10 @@ class Batch:
 def make_batch(rollout: Rollout, advantages: torch.Tensor, returns: torch.Tensor) -> Batch:
     m = rollout.valid
     assert rollout.values is not None
+    if bool(m.all()):
+        # a fixed-length rollout keeps every step: the flat views hold what the masks would select
+        return Batch(*(t.reshape(-1, *t.shape[2:]) for t in (
+            rollout.obs, rollout.actions, rollout.log_probs, advantages, returns, rollout.values)))
     return Batch(
         obs=rollout.obs[m],
         actions=rollout.actions[m],
