@@ -28,6 +28,8 @@ import torch
 from torch import nn
 from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimizer_pre_hooks
 
+from ascent.kernels import library
+
 __all__ = ["FlatAdam", "FlatRMSprop", "clip_grads", "flat_optimizer_supported"]
 
 
@@ -64,6 +66,9 @@ class _FlatOptimizer(torch.optim.Optimizer):
         self.flat_grad = torch.zeros_like(self.flat)
         self._bound_since_step = False  # whether zero_grad has checked the bindings since the last step
         self._bind()
+        # the compiled update (ascent.kernels) for a float32 CPU buffer: each step one pass over
+        # the buffer instead of a few torch ops (and their dispatch); None: torch's ops
+        self._kernels = library() if self.flat.dtype == torch.float32 and self.flat.device.type == "cpu" else None
 
     def _bind(self) -> None:
         """Copy each parameter's current value (and gradient) into the buffers and make it a view."""
@@ -117,6 +122,9 @@ class _FlatOptimizer(torch.optim.Optimizer):
         """``nn.utils.clip_grad_norm_`` on the gradient buffer: scale the gradients to a total L2 norm
         of at most ``max_norm`` (``max_norm <= 0``: no clipping); return the norm before."""
         self._ensure_bound()
+        if self._kernels is not None:
+            return torch.tensor(self._kernels.ascent_clip_grad_norm(self.flat_grad.numel(), self.flat_grad.data_ptr(),
+                                                                    max_norm))
         norm = torch.linalg.vector_norm(self.flat_grad)
         if max_norm > 0:
             # The same coefficient as torch's: max_norm / (norm + 1e-6), capped at 1.
@@ -165,6 +173,11 @@ class FlatAdam(_FlatOptimizer):
     def _update(self, group: dict, state: dict) -> None:
         beta1, beta2 = group["betas"]
         state["step"] += 1  # the kernel reads the count already advanced, as torch.optim.Adam leaves it
+        if self._kernels is not None:
+            self._kernels.ascent_adam(self.flat.numel(), self.flat.data_ptr(), self.flat_grad.data_ptr(),
+                                      state["exp_avg"].data_ptr(), state["exp_avg_sq"].data_ptr(),
+                                      float(state["step"]), float(group["lr"]), beta1, beta2, group["eps"])
+            return
         torch._fused_adam_(  # type: ignore[attr-defined]
             [self.flat], [self.flat_grad], [state["exp_avg"]], [state["exp_avg_sq"]], [], [state["step"]],
             lr=float(group["lr"]), beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"],
@@ -186,6 +199,11 @@ class FlatRMSprop(_FlatOptimizer):
         # The ops of torch.optim.RMSprop, in its order, so the two agree to the last bit.
         state["step"] += 1
         square_avg = state["square_avg"]
+        if self._kernels is not None:
+            alpha = group["alpha"]
+            self._kernels.ascent_rmsprop(self.flat.numel(), self.flat.data_ptr(), self.flat_grad.data_ptr(),
+                                         square_avg.data_ptr(), group["lr"], alpha, 1 - alpha, group["eps"])
+            return
         square_avg.mul_(group["alpha"]).addcmul_(self.flat_grad, self.flat_grad, value=1 - group["alpha"])
         self.flat.addcdiv_(self.flat_grad, square_avg.sqrt().add_(group["eps"]), value=-group["lr"])
 

@@ -42,20 +42,32 @@ def _max_diff(a: nn.Module, b: nn.Module) -> float:
     return max(float((p - q).detach().abs().max()) for p, q in zip(a.parameters(), b.parameters()))
 
 
-def test_flat_adam_steps_exactly_as_torch_fused_adam() -> None:
+@pytest.mark.parametrize("path", ["tensor", "kernel"])
+def test_flat_adam_steps_exactly_as_torch_fused_adam(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    if path == "tensor":
+        monkeypatch.setenv("ASCENT_KERNELS", "0")
     ours, ref = _pair()
-    _train(ours, FlatAdam(ours.parameters(), lr=3e-3, eps=1e-5), 20)
+    opt = FlatAdam(ours.parameters(), lr=3e-3, eps=1e-5)
+    assert (opt._kernels is not None) == (path == "kernel")
+    _train(ours, opt, 20)
     _train(ref, torch.optim.Adam(ref.parameters(), lr=3e-3, eps=1e-5, fused=True), 20)
-    # the same kernel, but one long tensor takes its vector path where short ones take the scalar
-    # tail: equal to the last bit or two
+    # torch's kernel (or the compiled pass, the same arithmetic): one long tensor takes the vector
+    # path where short ones take the scalar tail, so equal to the last bit or two
     assert _max_diff(ours, ref) < 1e-6
 
 
-def test_flat_rmsprop_steps_exactly_as_torch_rmsprop() -> None:
+@pytest.mark.parametrize("path", ["tensor", "kernel"])
+def test_flat_rmsprop_steps_exactly_as_torch_rmsprop(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    if path == "tensor":
+        monkeypatch.setenv("ASCENT_KERNELS", "0")
     ours, ref = _pair()
-    _train(ours, FlatRMSprop(ours.parameters(), lr=7e-4, alpha=0.99, eps=1e-5), 20)
+    opt = FlatRMSprop(ours.parameters(), lr=7e-4, alpha=0.99, eps=1e-5)
+    assert (opt._kernels is not None) == (path == "kernel")
+    _train(ours, opt, 20)
     _train(ref, torch.optim.RMSprop(ref.parameters(), lr=7e-4, alpha=0.99, eps=1e-5), 20)
-    assert _max_diff(ours, ref) == 0.0
+    # torch's ops, in torch's order: the last bit. The compiled pass does the same arithmetic, but
+    # where torch's build fuses a multiply-add the rounding differs in the last bit of a step.
+    assert _max_diff(ours, ref) <= (0.0 if path == "tensor" else 1e-6)
 
 
 def test_clipping_matches_clip_grad_norm() -> None:

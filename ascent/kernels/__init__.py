@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "cartpole_step"]
+__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "cartpole_step", "library"]
 
 _SOURCE = Path(__file__).with_name("actor_critic_step.c")
 # no fused multiply-adds: the CartPole step must round as Gymnasium's Python floats do
@@ -136,6 +136,14 @@ def load() -> tuple[ctypes.CDLL, int | None] | None:
         lib.ascent_categorical_sample.restype = ctypes.c_int
         lib.ascent_cartpole_step.argtypes = [ctypes.c_int, _P, _P, _P, ctypes.c_int64, _P, _P, _P]
         lib.ascent_cartpole_step.restype = ctypes.c_int
+        lib.ascent_clip_grad_norm.argtypes = [ctypes.c_int64, _P, ctypes.c_float]
+        lib.ascent_clip_grad_norm.restype = ctypes.c_float
+        d = ctypes.c_double
+        lib.ascent_adam.argtypes = [ctypes.c_int64, _P, _P, _P, _P, d, d, d, d, d]
+        lib.ascent_adam.restype = None
+        f = ctypes.c_float
+        lib.ascent_rmsprop.argtypes = [ctypes.c_int64, _P, _P, _P, f, f, f, f]
+        lib.ascent_rmsprop.restype = None
         _loaded = (lib, _torch_sgemm())
     return _loaded
 
@@ -145,6 +153,12 @@ def cartpole_step() -> Any | None:
     CartPole-v1's step over raw buffers (see actor_critic_step.c), or None without the library."""
     loaded = load()
     return None if loaded is None else loaded[0].ascent_cartpole_step
+
+
+def library() -> ctypes.CDLL | None:
+    """The compiled library itself (its flat-optimiser functions are called from ascent.optim)."""
+    loaded = load()
+    return None if loaded is None else loaded[0]
 
 
 def _as(t: torch.Tensor, dtype: torch.dtype, numel: int) -> torch.Tensor:

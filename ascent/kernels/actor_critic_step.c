@@ -350,3 +350,47 @@ int ascent_cartpole_step(int n, double *state, const int64_t *actions, int64_t *
     }
     return done;
 }
+
+/* The flat optimisers' update (ascent/optim.py) over n floats in one pass each.
+ * Clipping: the L2 norm in double, then torch's coefficient min(max_norm / (norm + 1e-6), 1). */
+float ascent_clip_grad_norm(int64_t n, float *grad, float max_norm) {
+    double sq = 0.0;
+    for (int64_t i = 0; i < n; i++) sq += (double)grad[i] * grad[i];
+    const float norm = (float)sqrt(sq);
+    if (max_norm > 0.0f) {
+        float coef = max_norm / (norm + 1e-6f);
+        if (coef < 1.0f)
+            for (int64_t i = 0; i < n; i++) grad[i] *= coef;
+    }
+    return norm;
+}
+
+/* Adam with torch's bias correction (step already advanced), as torch._fused_adam_:
+ * m = lerp(m, g, 1 - beta1), v = beta2 v + (1 - beta2) g^2,
+ * p -= lr / (1 - beta1^t) * m / (sqrt(v) / sqrt(1 - beta2^t) + eps). */
+void ascent_adam(int64_t n, float *param, const float *grad, float *exp_avg, float *exp_avg_sq, double step,
+                 double lr, double beta1, double beta2, double eps) {
+    const float step_size = (float)(lr / (1.0 - pow(beta1, step)));
+    const float bias2_sqrt = (float)sqrt(1.0 - pow(beta2, step));
+    const float b1 = (float)(1.0 - beta1), b2 = (float)beta2, one_minus_b2 = (float)(1.0 - beta2), e = (float)eps;
+    for (int64_t i = 0; i < n; i++) {
+        const float g = grad[i];
+        const float m = exp_avg[i] + b1 * (g - exp_avg[i]);
+        const float v = b2 * exp_avg_sq[i] + one_minus_b2 * g * g;
+        exp_avg[i] = m;
+        exp_avg_sq[i] = v;
+        param[i] -= step_size * m / (sqrtf(v) / bias2_sqrt + e);
+    }
+}
+
+/* RMSprop without momentum or centring, the ops of torch.optim.RMSprop in its order and rounding:
+ * v = v * alpha + ((1 - alpha) * g) * g; p = p + (-lr * g) / (sqrt(v) + eps). */
+void ascent_rmsprop(int64_t n, float *param, const float *grad, float *square_avg, float lr, float alpha,
+                    float one_minus_alpha, float eps) {
+    for (int64_t i = 0; i < n; i++) {
+        const float g = grad[i];
+        const float v = square_avg[i] * alpha + one_minus_alpha * g * g;
+        square_avg[i] = v;
+        param[i] = param[i] + (-lr * g) / (sqrtf(v) + eps);
+    }
+}
