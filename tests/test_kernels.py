@@ -53,6 +53,14 @@ def _reference(policy: ActorCritic, data: tuple[torch.Tensor, ...], ppo_clip: fl
     return grads, [float(pg), float(vf), float(entropy.mean()), float(kl), float(clipped)]  # type: ignore[misc]
 
 
+def _randomise(policy: ActorCritic) -> None:
+    """Every weight and bias away from its initial value (zero biases, a tiny actor output layer),
+    as they are after some training: a term the kernel dropped would not vanish here."""
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+
+
 CASES = [  # (hidden, activation, actions, ppo clip, value clip, vf_coef, ent_coef, normalise)
     ((64, 64), "tanh", 2, 0.2, 0.0, 0.5, 0.0, True),
     ((64, 64), "tanh", 3, 0.1, 0.3, 1.0, 0.01, True),
@@ -68,8 +76,7 @@ def test_kernel_gradient_and_metrics_equal_autograd(hidden: tuple[int, ...], act
                                                      ent_coef: float, normalize: bool) -> None:
     torch.manual_seed(1)
     policy = ActorCritic(5, ActionSpec("discrete", n), hidden=hidden, activation=activation)
-    with torch.no_grad():  # the init's 0.01 output gain makes the actor's gradients tiny: widen them
-        policy.actor[-1].weight.mul_(30)
+    _randomise(policy)
     data = _data(policy, n)
     want, want_metrics = _reference(policy, data, clip, clip_vf, vf_coef, ent_coef, normalize)
     opt = adam(policy.stacked_parameters(), lr=1e-3)
@@ -157,8 +164,9 @@ def test_compiled_library_is_cached(monkeypatch: pytest.MonkeyPatch, tmp_path) -
 def test_kernel_sample_draws_what_sample_categorical_draws(hidden: tuple[int, ...], activation: str, n: int) -> None:
     torch.manual_seed(3)
     policy = ActorCritic(4, ActionSpec("discrete", n), hidden=hidden, activation=activation)
+    _randomise(policy)
     with torch.no_grad():
-        policy.actor[-1].weight.mul_(100)  # confident logits, so the draws differ from uniform
+        policy.actor[-1].weight.mul_(10)  # confident logits, so the draws differ from uniform
     assert policy._sample_kernel() is not None
     obs = torch.randn(500, 4)
     with torch.no_grad():

@@ -138,6 +138,8 @@ int ascent_actor_critic_step(const step_args *a) {
     }
     const float *top_actor = hidden[L - 1], *top_critic = hidden[L - 1] + (size_t)B * HL;
     gemm(a->sgemm, 0, 1, B, A, HL, 1.0f, top_actor, HL, a->actor_w, HL, 0.0f, logits, A);
+    for (int i = 0; i < B; i++)
+        for (int j = 0; j < A; j++) logits[(size_t)i * A + j] += a->actor_b[j];
     for (int i = 0; i < B; i++) {
         double v = a->critic_b[0];
         for (int j = 0; j < HL; j++) v += (double)top_critic[(size_t)i * HL + j] * a->critic_w[j];
