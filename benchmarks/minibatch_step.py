@@ -1,4 +1,4 @@
-"""One PPO minibatch step, four ways, on the same data and the same 2x64 actor-critic:
+"""One PPO minibatch step, five ways, on the same data and the same 2x64 actor-critic:
 
     python benchmarks/minibatch_step.py                # 256 samples, CartPole's shapes
     python benchmarks/minibatch_step.py --batch 512 --no-compile
@@ -6,9 +6,11 @@
 - ``torch.optim + autograd``: the loss composed from ``ascent.losses``, ``backward()``, torch's
   ``clip_grad_norm_`` and fused ``Adam`` (how ascent's PPO update worked before the flat optimisers);
 - ``flat + autograd``: the same loss and backward, ``ascent.optim.FlatAdam`` and its clipping;
-- ``flat + closed form``: ascent's PPO update itself (``ascent.algos.ppo.update``, ``--steps`` epochs
-  of one whole-batch minibatch: ``evaluate_actions_vjp`` on the stacked actor-critic and the
-  ``*_grad`` losses);
+- ``flat + closed form, tensor code``: ascent's PPO update (``ascent.algos.ppo.update``, ``--steps``
+  epochs of one whole-batch minibatch) with the compiled kernels off (``ASCENT_KERNELS=0``):
+  ``evaluate_actions_vjp`` on the stacked actor-critic and the ``*_grad`` losses;
+- ``compiled kernel``: the same update as it runs by default, the whole gradient in one call of
+  ``ascent.kernels`` and the flat Adam step and clipping in one pass each;
 - ``flat + torch.compile``: the autograd loss compiled by ``torch.compile`` (compile time reported
   separately), with the flat optimiser.
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -92,10 +95,25 @@ def main() -> None:
     # the same loss terms as autograd_loss: clip 0.2, vf_coef 0.5, no entropy bonus, clip at 0.5
     cfg = PPOConfig(env_id="CartPole-v1", epochs=args.steps, minibatch_size=args.batch, lr=1e-3, clip_range=0.2,
                     vf_coef=0.5, ent_coef=0.0, max_grad_norm=0.5, anneal_lr=False, anneal_clip=False)
-    p3 = copy.deepcopy(base)
-    opts3 = ppo.make_optimizers(p3, cfg)
     batch = Batch(d["obs"], d["actions"], d["old_log_probs"], d["advantages"], d["returns"], d["values"])
-    variants["flat + closed form (ascent's ppo.update)"] = lambda: ppo.update(p3, opts3, batch, cfg, 0.0)
+    p3 = copy.deepcopy(base)
+    os.environ["ASCENT_KERNELS"] = "0"  # read when the optimiser is made and at each update
+    opts3 = ppo.make_optimizers(p3, cfg)
+    del os.environ["ASCENT_KERNELS"]
+
+    def tensor_code() -> None:
+        os.environ["ASCENT_KERNELS"] = "0"
+        try:
+            ppo.update(p3, opts3, batch, cfg, 0.0)
+        finally:
+            del os.environ["ASCENT_KERNELS"]
+
+    variants["flat + closed form, tensor code"] = tensor_code
+    p5 = copy.deepcopy(base)
+    opts5 = ppo.make_optimizers(p5, cfg)
+    if p5.step_kernel() is None:
+        raise SystemExit("the compiled kernel is not available here (no C compiler?): see ascent.kernels")
+    variants["compiled kernel (ascent's ppo.update)"] = lambda: ppo.update(p5, opts5, batch, cfg, 0.0)
     compile_s = None
     if not args.no_compile:
         p4 = copy.deepcopy(base)

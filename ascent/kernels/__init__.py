@@ -1,5 +1,5 @@
 """Compiled CPU kernels (``actor_critic_step.c``): an actor-critic's whole minibatch gradient, the
-collector's Categorical sample, and CartPole-v1's step, each in one call.
+collector's Categorical sample, CartPole-v1's step and the flat optimisers' update, each in one call.
 
 The C source is compiled on first use with the system's C compiler into a per-user cache
 (``$ASCENT_KERNEL_CACHE``, default ``~/.cache/ascent/kernels``) and loaded with ctypes; its
