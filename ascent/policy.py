@@ -82,10 +82,9 @@ class ActorCritic(nn.Module):
         """(action, log pi(action|s)) for normalised observations: the collector's fast path,
         equal in law to ``dist(obs).sample()`` and its ``log_prob``."""
         sampler = self._sample_kernel()
-        if sampler is not None and obs.dtype == torch.float32 and obs.device.type == "cpu":
-            p = sampler.params[0]
-            if p.dtype == torch.float32 and p.device.type == "cpu" and not torch.is_grad_enabled():
-                return sampler(obs)
+        if (sampler is not None and obs.dtype == torch.float32 and obs.device.type == "cpu"
+                and not torch.is_grad_enabled() and sampler.usable()):
+            return sampler(obs)
         return self.head.sample(_forward(self.actor, obs))
 
     def _sample_kernel(self) -> CategoricalSampleKernel | None:

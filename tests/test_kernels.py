@@ -190,6 +190,12 @@ def test_sample_with_gradients_or_off_the_kernel_takes_the_tensor_path() -> None
         policy.sample(obs)
     assert policy._sampler
     assert copy.deepcopy(policy)._sampler is None  # copies build their own
+    with torch.no_grad():
+        layer = policy.actor[0]
+        layer.weight.data = layer.weight.data.t().contiguous().t()  # same values, not contiguous
+        _, log_probs = policy.sample(obs)
+        want = policy.head.sample(policy.actor(obs))
+    assert not layer.weight.is_contiguous() and log_probs.shape == want[1].shape  # the tensor path ran
     policy.double()
     with torch.no_grad():
         _, log_probs = policy.sample(obs.double())  # float64 parameters: the tensor path

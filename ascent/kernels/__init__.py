@@ -266,6 +266,11 @@ class CategoricalSampleKernel:
         self._args = args
         self._ref = ctypes.byref(args)
 
+    def usable(self) -> bool:
+        """Whether the parameters are still float32, on the CPU and contiguous (what the kernel
+        reads through raw pointers); something may have moved or converted them since."""
+        return all(p.dtype == torch.float32 and p.device.type == "cpu" and p.is_contiguous() for p in self.params)
+
     def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if obs.dim() != 2 or obs.shape[1] != self.obs_dim:
             raise ValueError(f"obs of shape {tuple(obs.shape)} for an actor over {self.obs_dim} features")
