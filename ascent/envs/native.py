@@ -178,11 +178,11 @@ class CartPoleTorch(_NativeEnv):
         # the NumPy version's thirty array ops cost more than the collector's policy
         n = self.num_envs
         acts = actions.to("cpu", torch.int64).contiguous()
+        if acts.numel() != n:
+            raise ValueError(f"{acts.numel()} actions for {n} envs")
         next_obs = torch.empty(n, 4)
         terminated = torch.empty(n, dtype=torch.bool)
         truncated = torch.empty(n, dtype=torch.bool)
-        if acts.numel() != n:
-            raise ValueError(f"{acts.numel()} actions for {n} envs")
         if self._bound is None or self._bound[0] is not self.state or self._bound[1] is not self.steps:
             # the kernel writes through raw pointers: the arrays must be what it reads them as
             self.state = np.ascontiguousarray(self.state, dtype=np.float64)

@@ -74,6 +74,34 @@ static void gemm(sgemm_fn sgemm, int ta, int tb, int M, int N, int K, float alph
     }
 }
 
+/* activation codes: step_args / sample_args carry 0 (tanh) or 1 (ReLU); an output layer has none */
+enum { ACT_TANH = 0, ACT_RELU = 1, ACT_NONE = 2 };
+
+/* One linear layer and its activation on a batch: out[B][n_out] = act(in[B][n_in] W^T + b), W
+ * row-major [n_out][n_in] as nn.Linear keeps it. Every layer of both kernels goes through here. */
+static void linear(sgemm_fn sgemm, int B, int n_in, int n_out, const float *in, const float *W, const float *b,
+                   int act, float *out) {
+    gemm(sgemm, 0, 1, B, n_out, n_in, 1.0f, in, n_in, W, n_in, 0.0f, out, n_out);
+    for (int i = 0; i < B; i++) {
+        float *row = out + (size_t)i * n_out;
+        if (act == ACT_TANH)
+            for (int j = 0; j < n_out; j++) row[j] = fast_tanh(row[j] + b[j]);
+        else if (act == ACT_RELU)
+            for (int j = 0; j < n_out; j++) { const float z = row[j] + b[j]; row[j] = z > 0.0f ? z : 0.0f; }
+        else
+            for (int j = 0; j < n_out; j++) row[j] += b[j];
+    }
+}
+
+/* log sum_j exp(l_j), shifted by the row's maximum: the Categorical's normaliser */
+static float log_sum_exp(const float *l, int A) {
+    float m = l[0];
+    for (int j = 1; j < A; j++) m = l[j] > m ? l[j] : m;
+    double s = 0.0;
+    for (int j = 0; j < A; j++) s += exp((double)(l[j] - m));
+    return m + (float)log(s);
+}
+
 /* Everything one call needs; ascent/kernels/__init__.py fills the same struct with ctypes. */
 typedef struct {
     sgemm_fn sgemm;
@@ -125,21 +153,12 @@ int ascent_actor_critic_step(const step_args *a) {
         for (int k = 0; k < 2; k++) {
             const float *in = l ? hidden[l - 1] + (size_t)k * B * Hin : a->obs;
             float *h = hidden[l] + (size_t)k * B * H;
-            const float *bias = a->biases[l] + (size_t)k * H;
-            gemm(a->sgemm, 0, 1, B, H, Hin, 1.0f, in, Hin, a->weights[l] + (size_t)k * H * Hin, Hin, 0.0f, h, H);
-            for (int i = 0; i < B; i++) {
-                float *row = h + (size_t)i * H;
-                if (a->activation == 0)
-                    for (int j = 0; j < H; j++) row[j] = fast_tanh(row[j] + bias[j]);
-                else
-                    for (int j = 0; j < H; j++) { const float z = row[j] + bias[j]; row[j] = z > 0.0f ? z : 0.0f; }
-            }
+            linear(a->sgemm, B, Hin, H, in, a->weights[l] + (size_t)k * H * Hin, a->biases[l] + (size_t)k * H,
+                   a->activation, h);
         }
     }
     const float *top_actor = hidden[L - 1], *top_critic = hidden[L - 1] + (size_t)B * HL;
-    gemm(a->sgemm, 0, 1, B, A, HL, 1.0f, top_actor, HL, a->actor_w, HL, 0.0f, logits, A);
-    for (int i = 0; i < B; i++)
-        for (int j = 0; j < A; j++) logits[(size_t)i * A + j] += a->actor_b[j];
+    linear(a->sgemm, B, HL, A, top_actor, a->actor_w, a->actor_b, ACT_NONE, logits);
     for (int i = 0; i < B; i++) {
         double v = a->critic_b[0];
         for (int j = 0; j < HL; j++) v += (double)top_critic[(size_t)i * HL + j] * a->critic_w[j];
@@ -161,11 +180,7 @@ int ascent_actor_critic_step(const step_args *a) {
     for (int i = 0; i < B; i++) {
         const float *l_i = logits + (size_t)i * A;
         float *g_i = g_logits + (size_t)i * A;
-        float m = l_i[0];
-        for (int j = 1; j < A; j++) m = l_i[j] > m ? l_i[j] : m;
-        double s = 0.0;
-        for (int j = 0; j < A; j++) s += exp((double)(l_i[j] - m));
-        const float lse = m + (float)log(s);
+        const float lse = log_sum_exp(l_i, A);
         const int64_t act = a->actions[i];
         if (act < 0 || act >= A) { free(hidden); free(mem); return 2; }
         float entropy = 0.0f;
@@ -286,26 +301,14 @@ int ascent_categorical_sample(const sample_args *a) {
     const float *in = a->obs;
     for (int l = 0; l < L; l++) {
         const int n_in = a->sizes[l], n_out = a->sizes[l + 1];
-        gemm(a->sgemm, 0, 1, B, n_out, n_in, 1.0f, in, n_in, a->weights[l], n_in, 0.0f, cur, n_out);
-        const float *bias = a->biases[l];
-        for (int i = 0; i < B; i++) {
-            float *row = cur + (size_t)i * n_out;
-            for (int j = 0; j < n_out; j++) {
-                const float z = row[j] + bias[j];
-                row[j] = l == L - 1 ? z : a->activation == 0 ? fast_tanh(z) : (z > 0.0f ? z : 0.0f);
-            }
-        }
+        linear(a->sgemm, B, n_in, n_out, in, a->weights[l], a->biases[l], l == L - 1 ? ACT_NONE : a->activation, cur);
         in = cur;
         float *t = cur; cur = next; next = t;
     }
     const float tiny = 1.17549435e-38f; /* torch.finfo(float32).tiny, the uniforms' floor */
     for (int i = 0; i < B; i++) {
         const float *l_i = in + (size_t)i * A, *u_i = a->uniforms + (size_t)i * A;
-        float m = l_i[0];
-        for (int j = 1; j < A; j++) m = l_i[j] > m ? l_i[j] : m;
-        double s = 0.0;
-        for (int j = 0; j < A; j++) s += exp((double)(l_i[j] - m));
-        const float lse = m + (float)log(s);
+        const float lse = log_sum_exp(l_i, A);
         int best = 0;
         float best_score = 0.0f;
         for (int j = 0; j < A; j++) {
