@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import io
 import os
 import sys
 import time
@@ -24,14 +23,12 @@ class CsvLog:
             with open(path, newline="") as f:
                 self.columns = next(csv.reader(f))
         self._file: TextIO = open(path, "a", newline="")
-        self._writer: csv.writer | None = None  # type: ignore[valid-type]
+        self._writer = csv.writer(self._file)  # into the file's buffer; write() flushes it
         if self.columns is not None and path.stat().st_size == 0:
             self._write_line(self.columns)
 
     def _write_line(self, values: list[Any]) -> None:
-        buf = io.StringIO()
-        csv.writer(buf).writerow(values)
-        self._file.write(buf.getvalue())
+        self._writer.writerow(values)
 
     def write(self, rows: list[dict[str, Any]]) -> None:
         if not rows:

@@ -9,7 +9,7 @@ from torch import nn
 from torch.distributions import Distribution
 
 from ascent.distributions import ActionSpec, CategoricalHead, make_head
-from ascent.kernels import ActorCriticStepKernel, CategoricalSampleKernel, load
+from ascent.kernels import ActorCriticStepKernel, CategoricalSampleKernel, MLPForwardKernel, load
 from ascent.networks import ImageEncoder, RunningNorm, mlp
 from ascent.stacked import StackedActorCritic, mlp_layers, stacked_layer_order
 
@@ -54,7 +54,10 @@ class ActorCritic(nn.Module):
         self.critic = self._net(hidden, 1, activation, 1.0) if critic else None
         self._stacked: tuple[list[nn.Parameter], tuple[int, ...], StackedActorCritic | None] | None = None
         self._kernel: tuple[StackedActorCritic, ActorCriticStepKernel] | None = None
-        self._sampler: CategoricalSampleKernel | bool | None = None  # False: none can be had (None: not looked up)
+        # the compiled actor sample and critic forward (ascent.kernels); False: none can be had,
+        # None: not looked up yet
+        self._sampler: CategoricalSampleKernel | bool | None = None
+        self._valuer: MLPForwardKernel | bool | None = None
 
     def _net(self, hidden: Sequence[int], out_dim: int, activation: str, out_gain: float) -> nn.Sequential:
         if self.image is None:
@@ -68,6 +71,7 @@ class ActorCritic(nn.Module):
         state["_stacked"] = None
         state["_kernel"] = None
         state["_sampler"] = None
+        state["_valuer"] = None
         return state
 
     @property
@@ -81,23 +85,36 @@ class ActorCritic(nn.Module):
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(action, log pi(action|s)) for normalised observations: the collector's fast path,
         equal in law to ``dist(obs).sample()`` and its ``log_prob``."""
-        sampler = self._sample_kernel()
-        if (sampler is not None and obs.dtype == torch.float32 and obs.device.type == "cpu"
-                and not torch.is_grad_enabled() and sampler.usable()):
-            return sampler(obs)
+        sampler = self._sampler if self._sampler is not None else self._sample_kernel()
+        if sampler and _kernel_input(obs):
+            drawn = sampler(obs)  # type: ignore[operator]
+            if drawn is not None:  # None: the parameters were moved off float32 CPU storage
+                return drawn
         return self.head.sample(_forward(self.actor, obs))
 
     def _sample_kernel(self) -> CategoricalSampleKernel | None:
         """The compiled sampler (``ascent.kernels``) for a Categorical MLP actor, or None."""
         if self._sampler is None:
-            split = mlp_layers(self.actor)
             self._sampler = False
+            split = mlp_layers(self.actor)
             if isinstance(self.head, CategoricalHead) and split is not None and load() is not None:
                 try:
                     self._sampler = CategoricalSampleKernel(*split)
                 except ValueError:  # not float32 on the CPU
                     pass
         return self._sampler if isinstance(self._sampler, CategoricalSampleKernel) else None
+
+    def _value_kernel(self) -> MLPForwardKernel | None:
+        """The compiled critic forward (``ascent.kernels``) for an MLP critic, or None."""
+        if self._valuer is None:
+            self._valuer = False
+            split = None if self.critic is None else mlp_layers(self.critic)
+            if split is not None and load() is not None:
+                try:
+                    self._valuer = MLPForwardKernel(*split)
+                except ValueError:
+                    pass
+        return self._valuer if isinstance(self._valuer, MLPForwardKernel) else None
 
     def evaluate_actions(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(log pi(a|s), entropy of pi(.|s), V(s) or None) for normalised observations: what the
@@ -205,6 +222,11 @@ class ActorCritic(nn.Module):
         """V(s) ``[B]`` for normalised observations."""
         if self.critic is None:
             raise RuntimeError("this policy has no critic (baseline='none')")
+        valuer = self._valuer if self._valuer is not None else self._value_kernel()
+        if valuer and _kernel_input(obs):
+            values = valuer(obs)  # type: ignore[operator]
+            if values is not None:
+                return values.squeeze(-1)
         return _forward(self.critic, obs).squeeze(-1)
 
     def actor_parameters(self) -> list[nn.Parameter]:
@@ -218,6 +240,13 @@ class ActorCritic(nn.Module):
         """Actions for raw observations ``[B, obs_dim]``: the mode, or a sample."""
         dist = self.dist(self.obs_norm.normalize(obs))
         return dist.mode if deterministic else dist.sample()
+
+
+def _kernel_input(obs: torch.Tensor) -> bool:
+    """Whether the compiled forward passes may take ``obs``: a float32 CPU batch outside autograd
+    (they compute no gradient), of at least one row."""
+    return (obs.dtype is torch.float32 and not obs.is_cuda and obs.dim() == 2 and obs.shape[0] > 0
+            and not torch.is_grad_enabled())
 
 
 def _forward(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:

@@ -298,6 +298,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     stop_reason = ""
     solved = False
     start = time.perf_counter() - counters["train_seconds"]
+    avg100: float | None = None
 
     with _StopFlag() as stop:
         while True:
@@ -326,7 +327,8 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                 rows.append({"step": step0 + length, "episode": counters["episodes"], "return": ret,
                              "length": length, "time": round(counters["train_seconds"], 4)})
             ep_log.write(rows)
-            avg100 = float(np.mean(recent)) if len(recent) == 100 else None
+            if rows or avg100 is None:  # the average moves only when an episode ends
+                avg100 = float(np.mean(recent)) if len(recent) == 100 else None
             sps = counters["steps"] / max(counters["train_seconds"], 1e-9)
             if counters["updates"] % log_every == 0:
                 up_log.write([{"update": counters["updates"], "step": counters["steps"], "episode": counters["episodes"],

@@ -76,3 +76,30 @@ def test_async_vector_mode_trains(tmp_path):
                        overrides={"vector_mode": "async", "num_envs": 2, "num_steps": 256, "minibatch_size": 128,
                                   "epochs": 2})
     assert run.steps == 1024 and (run.run_dir / "model.safetensors").exists()
+
+
+def test_episode_tracker_reports_each_finished_episode_and_round_trips():
+    from ascent.envs.wrappers import EpisodeTracker
+
+    g = torch.Generator().manual_seed(0)
+    n, steps = 5, 60
+    rewards = torch.randn(steps, n, generator=g)
+    dones = torch.rand(steps, n, generator=g) < 0.15
+    tracker = EpisodeTracker(n, torch.device("cpu"))
+    got, want = [], []
+    ret, length = [0.0] * n, [0] * n
+    for t in range(steps):
+        if t == 30:  # a resumed tracker continues the episodes in progress
+            saved = tracker.state()
+            tracker = EpisodeTracker(n, torch.device("cpu"))
+            tracker.load(saved)
+        got.extend(tracker.step(rewards[t], dones[t]))
+        for i in range(n):
+            ret[i] += float(rewards[t, i])
+            length[i] += 1
+            if dones[t, i]:
+                want.append((ret[i], length[i]))
+                ret[i], length[i] = 0.0, 0
+    assert len(got) == len(want) > 10
+    for (r, n_steps), (wr, wn) in zip(got, want):
+        assert n_steps == wn and abs(r - wr) < 1e-9

@@ -190,13 +190,60 @@ def test_sample_with_gradients_or_off_the_kernel_takes_the_tensor_path() -> None
         policy.sample(obs)
     assert policy._sampler
     assert copy.deepcopy(policy)._sampler is None  # copies build their own
+    calls = []
+    sampler = policy._sampler
+    compiled = sampler._fn  # type: ignore[union-attr]
+    sampler._fn = lambda *a: calls.append(1) or compiled(*a)  # type: ignore[union-attr]
     with torch.no_grad():
+        policy.sample(obs)
+        assert calls == [1]
         layer = policy.actor[0]
         layer.weight.data = layer.weight.data.t().contiguous().t()  # same values, not contiguous
         _, log_probs = policy.sample(obs)
-        want = policy.head.sample(policy.actor(obs))
-    assert not layer.weight.is_contiguous() and log_probs.shape == want[1].shape  # the tensor path ran
+    assert not layer.weight.is_contiguous() and calls == [1]  # the tensor path ran, not the kernel
+    assert log_probs.shape == (8,)
     policy.double()
     with torch.no_grad():
         _, log_probs = policy.sample(obs.double())  # float64 parameters: the tensor path
     assert log_probs.dtype == torch.float64
+
+
+@pytest.mark.parametrize(("hidden", "activation"), [((64, 64), "tanh"), ((32,), "relu"), ((16, 24, 8), "tanh")])
+def test_kernel_value_equals_the_critic_network(hidden: tuple[int, ...], activation: str) -> None:
+    torch.manual_seed(5)
+    policy = ActorCritic(4, ActionSpec("discrete", 2), hidden=hidden, activation=activation)
+    _randomise(policy)
+    obs = 2 * torch.randn(300, 4)
+    assert policy._value_kernel() is not None
+    with torch.no_grad():
+        got = policy.value(obs)
+        want = policy.critic(obs).squeeze(-1)  # type: ignore[misc]
+    assert got.shape == (300,) and got.grad_fn is None
+    assert torch.allclose(got, want, atol=1e-5, rtol=1e-5)
+    assert policy.value(obs).requires_grad  # with gradients on, autograd runs through the critic
+    with torch.no_grad():
+        layer = policy.critic[0]  # type: ignore[index]
+        layer.weight.data = layer.weight.data.t().contiguous().t()  # not what the kernel reads
+        assert torch.allclose(policy.value(obs), want, atol=1e-5, rtol=1e-5)
+    assert copy.deepcopy(policy)._valuer is None  # copies build their own
+
+
+def test_compiled_gae_equals_the_numpy_reference_to_the_bit() -> None:
+    from ascent.returns import gae as reference
+
+    g = torch.Generator().manual_seed(2)
+    for T, N in [(1, 1), (5, 8), (32, 3), (200, 1)]:
+        rewards, values, next_values = (torch.randn(T, N, generator=g) * 3 for _ in range(3))
+        terminated = torch.rand(T, N, generator=g) < 0.1
+        truncated = torch.rand(T, N, generator=g) < 0.05
+        dones = terminated | truncated
+        for gamma, lam in [(0.99, 0.95), (0.98, 0.8), (1.0, 1.0), (0.9, 0.0)]:
+            want = reference(rewards, values, next_values, terminated, dones, gamma, lam)
+            got = kernels.gae(rewards, values, next_values, terminated, dones, gamma, lam)
+            assert got is not None and got.dtype == torch.float32
+            assert torch.equal(got, want), (T, N, gamma, lam)
+    args = (torch.randn(4, 2, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64),
+            torch.randn(4, 2, dtype=torch.float64), torch.zeros(4, 2, dtype=torch.bool), torch.zeros(4, 2, dtype=torch.bool))
+    assert kernels.gae(*args, 0.99, 0.95) is None  # float64: the NumPy reference's job
+    strided = torch.randn(2, 4).t()
+    assert kernels.gae(strided, strided, strided, args[3], args[4], 0.99, 0.95) is None

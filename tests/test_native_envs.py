@@ -142,3 +142,14 @@ def test_pendulum_time_limit_autoreset_and_gymnasium_adapter_agree():
 def test_unknown_native_env_is_a_clear_error():
     with pytest.raises(AscentError, match="no native 'Acrobot-v1'"):
         make_env("Acrobot-v1", 2, backend="torch")
+
+
+def test_reset_draws_are_numpy_uniform_draw_for_draw():
+    for env_cls in (CartPoleTorch, PendulumTorch):
+        env = env_cls(7)
+        env.reset(seed=4)
+        got = env._draw(5)
+        want_rng = np.random.default_rng(4)
+        high = np.asarray(env_cls.reset_high)
+        want_rng.uniform(-high, high, size=(7, env_cls.state_dim))  # the reset's own draw
+        assert np.array_equal(got, want_rng.uniform(-high, high, size=(5, env_cls.state_dim)))

@@ -46,12 +46,11 @@ def update(
             vf, g_values = value_loss_grad(values, batch.returns)
             entropy = entropies.mean()
         backward(g_log_probs, entropy_bonus_grad(entropies, cfg.ent_coef), cfg.vf_coef * g_values)
-    total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
     grad_norm = clip_grads(opt, cfg.max_grad_norm)
     opt.step()
-    total_, pg_, vf_, ent_, grad_ = torch.stack([total, pg, vf, entropy, grad_norm]).tolist()  # one read
+    pg_, vf_, ent_, grad_ = torch.stack([pg, vf, entropy, grad_norm]).tolist()  # one read
     return {
-        "loss/total": total_,
+        "loss/total": pg_ + cfg.vf_coef * vf_ - cfg.ent_coef * ent_,
         "loss/policy": pg_,
         "loss/value": vf_,
         "policy/entropy": ent_,

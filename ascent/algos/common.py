@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+import ascent.kernels
+from ascent.kernels import gae as compiled_gae
 from ascent.optim import FlatAdam, FlatRMSprop, clip_grads, flat_optimizer_supported
 from ascent.returns import gae
 from ascent.rollout import Rollout
@@ -54,7 +56,11 @@ def make_batch(rollout: Rollout, advantages: torch.Tensor, returns: torch.Tensor
 def gae_estimate(rollout: Rollout, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Advantages and value targets (advantage + value) for a fixed-length rollout."""
     assert rollout.values is not None and rollout.next_values is not None
-    adv = gae(rollout.rewards, rollout.values, rollout.next_values, rollout.terminated, rollout.dones, gamma, lam)
+    args = (rollout.rewards, rollout.values, rollout.next_values, rollout.terminated, rollout.dones, gamma, lam)
+    # the compiled pass (equal to the bit) where it applies: NumPy's loop costs ~T ops of dispatch
+    adv = compiled_gae(*args) if ascent.kernels.load() is not None else None
+    if adv is None:
+        adv = gae(*args)
     return adv, adv + rollout.values
 
 

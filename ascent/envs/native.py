@@ -54,6 +54,7 @@ class _NativeEnv:
             self.state: Any = np.zeros((num_envs, self.state_dim))
             self.steps: Any = np.zeros(num_envs, dtype=np.int64)
             self._high: Any = np.asarray(self.reset_high)
+            self._low, self._width = -self._high, self._high - (-self._high)
         else:
             self.generator = torch.Generator(device=self.device)
             self.state = torch.zeros(num_envs, self.state_dim, dtype=torch.float64, device=self.device)
@@ -62,7 +63,12 @@ class _NativeEnv:
 
     def _draw(self, n: int) -> Any:
         if self.on_cpu:
-            return self.rng.uniform(-self._high, self._high, size=(n, self.state_dim))
+            # uniform(-high, high), value for value and draw for draw (NumPy computes low + (high -
+            # low) * random()), without ``uniform``'s broadcasting of array bounds (~6 µs a call)
+            draws = self.rng.random((n, self.state_dim))
+            draws *= self._width
+            draws += self._low
+            return draws
         u = torch.rand(n, self.state_dim, dtype=torch.float64, device=self.device, generator=self.generator)
         return (u * 2 - 1) * self._high
 
@@ -192,11 +198,13 @@ class CartPoleTorch(_NativeEnv):
                       next_obs.data_ptr(), terminated.data_ptr(), truncated.data_ptr())
         obs = next_obs
         if done:
-            ended = (terminated | truncated).numpy()
-            self.state[ended] = self._draw(done)
+            ended = terminated.numpy() | truncated.numpy()
+            fresh = self._draw(done)
+            self.state[ended] = fresh
             self.steps[ended] = 0
-            obs = next_obs.clone()
-            obs[torch.from_numpy(ended)] = torch.from_numpy(self.state[ended].astype(np.float32))
+            reset_obs = next_obs.numpy().copy()
+            reset_obs[ended] = fresh  # cast to float32 as the observation is
+            obs = torch.from_numpy(reset_obs)
         return Step(obs=obs, next_obs=next_obs, reward=torch.ones(n), terminated=terminated, truncated=truncated)
 
 

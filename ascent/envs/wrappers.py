@@ -17,16 +17,31 @@ class EpisodeTracker:
     def __init__(self, num_envs: int, device: torch.device) -> None:
         self.returns = torch.zeros(num_envs, dtype=torch.float64, device=device)
         self.lengths = torch.zeros(num_envs, dtype=torch.int64, device=device)
+        # on the CPU the counters are NumPy views of the same memory: a NumPy op on eight values
+        # costs a fraction of a torch op's dispatch, and the collector calls this every step
+        self._np = (self.returns.numpy(), self.lengths.numpy()) if self.returns.device.type == "cpu" else None
 
     def step(self, reward: torch.Tensor, done: torch.Tensor) -> list[tuple[float, int]]:
+        if self._np is not None and reward.device.type == "cpu" and done.device.type == "cpu":
+            returns, lengths = self._np
+            returns += reward.numpy()
+            lengths += 1
+            ended = done.numpy()
+            if not ended.any():
+                return []
+            idx = ended.nonzero()[0]
+            finished = list(zip(returns[idx].tolist(), lengths[idx].tolist()))
+            returns[idx] = 0.0
+            lengths[idx] = 0
+            return finished
         self.returns += reward
         self.lengths += 1
         if not bool(done.any()):
             return []
-        idx = torch.nonzero(done).squeeze(-1)
-        finished = list(zip(self.returns[idx].tolist(), self.lengths[idx].tolist()))
-        self.returns[idx] = 0.0
-        self.lengths[idx] = 0
+        idx_t = torch.nonzero(done).squeeze(-1)
+        finished = list(zip(self.returns[idx_t].tolist(), self.lengths[idx_t].tolist()))
+        self.returns[idx_t] = 0.0
+        self.lengths[idx_t] = 0
         return finished
 
     def clear(self) -> None:

@@ -26,11 +26,12 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "cartpole_step", "library"]
+__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "MLPForwardKernel", "gae", "cartpole_step",
+           "library"]
 
 _SOURCE = Path(__file__).with_name("actor_critic_step.c")
 # no fused multiply-adds: the CartPole step must round as Gymnasium's Python floats do
-_FLAGS = ["-O3", "-shared", "-fPIC", "-ffp-contract=off"]
+_FLAGS = ["-O3", "-shared", "-fPIC", "-ffp-contract=off", "-fno-math-errno"]
 # tuned for this CPU (AVX2/AVX-512 for the elementwise loops), so the cache is keyed by the CPU too
 _NATIVE = ["-march=native"]
 _P = ctypes.c_void_p
@@ -134,6 +135,10 @@ def load() -> tuple[ctypes.CDLL, int | None] | None:
         lib.ascent_actor_critic_step.restype = ctypes.c_int
         lib.ascent_categorical_sample.argtypes = [ctypes.POINTER(_SampleArgs)]
         lib.ascent_categorical_sample.restype = ctypes.c_int
+        lib.ascent_mlp_forward.argtypes = [ctypes.POINTER(_SampleArgs), _P]
+        lib.ascent_mlp_forward.restype = ctypes.c_int
+        lib.ascent_gae.argtypes = [ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, _P, ctypes.c_double, ctypes.c_double, _P]
+        lib.ascent_gae.restype = None
         lib.ascent_cartpole_step.argtypes = [ctypes.c_int, _P, _P, _P, ctypes.c_int64, _P, _P, _P]
         lib.ascent_cartpole_step.restype = ctypes.c_int
         lib.ascent_clip_grad_norm.argtypes = [ctypes.c_int64, _P, ctypes.c_float]
@@ -239,53 +244,108 @@ class ActorCriticStepKernel:
         return metrics
 
 
-class CategoricalSampleKernel:
-    """``__call__(obs)`` -> (action, log pi(action|s)) of an MLP actor with a Categorical head, one
-    call instead of a dozen tensor ops; the uniforms come from ``torch.rand``, so torch's generator
-    draws the randomness exactly as ``ascent.distributions.sample_categorical`` does."""
+class _MLPKernel:
+    """An ``mlp()``'s Linear layers as the C side reads them (``sample_args``)."""
 
-    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module]) -> None:
+    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module], entry: str) -> None:
         loaded = load()
         if loaded is None:
             raise RuntimeError("the compiled kernel is not available (see ascent.kernels.load)")
-        self._fn = loaded[0].ascent_categorical_sample
-        self.params = [t for lin in linears for t in (lin.weight, lin.bias)]
+        self._fn = getattr(loaded[0], entry)
+        self.params = [lin.weight for lin in linears] + [lin.bias for lin in linears]
         if any(p is None or p.dtype != torch.float32 or p.device.type != "cpu" for p in self.params):
             raise ValueError("the kernel takes float32 CPU tensors")
-        self.num_actions = linears[-1].out_features
+        self.out_features = linears[-1].out_features
         self.obs_dim = linears[0].in_features
         self._sizes = (ctypes.c_int32 * (len(linears) + 1))(linears[0].in_features, *[x.out_features for x in linears])
-        self._weights = (_P * len(linears))()
-        self._biases = (_P * len(linears))()
+        self._pointers = (_P * (2 * len(linears)))()  # every layer's weight, then every layer's bias
         args = _SampleArgs()
         args.sgemm = loaded[1]
         args.num_linear = len(linears)
         args.activation = 0 if activation is nn.Tanh else 1
         args.sizes = ctypes.cast(self._sizes, _P)
-        args.weights, args.biases = ctypes.cast(self._weights, _P), ctypes.cast(self._biases, _P)
+        args.weights = ctypes.cast(self._pointers, _P)
+        args.biases = ctypes.addressof(self._pointers) + len(linears) * ctypes.sizeof(_P)
         self._args = args
         self._ref = ctypes.byref(args)
 
-    def usable(self) -> bool:
-        """Whether the parameters are still float32, on the CPU and contiguous (what the kernel
-        reads through raw pointers); something may have moved or converted them since."""
-        return all(p.dtype == torch.float32 and p.device.type == "cpu" and p.is_contiguous() for p in self.params)
+    def bind(self) -> bool:
+        """Point the kernel at the parameters' current storage (an optimiser may have moved them
+        since the last call), if they are still what it reads them as through raw pointers:
+        float32, on the CPU and contiguous. False: something converted or moved them."""
+        ptrs = self._pointers
+        for i, p in enumerate(self.params):
+            if p.dtype is not torch.float32 or p.is_cuda or not p.is_contiguous():
+                return False
+            ptrs[i] = p.data_ptr()
+        return True
 
-    def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if obs.dim() != 2 or obs.shape[1] != self.obs_dim:
-            raise ValueError(f"obs of shape {tuple(obs.shape)} for an actor over {self.obs_dim} features")
-        obs = obs.detach().to(torch.float32).contiguous()
-        # the parameters' current storage: an optimiser may have moved them since the last call
-        for i in range(len(self._weights)):
-            self._weights[i] = self.params[2 * i].data_ptr()
-            self._biases[i] = self.params[2 * i + 1].data_ptr()
+    def _input(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.dim() != 2 or obs.shape[1] != self.obs_dim or obs.shape[0] == 0:
+            raise ValueError(f"obs of shape {tuple(obs.shape)} for an MLP over {self.obs_dim} features")
+        if obs.dtype is not torch.float32 or obs.is_cuda or not obs.is_contiguous():
+            obs = obs.detach().to("cpu", torch.float32).contiguous()
+        self._args.batch = obs.shape[0]
+        self._args.obs = obs.data_ptr()
+        return obs
+
+
+class CategoricalSampleKernel(_MLPKernel):
+    """``__call__(obs)`` -> (action, log pi(action|s)) of an MLP actor with a Categorical head, one
+    call instead of a dozen tensor ops, or None when ``bind()`` finds the parameters moved off
+    float32 CPU storage; the uniforms come from ``torch.rand``, so torch's generator draws the
+    randomness exactly as ``ascent.distributions.sample_categorical`` does."""
+
+    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module]) -> None:
+        super().__init__(linears, activation, "ascent_categorical_sample")
+        self.num_actions = self.out_features
+
+    def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        if not self.bind():
+            return None
+        obs = self._input(obs)  # kept alive until the call returns
         batch = obs.shape[0]
         uniforms = torch.rand(batch, self.num_actions)
         actions = torch.empty(batch, dtype=torch.int64)
         log_probs = torch.empty(batch)
         a = self._args
-        a.batch = batch
-        a.obs, a.uniforms, a.actions, a.log_probs = obs.data_ptr(), uniforms.data_ptr(), actions.data_ptr(), log_probs.data_ptr()
+        a.uniforms, a.actions, a.log_probs = uniforms.data_ptr(), actions.data_ptr(), log_probs.data_ptr()
         if self._fn(self._ref) != 0:
             raise MemoryError("the sampling kernel could not allocate its scratch memory")
         return actions, log_probs
+
+
+class MLPForwardKernel(_MLPKernel):
+    """``__call__(obs)`` -> the MLP's output ``[B, out]`` in one call (the critic's V(s) for the
+    collector), or None when ``bind()`` finds the parameters moved off float32 CPU storage."""
+
+    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module]) -> None:
+        super().__init__(linears, activation, "ascent_mlp_forward")
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor | None:
+        if not self.bind():
+            return None
+        obs = self._input(obs)
+        out = torch.empty(obs.shape[0], self.out_features)
+        if self._fn(self._ref, out.data_ptr()) != 0:
+            raise MemoryError("the MLP kernel could not allocate its scratch memory")
+        return out
+
+
+def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,
+        dones: torch.Tensor, gamma: float, lam: float) -> torch.Tensor | None:
+    """``ascent.returns.gae`` in one compiled pass, equal to the bit, for float32 CPU tensors of one
+    shape (bool flags); None where it does not apply or no library can be had."""
+    loaded = load()
+    if loaded is None or rewards.dim() == 0:
+        return None
+    tensors = (rewards, values, next_values)
+    if any(t.dtype is not torch.float32 or t.is_cuda or not t.is_contiguous() for t in tensors) or any(
+            f.dtype is not torch.bool or f.is_cuda or not f.is_contiguous() for f in (terminated, dones)):
+        return None
+    T = rewards.shape[0]
+    N = rewards.numel() // T if T else 0
+    out = torch.empty_like(rewards)
+    if T and N:
+        loaded[0].ascent_gae(T, N, *(t.data_ptr() for t in (*tensors, terminated, dones)), gamma, lam, out.data_ptr())
+    return out

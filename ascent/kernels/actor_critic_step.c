@@ -291,20 +291,44 @@ typedef struct {
     float *log_probs;                 /* out [B] */
 } sample_args;
 
-int ascent_categorical_sample(const sample_args *a) {
-    const int B = a->batch, L = a->num_linear, A = a->sizes[L];
+/* The MLP's forward pass: returns its last layer's output [B][sizes[L]] inside mem, which holds
+ * 2 B max(sizes[1..L]) floats (mlp_scratch), or NULL if mem is NULL. */
+static size_t mlp_scratch(const sample_args *a) {
     int wmax = 0;
-    for (int l = 1; l <= L; l++) wmax = a->sizes[l] > wmax ? a->sizes[l] : wmax;
-    float *mem = malloc(sizeof(float) * (size_t)2 * B * wmax);
-    if (!mem) return 1;
-    float *cur = mem, *next = mem + (size_t)B * wmax;
+    for (int l = 1; l <= a->num_linear; l++) wmax = a->sizes[l] > wmax ? a->sizes[l] : wmax;
+    return (size_t)2 * a->batch * wmax;
+}
+
+static const float *mlp_forward(const sample_args *a, float *mem) {
+    if (!mem) return NULL;
+    const int B = a->batch, L = a->num_linear;
+    float *cur = mem, *next = mem + mlp_scratch(a) / 2;
     const float *in = a->obs;
     for (int l = 0; l < L; l++) {
-        const int n_in = a->sizes[l], n_out = a->sizes[l + 1];
-        linear(a->sgemm, B, n_in, n_out, in, a->weights[l], a->biases[l], l == L - 1 ? ACT_NONE : a->activation, cur);
+        linear(a->sgemm, B, a->sizes[l], a->sizes[l + 1], in, a->weights[l], a->biases[l],
+               l == L - 1 ? ACT_NONE : a->activation, cur);
         in = cur;
         float *t = cur; cur = next; next = t;
     }
+    return in;
+}
+
+/* The MLP's output alone, into out [B][sizes[L]] (uniforms, actions and log_probs unused): the
+ * critic's V(s) for the collector's value estimates. 0: done; 1: out of memory. */
+int ascent_mlp_forward(const sample_args *a, float *out) {
+    float *mem = malloc(sizeof(float) * mlp_scratch(a));
+    const float *y = mlp_forward(a, mem);
+    if (!y) return 1;
+    memcpy(out, y, sizeof(float) * (size_t)a->batch * a->sizes[a->num_linear]);
+    free(mem);
+    return 0;
+}
+
+int ascent_categorical_sample(const sample_args *a) {
+    const int B = a->batch, A = a->sizes[a->num_linear];
+    float *mem = malloc(sizeof(float) * mlp_scratch(a));
+    const float *in = mlp_forward(a, mem);
+    if (!in) return 1;
     const float tiny = 1.17549435e-38f; /* torch.finfo(float32).tiny, the uniforms' floor */
     for (int i = 0; i < B; i++) {
         const float *l_i = in + (size_t)i * A, *u_i = a->uniforms + (size_t)i * A;
@@ -321,6 +345,26 @@ int ascent_categorical_sample(const sample_args *a) {
     }
     free(mem);
     return 0;
+}
+
+/* Generalized advantage estimation over a [T][N] rollout, as ascent.returns.gae computes it: in
+ * double, the same operations in the same order (so the float32 result is the same to the bit),
+ * the backward recursion in one pass instead of T NumPy ops.
+ *   delta_t = r_t + (gamma (1 - terminated_t)) V(s_{t+1}) - V(s_t)
+ *   A_t     = delta_t + ((gamma lam) (1 - done_t)) A_{t+1}                                  */
+void ascent_gae(int T, int N, const float *rewards, const float *values, const float *next_values,
+                const uint8_t *terminated, const uint8_t *dones, double gamma, double lam, float *out) {
+    const double gl = gamma * lam;
+    for (int i = 0; i < N; i++) {
+        double running = 0.0;
+        for (int t = T - 1; t >= 0; t--) {
+            const size_t k = (size_t)t * N + i;
+            const double delta = ((double)rewards[k] + (gamma * (1.0 - terminated[k])) * (double)next_values[k])
+                                 - (double)values[k];
+            running = delta + (gl * (1.0 - dones[k])) * running;
+            out[k] = (float)running;
+        }
+    }
 }
 
 /* One step of n CartPole-v1 envs, in place: Gymnasium's Euler step operation for operation in
