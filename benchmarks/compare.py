@@ -112,7 +112,7 @@ IDENTICAL = {
                                  ent_coef=0.0, lr=0.001, anneal_lr=True, clip_range=0.2, anneal_clip=True),
     ("a2c", "CartPole-v1"): dict(num_envs=8, num_steps=5, ent_coef=0.0, lr=0.0007, optimizer="rmsprop"),
     ("trpo", "CartPole-v1"): dict(num_envs=2, num_steps=512, minibatch_size=512, cg_damping=0.001, gae_lambda=0.98,
-                                  gamma=0.99, lr=0.001, critic_epochs=20),
+                                  gamma=0.99, lr=0.001, critic_epochs=20, cg_iters=15),
 }
 
 

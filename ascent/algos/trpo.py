@@ -69,9 +69,12 @@ def update(
     surr = surrogate()
     g = parameters_to_vector(torch.autograd.grad(surr, params))
 
+    # grad KL as a differentiable function of the parameters, built once: each Fisher-vector
+    # product F v = d(grad KL . v)/d theta is then one backward pass through this graph
+    kl_grad = parameters_to_vector(torch.autograd.grad(mean_kl(), params, create_graph=True))
+
     def fisher_vector(v: torch.Tensor) -> torch.Tensor:
-        kl_grad = parameters_to_vector(torch.autograd.grad(mean_kl(), params, create_graph=True))
-        return parameters_to_vector(torch.autograd.grad(kl_grad @ v, params)).detach() + cfg.cg_damping * v
+        return parameters_to_vector(torch.autograd.grad(kl_grad @ v, params, retain_graph=True)).detach() + cfg.cg_damping * v
 
     direction = conjugate_gradient(fisher_vector, g, cfg.cg_iters)
     quad = direction @ fisher_vector(direction)
