@@ -44,3 +44,35 @@ def test_every_accepted_step_stays_in_the_trust_region():
                 assert not moved  # a rejected step restores the old policy exactly
         assert accepted >= 3
         env.close()
+
+
+def test_fisher_vector_product_is_the_kl_hessian_times_v():
+    from torch.distributions import Categorical, kl_divergence
+    from torch.func import functional_call, hessian
+
+    from ascent.algos.trpo import fisher_vector_product
+
+    torch.manual_seed(1)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 5), torch.nn.Tanh(), torch.nn.Linear(5, 4)).double()
+    obs = torch.randn(50, 3, dtype=torch.float64)
+    params = list(net.parameters())
+    names = [n for n, _ in net.named_parameters()]
+    with torch.no_grad():
+        old = Categorical(logits=net(obs))
+    product = fisher_vector_product(kl_divergence(old, Categorical(logits=net(obs))).mean(), params, damping=0.1)
+    shapes = [p.shape for p in params]
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+
+    def kl_of(theta: torch.Tensor) -> torch.Tensor:
+        chunks, i = [], 0
+        for shape in shapes:
+            n = shape.numel()
+            chunks.append(theta[i:i + n].reshape(shape))
+            i += n
+        logits = functional_call(net, dict(zip(names, chunks)), (obs,))
+        return kl_divergence(old, Categorical(logits=logits)).mean()
+
+    H = hessian(kl_of)(flat)
+    for seed in range(3):  # the graph is reused: every product must still be right
+        v = torch.randn(flat.numel(), generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        torch.testing.assert_close(product(v), H @ v + 0.1 * v, rtol=1e-8, atol=1e-10)

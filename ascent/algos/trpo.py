@@ -44,6 +44,20 @@ def conjugate_gradient(
     return x
 
 
+def fisher_vector_product(mean_kl: torch.Tensor, params: list[torch.nn.Parameter], damping: float
+                          ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """v -> (F + damping I) v, F the Hessian of ``mean_kl`` (the KL from the old policy, whose
+    gradient and value vanish at the old parameters) with respect to ``params``, flattened."""
+    # grad KL as a differentiable function of the parameters, built once: each product
+    # F v = d(grad KL . v)/d theta is then one backward pass through this graph
+    kl_grad = parameters_to_vector(torch.autograd.grad(mean_kl, params, create_graph=True))
+
+    def product(v: torch.Tensor) -> torch.Tensor:
+        return parameters_to_vector(torch.autograd.grad(kl_grad @ v, params, retain_graph=True)).detach() + damping * v
+
+    return product
+
+
 def make_optimizers(policy: ActorCritic, cfg: TRPOConfig) -> dict[str, torch.optim.Optimizer]:
     return {"critic": adam(policy.critic_parameters(), lr=cfg.lr)}
 
@@ -69,13 +83,7 @@ def update(
     surr = surrogate()
     g = parameters_to_vector(torch.autograd.grad(surr, params))
 
-    # grad KL as a differentiable function of the parameters, built once: each Fisher-vector
-    # product F v = d(grad KL . v)/d theta is then one backward pass through this graph
-    kl_grad = parameters_to_vector(torch.autograd.grad(mean_kl(), params, create_graph=True))
-
-    def fisher_vector(v: torch.Tensor) -> torch.Tensor:
-        return parameters_to_vector(torch.autograd.grad(kl_grad @ v, params, retain_graph=True)).detach() + cfg.cg_damping * v
-
+    fisher_vector = fisher_vector_product(mean_kl(), params, cfg.cg_damping)
     direction = conjugate_gradient(fisher_vector, g, cfg.cg_iters)
     quad = direction @ fisher_vector(direction)
     step_size = torch.sqrt(2.0 * cfg.max_kl / quad.clamp_min(1e-12))
