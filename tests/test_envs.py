@@ -103,3 +103,41 @@ def test_episode_tracker_reports_each_finished_episode_and_round_trips():
     assert len(got) == len(want) > 10
     for (r, n_steps), (wr, wn) in zip(got, want):
         assert n_steps == wn and abs(r - wr) < 1e-9
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1", "FrozenLake-v1"])
+def test_sync_step_equals_gymnasium_sync_vector_env(env_id):
+    """The adapter steps the sub-envs itself in sync mode; Gymnasium's SyncVectorEnv in SAME_STEP
+    mode from the same seeds and actions gives the same observations, final observations, rewards
+    and flags (FrozenLake: Discrete observations, flattened to one-hot)."""
+    from gymnasium.vector import AutoresetMode
+
+    n = 5
+    env = make_env(env_id, n)
+    wrappers = [gym.wrappers.FlattenObservation] if env.flatten_obs else None
+    ref = gym.make_vec(env_id, num_envs=n, vectorization_mode="sync",
+                       vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP}, wrappers=wrappers)
+    obs = env.reset(seed=3)
+    ref_obs, _ = ref.reset(seed=3)
+    np.testing.assert_array_equal(obs.numpy(), np.asarray(ref_obs, dtype=np.float32).reshape(n, -1))
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(450):
+        if env.action.kind == "box":
+            a = rng.uniform(-2.5, 2.5, size=(n, 1)).astype(np.float32)
+        else:
+            a = rng.integers(0, env.action.n, size=n)
+        step = env.step(torch.from_numpy(a))
+        ref_obs, r, term, trunc, info = ref.step(np.clip(a, -2, 2) if env.action.kind == "box" else a)
+        ref_next = np.asarray(ref_obs, dtype=np.float32).reshape(n, -1).copy()
+        for i in np.flatnonzero(info.get("_final_obs", np.zeros(n, dtype=bool))):
+            ref_next[i] = np.asarray(info["final_obs"][i], dtype=np.float32).reshape(-1)
+        np.testing.assert_array_equal(step.obs.numpy(), np.asarray(ref_obs, dtype=np.float32).reshape(n, -1))
+        np.testing.assert_array_equal(step.next_obs.numpy(), ref_next)
+        np.testing.assert_array_equal(step.reward.numpy(), np.asarray(r, dtype=np.float32))
+        np.testing.assert_array_equal(step.terminated.numpy(), term)
+        np.testing.assert_array_equal(step.truncated.numpy(), trunc)
+        ends += int((term | trunc).sum())
+    assert ends > 5
+    env.close()
+    ref.close()

@@ -135,6 +135,8 @@ class GymnasiumVecEnv:
             **kwargs,
         )
         self.vector_mode = vector_mode
+        # one observation's shape as the sub-envs return it (flattened where they flatten)
+        self._obs_shape = (num_envs, *self.vec.single_observation_space.shape)  # type: ignore[union-attr, misc]
         self.flatten_obs = flatten
         if self.action.kind == "box":
             self._low = np.asarray(self.action.low, dtype=np.float32).reshape(self.action.shape)
@@ -142,7 +144,7 @@ class GymnasiumVecEnv:
         self._steps = 0
 
     def _obs(self, obs: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.asarray(obs, dtype=np.float32).reshape(self.num_envs, -1)).to(self.device)
+        return self._tensor(np.asarray(obs, dtype=np.float32).reshape(self.num_envs, -1))
 
     def reset(self, seed: int | list[int] | None = None) -> torch.Tensor:
         obs, _ = self.vec.reset(seed=seed)  # type: ignore[arg-type]  # a list seeds env i with seed[i]
@@ -156,23 +158,55 @@ class GymnasiumVecEnv:
         elif self.action.kind == "box":
             # The sampled action keeps its log-prob; only what the env receives is clipped.
             a = np.clip(a.reshape(self.num_envs, *self.action.shape), self._low, self._high)
-        obs, reward, terminated, truncated, info = self.vec.step(a)
+        if self.vector_mode == "sync":
+            obs, next_obs, reward, terminated, truncated = self._step_sync(a)
+        else:
+            obs, reward, terminated, truncated, info = self.vec.step(a)
+            next_obs = obs
+            if "_final_obs" in info:
+                mask = info["_final_obs"]
+                if mask.any():
+                    next_obs = np.array(obs, dtype=np.float32, copy=True)
+                    for i in np.flatnonzero(mask):
+                        next_obs[i] = info["final_obs"][i]
         self._steps += 1
-        next_obs = obs
-        if "_final_obs" in info:
-            mask = info["_final_obs"]
-            if mask.any():
-                next_obs = np.array(obs, dtype=np.float32, copy=True)
-                for i in np.flatnonzero(mask):
-                    next_obs[i] = info["final_obs"][i]
         self._check_finite(next_obs, reward)
         return Step(
             obs=self._obs(obs),
             next_obs=self._obs(next_obs),
-            reward=torch.from_numpy(np.asarray(reward, dtype=np.float32)).to(self.device),
-            terminated=torch.from_numpy(np.asarray(terminated, dtype=bool)).to(self.device),
-            truncated=torch.from_numpy(np.asarray(truncated, dtype=bool)).to(self.device),
+            reward=self._tensor(np.asarray(reward, dtype=np.float32)),
+            terminated=self._tensor(np.asarray(terminated, dtype=bool)),
+            truncated=self._tensor(np.asarray(truncated, dtype=bool)),
         )
+
+    def _step_sync(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``SyncVectorEnv.step`` in SAME_STEP mode, value for value (each sub-env stepped with its
+        action, reset without a seed when it ends, the ending observation kept), straight into
+        the arrays the collector takes: the vector env's info merging and batch copies cost about
+        half as much again as stepping eight CartPoles."""
+        n = self.num_envs
+        obs = np.empty(self._obs_shape, dtype=np.float32)
+        reward = np.empty(n, dtype=np.float64)
+        terminated = np.empty(n, dtype=bool)
+        truncated = np.empty(n, dtype=bool)
+        final: dict[int, Any] = {}
+        for i, env in enumerate(self.vec.envs):  # type: ignore[attr-defined]  # a SyncVectorEnv
+            o, r, te, tr, _ = env.step(actions[i])
+            reward[i], terminated[i], truncated[i] = r, te, tr
+            if te or tr:
+                final[i] = o
+                o, _ = env.reset()
+            obs[i] = o
+        next_obs = obs
+        if final:
+            next_obs = obs.copy()
+            for i, o in final.items():
+                next_obs[i] = o
+        return obs, next_obs, reward, terminated, truncated
+
+    def _tensor(self, x: np.ndarray) -> torch.Tensor:
+        t = torch.from_numpy(x)
+        return t if self.device.type == "cpu" else t.to(self.device)
 
     def _check_finite(self, obs: np.ndarray, reward: np.ndarray | None) -> None:
         if not np.isfinite(obs).all():
