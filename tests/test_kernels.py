@@ -226,6 +226,10 @@ def test_kernel_value_equals_the_critic_network(hidden: tuple[int, ...], activat
         layer.weight.data = layer.weight.data.t().contiguous().t()  # not what the kernel reads
         assert torch.allclose(policy.value(obs), want, atol=1e-5, rtol=1e-5)
     assert copy.deepcopy(policy)._valuer is None  # copies build their own
+    with torch.no_grad():
+        last = policy.critic[-1]  # type: ignore[index]
+        last.bias = torch.nn.Parameter(last.bias + 1.0)  # a new parameter, not new storage
+        assert torch.allclose(policy.value(obs), want + 1.0, atol=1e-5, rtol=1e-5)
 
 
 def test_compiled_gae_equals_the_numpy_reference_to_the_bit() -> None:

@@ -252,7 +252,7 @@ class _MLPKernel:
         if loaded is None:
             raise RuntimeError("the compiled kernel is not available (see ascent.kernels.load)")
         self._fn = getattr(loaded[0], entry)
-        self.params = [lin.weight for lin in linears] + [lin.bias for lin in linears]
+        self._linears = linears
         if any(p is None or p.dtype != torch.float32 or p.device.type != "cpu" for p in self.params):
             raise ValueError("the kernel takes float32 CPU tensors")
         self.out_features = linears[-1].out_features
@@ -269,13 +269,21 @@ class _MLPKernel:
         self._args = args
         self._ref = ctypes.byref(args)
 
+    @property
+    def params(self) -> list[nn.Parameter | None]:
+        """The layers' current weights, then their biases (looked up each time: a parameter may
+        have been replaced since the kernel was built; read from ``_parameters``, which is where
+        nn.Module's attribute lookup finds them, without its ~1 µs per attribute)."""
+        tables = [lin._parameters for lin in self._linears]
+        return [t["weight"] for t in tables] + [t["bias"] for t in tables]
+
     def bind(self) -> bool:
         """Point the kernel at the parameters' current storage (an optimiser may have moved them
         since the last call), if they are still what it reads them as through raw pointers:
         float32, on the CPU and contiguous. False: something converted or moved them."""
         ptrs = self._pointers
         for i, p in enumerate(self.params):
-            if p.dtype is not torch.float32 or p.is_cuda or not p.is_contiguous():
+            if p is None or p.dtype is not torch.float32 or p.is_cuda or not p.is_contiguous():
                 return False
             ptrs[i] = p.data_ptr()
         return True
