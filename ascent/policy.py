@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 import torch
 from torch import nn
@@ -95,25 +96,13 @@ class ActorCritic(nn.Module):
     def _sample_kernel(self) -> CategoricalSampleKernel | None:
         """The compiled sampler (``ascent.kernels``) for a Categorical MLP actor, or None."""
         if self._sampler is None:
-            self._sampler = False
-            split = mlp_layers(self.actor)
-            if isinstance(self.head, CategoricalHead) and split is not None and load() is not None:
-                try:
-                    self._sampler = CategoricalSampleKernel(*split)
-                except ValueError:  # not float32 on the CPU
-                    pass
+            self._sampler = isinstance(self.head, CategoricalHead) and _compiled(self.actor, CategoricalSampleKernel)
         return self._sampler if isinstance(self._sampler, CategoricalSampleKernel) else None
 
     def _value_kernel(self) -> MLPForwardKernel | None:
         """The compiled critic forward (``ascent.kernels``) for an MLP critic, or None."""
         if self._valuer is None:
-            self._valuer = False
-            split = None if self.critic is None else mlp_layers(self.critic)
-            if split is not None and load() is not None:
-                try:
-                    self._valuer = MLPForwardKernel(*split)
-                except ValueError:
-                    pass
+            self._valuer = self.critic is not None and _compiled(self.critic, MLPForwardKernel)
         return self._valuer if isinstance(self._valuer, MLPForwardKernel) else None
 
     def evaluate_actions(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -240,6 +229,21 @@ class ActorCritic(nn.Module):
         """Actions for raw observations ``[B, obs_dim]``: the mode, or a sample."""
         dist = self.dist(self.obs_norm.normalize(obs))
         return dist.mode if deterministic else dist.sample()
+
+
+_K = TypeVar("_K", CategoricalSampleKernel, MLPForwardKernel)
+
+
+def _compiled(net: nn.Sequential, kernel: type[_K]) -> _K | bool:
+    """``kernel`` over ``net``'s Linear layers, or False where it cannot be had: not an ``mlp()``,
+    no compiled library, or parameters that are not float32 on the CPU."""
+    split = mlp_layers(net)
+    if split is None or load() is None:
+        return False
+    try:
+        return kernel(*split)
+    except ValueError:
+        return False
 
 
 def _kernel_input(obs: torch.Tensor) -> bool:

@@ -78,20 +78,27 @@ def test_async_vector_mode_trains(tmp_path):
     assert run.steps == 1024 and (run.run_dir / "model.safetensors").exists()
 
 
-def test_episode_tracker_reports_each_finished_episode_and_round_trips():
+@pytest.mark.parametrize("numpy_views", [True, False])
+def test_episode_tracker_reports_each_finished_episode_and_round_trips(numpy_views):
     from ascent.envs.wrappers import EpisodeTracker
+
+    def make_tracker(n):
+        t = EpisodeTracker(n, torch.device("cpu"))
+        if not numpy_views:
+            t._np = None  # the torch ops CUDA takes
+        return t
 
     g = torch.Generator().manual_seed(0)
     n, steps = 5, 60
     rewards = torch.randn(steps, n, generator=g)
     dones = torch.rand(steps, n, generator=g) < 0.15
-    tracker = EpisodeTracker(n, torch.device("cpu"))
+    tracker = make_tracker(n)
     got, want = [], []
     ret, length = [0.0] * n, [0] * n
     for t in range(steps):
         if t == 30:  # a resumed tracker continues the episodes in progress
             saved = tracker.state()
-            tracker = EpisodeTracker(n, torch.device("cpu"))
+            tracker = make_tracker(n)
             tracker.load(saved)
         got.extend(tracker.step(rewards[t], dones[t]))
         for i in range(n):

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-import ascent.kernels
 from ascent.kernels import gae as compiled_gae
 from ascent.optim import FlatAdam, FlatRMSprop, clip_grads, flat_optimizer_supported
 from ascent.returns import gae
@@ -58,7 +57,7 @@ def gae_estimate(rollout: Rollout, gamma: float, lam: float) -> tuple[torch.Tens
     assert rollout.values is not None and rollout.next_values is not None
     args = (rollout.rewards, rollout.values, rollout.next_values, rollout.terminated, rollout.dones, gamma, lam)
     # the compiled pass (equal to the bit) where it applies: NumPy's loop costs ~T ops of dispatch
-    adv = compiled_gae(*args) if ascent.kernels.load() is not None else None
+    adv = compiled_gae(*args)
     if adv is None:
         adv = gae(*args)
     return adv, adv + rollout.values

@@ -22,26 +22,20 @@ class EpisodeTracker:
         self._np = (self.returns.numpy(), self.lengths.numpy()) if self.returns.device.type == "cpu" else None
 
     def step(self, reward: torch.Tensor, done: torch.Tensor) -> list[tuple[float, int]]:
+        # torch tensors, or on the CPU NumPy views of the same memory: the same ops either way
+        returns: Any = self.returns
+        lengths: Any = self.lengths
+        r: Any = reward
+        ended: Any = done
         if self._np is not None and reward.device.type == "cpu" and done.device.type == "cpu":
-            returns, lengths = self._np
-            returns += reward.numpy()
-            lengths += 1
-            ended = done.numpy()
-            if not ended.any():
-                return []
-            idx = ended.nonzero()[0]
-            finished = list(zip(returns[idx].tolist(), lengths[idx].tolist()))
-            returns[idx] = 0.0
-            lengths[idx] = 0
-            return finished
-        self.returns += reward
-        self.lengths += 1
-        if not bool(done.any()):
+            (returns, lengths), r, ended = self._np, reward.numpy(), done.numpy()
+        returns += r
+        lengths += 1
+        if not bool(ended.any()):
             return []
-        idx_t = torch.nonzero(done).squeeze(-1)
-        finished = list(zip(self.returns[idx_t].tolist(), self.lengths[idx_t].tolist()))
-        self.returns[idx_t] = 0.0
-        self.lengths[idx_t] = 0
+        finished = list(zip(returns[ended].tolist(), lengths[ended].tolist()))
+        returns[ended] = 0.0
+        lengths[ended] = 0
         return finished
 
     def clear(self) -> None:
