@@ -45,6 +45,7 @@ class Rollout:
     values: torch.Tensor | None = None
     next_values: torch.Tensor | None = None
     episodes: list[tuple[float, int]] = field(default_factory=list)  # (return, length), in finish order
+    complete: bool = False  # every step is valid (a fixed-length rollout): no mask to read
 
     @property
     def dones(self) -> torch.Tensor:
@@ -53,7 +54,7 @@ class Rollout:
     @property
     def num_steps(self) -> int:
         """Env steps that entered the batch."""
-        return int(self.valid.sum())
+        return self.valid.numel() if self.complete else int(self.valid.sum())
 
 
 class Collector:
@@ -148,6 +149,7 @@ class Collector:
             next_obs=torch.stack(cols["next"]),
             valid=torch.stack(cols["valid"]),
             episodes=episodes,
+            complete=not until_done,
         )
 
     def stats(self) -> dict[str, float]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import platform
 import random
 import shutil
@@ -304,11 +305,14 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
         while True:
             progress = min(counters["steps"] / cfg.total_steps, 1.0)
             rollout = collector.collect_episodes() if episode_mode else collector.collect(cfg.num_steps)
-            add_values(policy, rollout)
-            batch = module.estimate(rollout, cfg)
-            metrics = module.update(policy, optimizers, batch, cfg, progress)
+            # an algorithm may estimate and update in one call (A2C's compiled step); None: it does not here
+            fused = getattr(module, "update_from_rollout", None)
+            metrics = fused(policy, optimizers, rollout, cfg, progress) if fused is not None else None
+            if metrics is None:
+                batch = module.estimate(add_values(policy, rollout), cfg)
+                metrics = module.update(policy, optimizers, batch, cfg, progress)
             metrics.update(collector.stats())
-            if not all(np.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
+            if not all(math.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
                 bad = ", ".join(f"{k}={v}" for k, v in metrics.items() if k.startswith("loss/"))
                 raise AscentError(
                     f"loss diverged at update {counters['updates'] + 1} ({bad}); the last good checkpoint is kept "
@@ -328,7 +332,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                              "length": length, "time": round(counters["train_seconds"], 4)})
             ep_log.write(rows)
             if rows or avg100 is None:  # the average moves only when an episode ends
-                avg100 = float(np.mean(recent)) if len(recent) == 100 else None
+                avg100 = math.fsum(recent) / 100 if len(recent) == 100 else None
             sps = counters["steps"] / max(counters["train_seconds"], 1e-9)
             if counters["updates"] % log_every == 0:
                 up_log.write([{"update": counters["updates"], "step": counters["steps"], "episode": counters["episodes"],

@@ -59,6 +59,8 @@ def measure(algo: str, env_id: str, steps: int, sets: dict) -> dict:
     module = train_mod.ALGORITHMS[algo]
     module.estimate = timed("estimate", module.estimate)
     module.update = timed("update", module.update)
+    if hasattr(module, "update_from_rollout"):  # estimate and update in one call (A2C's compiled step)
+        module.update_from_rollout = timed("update", module.update_from_rollout)
     with tempfile.TemporaryDirectory() as tmp:
         run = ascent.train(algo, env_id, steps=steps, target=float("inf"), out=Path(tmp) / "r", progress=False,
                            overrides=sets)

@@ -50,7 +50,7 @@ def _reference(policy: ActorCritic, data: tuple[torch.Tensor, ...], ppo_clip: fl
     pg, vf, entropy = pg.detach(), vf.detach(), entropy.detach()
     grads = [p.grad for p in ref.stacked_parameters()]
     assert all(g is not None for g in grads)
-    return grads, [float(pg), float(vf), float(entropy.mean()), float(kl), float(clipped)]  # type: ignore[misc]
+    return grads, [float(pg.detach()), float(vf.detach()), float(entropy.mean().detach()), float(kl), float(clipped)]  # type: ignore[misc]
 
 
 def _randomise(policy: ActorCritic) -> None:
@@ -251,3 +251,75 @@ def test_compiled_gae_equals_the_numpy_reference_to_the_bit() -> None:
     assert kernels.gae(*args, 0.99, 0.95) is None  # float64: the NumPy reference's job
     strided = torch.randn(2, 4).t()
     assert kernels.gae(strided, strided, strided, args[3], args[4], 0.99, 0.95) is None
+
+
+A2C_CASES = [  # (hidden, activation, actions, T, N, gamma, lam, vf_coef, ent_coef, normalise)
+    ((64, 64), "tanh", 2, 5, 8, 0.99, 1.0, 0.5, 0.0, False),
+    ((32,), "relu", 3, 7, 3, 0.98, 0.9, 0.25, 0.01, True),
+    ((16, 24, 8), "tanh", 4, 1, 1, 0.9, 0.0, 1.0, 0.05, False),
+]
+
+
+@pytest.mark.parametrize(("hidden", "activation", "n", "T", "N", "gamma", "lam", "vf_coef", "ent_coef", "normalize"),
+                         A2C_CASES)
+def test_a2c_estimate_and_step_equals_critic_gae_and_autograd(hidden: tuple[int, ...], activation: str, n: int, T: int,
+                                                             N: int, gamma: float, lam: float, vf_coef: float,
+                                                             ent_coef: float, normalize: bool) -> None:
+    """The fused A2C call against the pipeline it replaces, built from independent pieces: V(s)
+    from the critic network, GAE from the NumPy reference, the losses by autograd."""
+    from ascent.returns import gae as reference_gae
+
+    torch.manual_seed(3)
+    policy = ActorCritic(5, ActionSpec("discrete", n), hidden=hidden, activation=activation)
+    _randomise(policy)
+    g = torch.Generator().manual_seed(4)
+    obs = torch.randn(T, N, 5, generator=g)
+    next_obs = torch.cat([obs[1:], torch.randn(1, N, 5, generator=g)])
+    terminated = torch.rand(T, N, generator=g) < 0.2
+    truncated = (torch.rand(T, N, generator=g) < 0.15) & ~terminated
+    dones = terminated | truncated
+    next_obs[dones] = torch.randn(int(dones.sum()), 5, generator=g)  # an ending step's true final observation
+    if T * N == 1:
+        dones[0, 0] = terminated[0, 0] = True  # the one-step case still has one episode end
+        next_obs[0, 0] = torch.randn(5, generator=g)
+    actions = torch.randint(0, n, (T, N), generator=g)
+    rewards = torch.randn(T, N, generator=g)
+
+    ref = copy.deepcopy(policy)
+    with torch.no_grad():
+        values = ref.critic(obs).squeeze(-1)  # type: ignore[misc]
+        next_values = ref.critic(next_obs).squeeze(-1)  # type: ignore[misc]
+    adv = reference_gae(rewards, values, next_values, terminated, dones, gamma, lam)
+    returns = adv + values
+    flat_adv = adv.reshape(-1)
+    if normalize:
+        flat_adv = (flat_adv - flat_adv.mean()) / (flat_adv.std() + 1e-8) if T * N > 1 else flat_adv - flat_adv.mean()
+    log_probs, entropy, v = ref.evaluate_actions(obs.reshape(-1, 5), actions.reshape(-1))
+    assert v is not None
+    pg = policy_gradient_loss(log_probs, flat_adv)
+    vf = value_loss(v, returns.reshape(-1))
+    (pg + vf_coef * vf - ent_coef * entropy.mean()).backward()
+    err = (returns - values).reshape(-1).double()
+    explained = 1 - err.var(unbiased=False) / returns.reshape(-1).double().var(unbiased=False)
+
+    opt = adam(policy.stacked_parameters(), lr=1e-3)
+    kernel = policy.step_kernel()
+    assert kernel is not None
+    opt.zero_grad()
+    rows = torch.cat([obs.reshape(-1, 5), next_obs[-1], next_obs[dones]])
+    metrics, got_values, got_adv, got_returns = kernel.estimate_and_step(
+        rows, actions, rewards, terminated, dones, gamma=gamma, lam=lam, vf_coef=vf_coef, ent_coef=ent_coef,
+        normalize_advantages=normalize)
+    assert torch.allclose(got_values, values.reshape(-1), atol=1e-5)
+    assert torch.allclose(got_adv, adv.reshape(-1), atol=1e-4)
+    assert torch.allclose(got_returns, returns.reshape(-1), atol=1e-4)
+    for p, want in zip(policy.stacked_parameters(), [p.grad for p in ref.stacked_parameters()]):
+        assert p.grad is not None and want is not None
+        assert torch.allclose(p.grad, want, rtol=1e-4, atol=1e-5 * float(want.abs().max())), p.shape
+    want_metrics = [float(pg.detach()), float(vf.detach()), float(entropy.mean().detach()), 0.0, 0.0]
+    assert metrics[:5].tolist() == pytest.approx(want_metrics, rel=1e-4, abs=1e-5)
+    if T * N > 1:
+        assert float(metrics[5]) == pytest.approx(float(explained), rel=1e-4, abs=1e-5)
+    with pytest.raises(ValueError, match="bootstrap rows"):
+        kernel.estimate_and_step(rows[:-1] if int(dones.sum()) else torch.cat([rows, rows[:1]]), actions, rewards,
+                                 terminated, dones, gamma=gamma, lam=lam)

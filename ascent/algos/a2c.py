@@ -27,6 +27,39 @@ def estimate(rollout: Rollout, cfg: A2CConfig) -> Batch:
     return gae_batch(rollout, cfg.gamma, cfg.gae_lambda, cfg.normalize_advantages)
 
 
+def update_from_rollout(
+    policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], rollout: Rollout, cfg: A2CConfig, progress: float
+) -> dict[str, float] | None:
+    """``estimate`` and ``update`` in one compiled call (``ActorCriticStepKernel.estimate_and_step``):
+    the kernel's forward pass gives V(s) for GAE as well as for the losses, so the critic runs
+    once per rollout instead of twice, and no batch is built. None where the kernel does not
+    cover this policy or rollout; the loop then takes ``add_values``, ``estimate`` and ``update``.
+    """
+    kernel = policy.step_kernel()
+    if kernel is None or not rollout.complete or rollout.rewards.dim() != 2:
+        return None
+    opt = optimizers["all"]
+    opt.zero_grad(set_to_none=True)
+    T, N = rollout.rewards.shape
+    dones = rollout.dones
+    # every observation V is needed on, in the order the kernel reads them
+    obs = torch.cat([rollout.obs.reshape(T * N, -1), rollout.next_obs[-1], rollout.next_obs[dones]])
+    metrics, _, _, _ = kernel.estimate_and_step(
+        obs, rollout.actions, rollout.rewards, rollout.terminated, dones, gamma=cfg.gamma, lam=cfg.gae_lambda,
+        vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef, normalize_advantages=cfg.normalize_advantages)
+    grad_norm = clip_grads(opt, cfg.max_grad_norm)
+    opt.step()
+    pg, vf, entropy, _, _, explained = metrics.tolist()
+    return {
+        "loss/total": pg + cfg.vf_coef * vf - cfg.ent_coef * entropy,
+        "loss/policy": pg,
+        "loss/value": vf,
+        "policy/entropy": entropy,
+        "value/explained_variance": explained,
+        "grad/norm": float(grad_norm),
+    }
+
+
 def update(
     policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: A2CConfig, progress: float
 ) -> dict[str, float]:

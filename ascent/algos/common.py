@@ -38,7 +38,7 @@ class Batch:
 def make_batch(rollout: Rollout, advantages: torch.Tensor, returns: torch.Tensor) -> Batch:
     m = rollout.valid
     assert rollout.values is not None
-    if bool(m.all()):
+    if rollout.complete or bool(m.all()):
         # a fixed-length rollout keeps every step: the flat views hold what the masks would select
         return Batch(*(t.reshape(-1, *t.shape[2:]) for t in (
             rollout.obs, rollout.actions, rollout.log_probs, advantages, returns, rollout.values)))
@@ -81,8 +81,9 @@ def normalize(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
 
 def explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
     """1 - Var[target - pred] / Var[target]; nan when the target is constant."""
-    var = target.var(unbiased=False)
-    return float("nan") if float(var) == 0 else float(1 - (target - pred).var(unbiased=False) / var)
+    # both variances in one op and one read: A2C logs this every few env steps
+    var_target, var_error = torch.stack([target, target - pred]).var(1, unbiased=False).tolist()
+    return float("nan") if var_target == 0 else 1 - var_error / var_target
 
 
 def adam(params: Iterable[nn.Parameter], lr: float, eps: float = 1e-8) -> torch.optim.Optimizer:

@@ -134,9 +134,11 @@ class RayCollector:
                     for f in _FIELDS:
                         pad = np.zeros((extra, *p[f].shape[1:]), dtype=p[f].dtype)
                         p[f] = np.concatenate([p[f], pad])
-        fields = {f: torch.from_numpy(np.concatenate([p[f] for p in parts], axis=1)) for f in _FIELDS}
+        fields: dict[str, Any] = {f: torch.from_numpy(np.concatenate([p[f] for p in parts], axis=1)) for f in _FIELDS}
         episodes = [e for p in parts for e in p["episodes"]]
-        return Rollout(**fields, episodes=episodes)
+        rollout = Rollout(**fields, episodes=episodes)
+        rollout.complete = num_steps is not None  # fixed-length parts: every step is valid
+        return rollout
 
     def collect(self, num_steps: int) -> Rollout:
         return self._gather(num_steps)

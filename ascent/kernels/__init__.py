@@ -50,6 +50,9 @@ class _StepArgs(ctypes.Structure):
         ("obs", _P), ("actions", _P), ("old_log_probs", _P), ("advantages", _P), ("returns", _P), ("old_values", _P),
         ("clip", ctypes.c_float), ("clip_vf", ctypes.c_float), ("vf_coef", ctypes.c_float), ("ent_coef", ctypes.c_float),
         ("metrics", _P),
+        ("estimate", ctypes.c_int32), ("T", ctypes.c_int32), ("N", ctypes.c_int32), ("extra", ctypes.c_int32),
+        ("rewards", _P), ("terminated", _P), ("dones", _P), ("gamma", ctypes.c_double), ("lam", ctypes.c_double),
+        ("out_values", _P), ("out_advantages", _P), ("out_returns", _P),
     ]
 
 
@@ -236,12 +239,52 @@ class ActorCriticStepKernel:
         a.clip_vf, a.vf_coef, a.ent_coef = clip_vf, vf_coef, ent_coef
         a.obs, a.actions, a.old_log_probs, a.advantages, a.returns, a.old_values = [t.data_ptr() for t in data]
         a.metrics = metrics.data_ptr()
+        a.estimate = 0
+        self._run()
+        return metrics
+
+    def estimate_and_step(self, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor,
+                          terminated: torch.Tensor, dones: torch.Tensor, *, gamma: float, lam: float,
+                          vf_coef: float = 0.5, ent_coef: float = 0.0, normalize_advantages: bool = False
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A2C's whole update from a ``[T, N]`` rollout: V(s) from this call's own forward pass,
+        GAE(lambda) advantages (``ascent.returns.gae``'s arithmetic), returns = advantages + V(s),
+        and the gradient of -mean(log pi(a|s) A) + vf_coef * value loss - ent_coef * entropy.
+
+        ``obs`` holds the T N observations acted on (time-major), then the N that followed the
+        last step, then the final observation of each episode that ended, in (t, i) order, which
+        is the order ``next_obs[dones]`` gives. Returns (metrics [pg, vf, entropy, 0, 0,
+        explained variance], values, advantages, returns), the last three flat ``[T N]``.
+        """
+        T, N = rewards.shape
+        batch = T * N
+        if obs.dim() != 2 or obs.shape[1] != self._args.obs_dim or batch == 0:
+            raise ValueError(f"obs of shape {tuple(obs.shape)} for a network over {self._args.obs_dim} features")
+        data = (_as(obs, torch.float32, obs.numel()), _as(actions, torch.int64, batch),
+                _as(rewards, torch.float32, batch), _as(terminated, torch.bool, batch), _as(dones, torch.bool, batch))
+        out = torch.empty(4, batch)  # values, advantages, returns, and scratch for the unused inputs
+        metrics = torch.zeros(6)
+        a = self._args
+        a.batch, a.estimate, a.T, a.N, a.extra = batch, 1, T, N, obs.shape[0] - batch
+        a.policy_loss, a.normalize_advantages, a.clip, a.clip_vf = 0, normalize_advantages, 0.0, 0.0
+        a.vf_coef, a.ent_coef, a.gamma, a.lam = vf_coef, ent_coef, gamma, lam
+        a.obs, a.actions, a.rewards, a.terminated, a.dones = [t.data_ptr() for t in data]
+        base, row = out.data_ptr(), batch * out.element_size()
+        a.out_values, a.out_advantages, a.out_returns = base, base + row, base + 2 * row
+        a.old_log_probs = a.advantages = a.returns = a.old_values = base + 3 * row  # not read
+        a.metrics = metrics.data_ptr()
+        self._run()
+        return metrics, out[0], out[1], out[2]
+
+    def _run(self) -> None:
         status = self._fn(self._ref)
         if status == 2:
+            a = self._args
             raise ValueError(f"an action outside [0, {a.num_actions}) for a Categorical policy over {a.num_actions} actions")
+        if status == 3:
+            raise ValueError("obs needs the T*N rollout rows, then N bootstrap rows, then one row per episode end")
         if status != 0:
             raise MemoryError("the actor-critic kernel could not allocate its scratch memory")
-        return metrics
 
 
 class _MLPKernel:

@@ -119,60 +119,111 @@ typedef struct {
     const int64_t *actions;  /* [B] */
     const float *old_log_probs, *advantages, *returns, *old_values; /* [B] */
     float clip, clip_vf, vf_coef, ent_coef;
-    float *metrics; /* out: policy loss, value loss, mean entropy, approx KL, clip fraction */
+    float *metrics; /* out: policy loss, value loss, mean entropy, approx KL, clip fraction,
+                       explained variance (estimate = 1 only) */
+    /* estimate = 1 (A2C): advantages, returns and old values come from this call's own forward
+     * pass instead of the arrays above. The batch is a [T][N] rollout (B = T N, time-major) and
+     * obs holds B + extra rows: the B observations acted on, then the N that followed the last
+     * step, then the final observation of every episode that ended, in (t, i) order. GAE is
+     * ascent_gae's arithmetic, returns = advantages + V(s) in float32 as the tensor code adds. */
+    int32_t estimate, T, N, extra;
+    const float *rewards;
+    const uint8_t *terminated, *dones;
+    double gamma, lam;
+    float *out_values, *out_advantages, *out_returns; /* [B] each */
 } step_args;
 
-/* 0: done; 1: out of memory; 2: an action outside [0, num_actions). */
+static void gae_from_values(int T, int N, const float *rewards, const float *values, const float *next_values,
+                            const uint8_t *terminated, const uint8_t *dones, double gamma, double lam, float *out);
+
+/* 0: done; 1: out of memory; 2: an action outside [0, num_actions); 3 (estimate = 1): extra is not
+ * N plus the number of episode ends. */
 int ascent_actor_critic_step(const step_args *a) {
     const int B = a->batch, D = a->obs_dim, L = a->num_layers, A = a->num_actions;
     const int HL = a->widths[L - 1];
+    /* rows of the forward pass: the batch, and with estimate = 1 the rows only V is needed on */
+    const int R = a->estimate ? B + a->extra : B;
     int Hmax = D;
     size_t hidden_size = 0;
     for (int l = 0; l < L; l++) {
         if (a->widths[l] > Hmax) Hmax = a->widths[l];
-        hidden_size += (size_t)2 * B * a->widths[l];
+        hidden_size += (size_t)2 * R * a->widths[l];
     }
     /* activations of every hidden layer, then the head's and the backward pass's scratch */
-    float *mem = malloc(sizeof(float) * (hidden_size + (size_t)4 * B * Hmax + (size_t)2 * B * A + 3 * (size_t)B));
+    float *mem = malloc(sizeof(float) * (hidden_size + (size_t)4 * B * Hmax + (size_t)2 * R * A + 2 * (size_t)R
+                                         + 3 * (size_t)B));
     if (!mem) return 1;
     float **hidden = malloc(sizeof(float *) * L);
     if (!hidden) { free(mem); return 1; }
     float *p = mem;
-    for (int l = 0; l < L; l++) { hidden[l] = p; p += (size_t)2 * B * a->widths[l]; }
+    for (int l = 0; l < L; l++) { hidden[l] = p; p += (size_t)2 * R * a->widths[l]; }
     float *g_h = p; p += (size_t)2 * B * Hmax;
     float *g_prev = p; p += (size_t)2 * B * Hmax;
-    float *logits = p; p += (size_t)B * A;
-    float *g_logits = p; p += (size_t)B * A;
-    float *value = p; p += B;
+    float *logits = p; p += (size_t)R * A;
+    float *g_logits = p; p += (size_t)R * A;
+    float *value = p; p += R;
+    float *next_value = p; p += R;
     float *g_value = p; p += B;
-    float *adv = p;
+    float *adv = p; p += B;
+    float *raw_adv = p;
 
     /* forward: z = h W^T + b, h = act(z), for the actor (k = 0) and the critic (k = 1) */
     for (int l = 0; l < L; l++) {
         const int H = a->widths[l], Hin = l ? a->widths[l - 1] : D;
         for (int k = 0; k < 2; k++) {
-            const float *in = l ? hidden[l - 1] + (size_t)k * B * Hin : a->obs;
-            float *h = hidden[l] + (size_t)k * B * H;
-            linear(a->sgemm, B, Hin, H, in, a->weights[l] + (size_t)k * H * Hin, a->biases[l] + (size_t)k * H,
+            const float *in = l ? hidden[l - 1] + (size_t)k * R * Hin : a->obs;
+            float *h = hidden[l] + (size_t)k * R * H;
+            linear(a->sgemm, R, Hin, H, in, a->weights[l] + (size_t)k * H * Hin, a->biases[l] + (size_t)k * H,
                    a->activation, h);
         }
     }
-    const float *top_actor = hidden[L - 1], *top_critic = hidden[L - 1] + (size_t)B * HL;
+    const float *top_actor = hidden[L - 1], *top_critic = hidden[L - 1] + (size_t)R * HL;
     linear(a->sgemm, B, HL, A, top_actor, a->actor_w, a->actor_b, ACT_NONE, logits);
-    for (int i = 0; i < B; i++) {
+    for (int i = 0; i < R; i++) {
         double v = a->critic_b[0];
         for (int j = 0; j < HL; j++) v += (double)top_critic[(size_t)i * HL + j] * a->critic_w[j];
         value[i] = (float)v;
     }
 
+    const float *advantages = a->advantages, *returns = a->returns, *old_values = a->old_values;
+    if (a->estimate) {
+        /* V of what followed step k = t N + i: the next step's row k + N (for t = T - 1 the
+         * bootstrap rows, which follow the batch), or where the episode ended its final row */
+        const int N = a->N;
+        int final_row = B + N;
+        for (int k = 0; k < B; k++) next_value[k] = value[a->dones[k] ? final_row++ : k + N];
+        if (final_row != R) { free(hidden); free(mem); return 3; }
+        gae_from_values(a->T, N, a->rewards, value, next_value, a->terminated, a->dones, a->gamma, a->lam,
+                        raw_adv);
+        double sum_r = 0.0, sum_e = 0.0;
+        for (int k = 0; k < B; k++) {
+            a->out_values[k] = value[k];
+            a->out_advantages[k] = raw_adv[k];
+            a->out_returns[k] = raw_adv[k] + value[k];
+            sum_r += a->out_returns[k];
+            sum_e += (double)a->out_returns[k] - value[k];
+        }
+        /* explained variance 1 - Var[returns - V] / Var[returns], in double */
+        double var_r = 0.0, var_e = 0.0;
+        for (int k = 0; k < B; k++) {
+            const double dr = a->out_returns[k] - sum_r / B, de = ((double)a->out_returns[k] - value[k]) - sum_e / B;
+            var_r += dr * dr;
+            var_e += de * de;
+        }
+        a->metrics[5] = var_r == 0.0 ? NAN : (float)(1.0 - var_e / var_r);
+        advantages = raw_adv;
+        returns = a->out_returns;
+        old_values = a->out_values;
+    }
+
     /* advantages, standardised over this minibatch as ascent.algos.common.normalize does */
     double mean = 0.0, var = 0.0;
-    for (int i = 0; i < B; i++) mean += a->advantages[i];
+    for (int i = 0; i < B; i++) mean += advantages[i];
     mean /= B;
-    for (int i = 0; i < B; i++) { const double d = a->advantages[i] - mean; var += d * d; }
+    for (int i = 0; i < B; i++) { const double d = advantages[i] - mean; var += d * d; }
     const double scale = !a->normalize_advantages ? 1.0 : B < 2 ? 1.0 : 1.0 / (sqrt(var / (B - 1)) + 1e-8);
     for (int i = 0; i < B; i++)
-        adv[i] = a->normalize_advantages ? (float)((a->advantages[i] - mean) * scale) : a->advantages[i];
+        adv[i] = a->normalize_advantages ? (float)((advantages[i] - mean) * scale) : advantages[i];
 
     /* Categorical head and losses, per sample: the closed forms of ascent/losses.py */
     double sum_pg = 0.0, sum_vf = 0.0, sum_ent = 0.0, sum_kl = 0.0, sum_clipped = 0.0;
@@ -217,12 +268,12 @@ int ascent_actor_critic_step(const step_args *a) {
             g_i[j] = g;
         }
         /* value loss: squared error, or PPO's pessimistic clipped variant */
-        const float err = value[i] - a->returns[i];
+        const float err = value[i] - returns[i];
         float g_v;
         if (a->clip_vf > 0.0f) {
-            const float delta = value[i] - a->old_values[i];
+            const float delta = value[i] - old_values[i];
             const float d = delta < -a->clip_vf ? -a->clip_vf : delta > a->clip_vf ? a->clip_vf : delta;
-            const float err_clipped = a->old_values[i] + d - a->returns[i];
+            const float err_clipped = old_values[i] + d - returns[i];
             const float sq = err * err, sq_clipped = err_clipped * err_clipped;
             const float g_clipped = fabsf(delta) <= a->clip_vf ? err_clipped : 0.0f;
             g_v = sq > sq_clipped ? err : sq < sq_clipped ? g_clipped : 0.5f * (err + g_clipped);
@@ -255,12 +306,15 @@ int ascent_actor_critic_step(const step_args *a) {
     /* and through the hidden layers: g_z = g_h act'(z), dW += g_z^T h_in, db += sum g_z, g_h = g_z W */
     for (int l = L - 1; l >= 0; l--) {
         const int H = a->widths[l], Hin = l ? a->widths[l - 1] : D;
-        const float *h = hidden[l];
-        for (size_t e = 0; e < (size_t)2 * B * H; e++)
-            g_h[e] *= a->activation == 0 ? 1.0f - h[e] * h[e] : (h[e] > 0.0f ? 1.0f : 0.0f);
+        for (int k = 0; k < 2; k++) {
+            const float *h = hidden[l] + (size_t)k * R * H;  /* the batch's rows come first */
+            float *g = g_h + (size_t)k * B * H;
+            for (size_t e = 0; e < (size_t)B * H; e++)
+                g[e] *= a->activation == 0 ? 1.0f - h[e] * h[e] : (h[e] > 0.0f ? 1.0f : 0.0f);
+        }
         for (int k = 0; k < 2; k++) {
             const float *g_z = g_h + (size_t)k * B * H;
-            const float *in = l ? hidden[l - 1] + (size_t)k * B * Hin : a->obs;
+            const float *in = l ? hidden[l - 1] + (size_t)k * R * Hin : a->obs;
             gemm(a->sgemm, 1, 0, H, Hin, B, 1.0f, g_z, H, in, Hin, 1.0f, a->grad_weights[l] + (size_t)k * H * Hin, Hin);
             float *gb = a->grad_biases[l] + (size_t)k * H;
             for (int i = 0; i < B; i++)
@@ -352,8 +406,8 @@ int ascent_categorical_sample(const sample_args *a) {
  * the backward recursion in one pass instead of T NumPy ops.
  *   delta_t = r_t + (gamma (1 - terminated_t)) V(s_{t+1}) - V(s_t)
  *   A_t     = delta_t + ((gamma lam) (1 - done_t)) A_{t+1}                                  */
-void ascent_gae(int T, int N, const float *rewards, const float *values, const float *next_values,
-                const uint8_t *terminated, const uint8_t *dones, double gamma, double lam, float *out) {
+static void gae_from_values(int T, int N, const float *rewards, const float *values, const float *next_values,
+                            const uint8_t *terminated, const uint8_t *dones, double gamma, double lam, float *out) {
     const double gl = gamma * lam;
     for (int i = 0; i < N; i++) {
         double running = 0.0;
@@ -365,6 +419,11 @@ void ascent_gae(int T, int N, const float *rewards, const float *values, const f
             out[k] = (float)running;
         }
     }
+}
+
+void ascent_gae(int T, int N, const float *rewards, const float *values, const float *next_values,
+                const uint8_t *terminated, const uint8_t *dones, double gamma, double lam, float *out) {
+    gae_from_values(T, N, rewards, values, next_values, terminated, dones, gamma, lam, out);
 }
 
 /* One step of n CartPole-v1 envs, in place: Gymnasium's Euler step operation for operation in
