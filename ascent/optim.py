@@ -30,7 +30,7 @@ from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimize
 
 from ascent.kernels import library
 
-__all__ = ["FlatAdam", "FlatRMSprop", "clip_grads", "flat_optimizer_supported"]
+__all__ = ["FlatAdam", "FlatRMSprop", "clip_and_step", "clip_grads", "flat_optimizer_supported"]
 
 
 def flat_optimizer_supported(params: Iterable[nn.Parameter]) -> bool:
@@ -131,12 +131,29 @@ class _FlatOptimizer(torch.optim.Optimizer):
             self.flat_grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
         return norm
 
+    def clip_and_step(self, max_norm: float) -> float | torch.Tensor:
+        """``clip_grad_norm`` then ``step``, checking the buffers' bindings once: the norm before
+        clipping, a float from the compiled pass (a tensor on the device otherwise, unread)."""
+        self._ensure_bound()  # something may have rebound a parameter since zero_grad
+        if self._kernels is not None:
+            norm: float | torch.Tensor = self._kernels.ascent_clip_grad_norm(
+                self.flat_grad.numel(), self.flat_grad.data_ptr(), max_norm)
+        else:
+            norm = self.clip_grad_norm(max_norm)
+        self._step(check=False)
+        return norm
+
     def step(self, closure: None = None) -> None:  # type: ignore[override]
         if closure is not None:
             raise ValueError("flat optimisers take no closure")
-        for pre_hook in (*_global_optimizer_pre_hooks.values(), *self._optimizer_step_pre_hooks.values()):
+        self._step(check=True)
+
+    def _step(self, check: bool) -> None:
+        pre_hooks = (*_global_optimizer_pre_hooks.values(), *self._optimizer_step_pre_hooks.values())
+        for pre_hook in pre_hooks:
             pre_hook(self, (), {})
-        self._ensure_bound()
+        if check or pre_hooks:  # a hook may have rebound a parameter
+            self._ensure_bound()
         state = self.state[self._params[0]]
         if not state:
             state.update(self._init_state())
@@ -206,6 +223,16 @@ class FlatRMSprop(_FlatOptimizer):
             return
         square_avg.mul_(group["alpha"]).addcmul_(self.flat_grad, self.flat_grad, value=1 - group["alpha"])
         self.flat.addcdiv_(self.flat_grad, square_avg.sqrt().add_(group["eps"]), value=-group["lr"])
+
+
+def clip_and_step(opt: torch.optim.Optimizer, max_norm: float) -> float | torch.Tensor:
+    """``clip_grads(opt, max_norm)`` then ``opt.step()``; returns the norm before clipping (a float
+    where the flat optimiser's compiled pass computed it, else a tensor, not read, so no sync)."""
+    if isinstance(opt, _FlatOptimizer):
+        return opt.clip_and_step(max_norm)
+    norm = clip_grads(opt, max_norm)
+    opt.step()
+    return norm
 
 
 def clip_grads(opt: torch.optim.Optimizer, max_norm: float) -> torch.Tensor:

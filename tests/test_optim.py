@@ -10,7 +10,7 @@ from torch import nn
 from torch.nn.utils import vector_to_parameters
 
 from ascent.distributions import ActionSpec
-from ascent.optim import FlatAdam, FlatRMSprop, clip_grads
+from ascent.optim import FlatAdam, FlatRMSprop, clip_and_step, clip_grads
 from ascent.policy import ActorCritic
 
 
@@ -151,3 +151,35 @@ def test_step_hooks_run_around_the_flat_step() -> None:
     opt.register_step_post_hook(lambda o, args, kwargs: seen.append("post"))
     _train(policy, opt, 2)
     assert seen == ["pre", "post", "pre", "post"]
+
+
+@pytest.mark.parametrize("path", ["flat tensor", "flat kernel", "torch"])
+def test_clip_and_step_equals_clip_grads_then_step(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    if path == "flat tensor":
+        monkeypatch.setenv("ASCENT_KERNELS", "0")
+    ours, ref = _pair()
+
+    def make(policy: ActorCritic) -> torch.optim.Optimizer:
+        if path == "torch":
+            return torch.optim.RMSprop(policy.parameters(), lr=1e-2, eps=1e-5)
+        return FlatRMSprop(policy.parameters(), lr=1e-2, eps=1e-5)
+
+    opt, ref_opt = make(ours), make(ref)
+    seen: list[str] = []
+    opt.register_step_pre_hook(lambda o, args, kwargs: seen.append("pre"))
+    opt.register_step_post_hook(lambda o, args, kwargs: seen.append("post"))
+    ref_norms = _train(ref, ref_opt, 6, max_norm=0.5)
+    gen = torch.Generator().manual_seed(1)
+    norms = []
+    for step in range(6):
+        x = torch.randn(64, 4, generator=gen)
+        opt.zero_grad(set_to_none=True)
+        _loss(ours, x).backward()
+        if step == 3:  # rebound after zero_grad: the step still reaches the parameters
+            vector_to_parameters(torch.nn.utils.parameters_to_vector(ours.parameters()).detach().clone(),
+                                 ours.parameters())
+        norms.append(float(clip_and_step(opt, 0.5)))
+    assert norms == pytest.approx([float(n) for n in ref_norms], rel=1e-6)
+    assert max(norms) > 0.5  # the clipping was exercised
+    assert _max_diff(ours, ref) < 1e-6
+    assert seen == ["pre", "post"] * 6

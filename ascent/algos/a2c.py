@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, adam, clip_grads, explained_variance, gae_batch, rmsprop
+from ascent.algos.common import Batch, adam, clip_and_step, explained_variance, gae_batch, rmsprop
 from ascent.config import A2CConfig
 from ascent.losses import entropy_bonus_grad, policy_gradient_loss_grad, value_loss_grad
 from ascent.policy import ActorCritic
@@ -47,8 +47,7 @@ def update_from_rollout(
     metrics, _, _, _ = kernel.estimate_and_step(
         obs, rollout.actions, rollout.rewards, rollout.terminated, dones, gamma=cfg.gamma, lam=cfg.gae_lambda,
         vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef, normalize_advantages=cfg.normalize_advantages)
-    grad_norm = clip_grads(opt, cfg.max_grad_norm)
-    opt.step()
+    grad_norm = clip_and_step(opt, cfg.max_grad_norm)
     pg, vf, entropy, _, _, explained = metrics.tolist()
     return {
         "loss/total": pg + cfg.vf_coef * vf - cfg.ent_coef * entropy,
@@ -79,9 +78,8 @@ def update(
             vf, g_values = value_loss_grad(values, batch.returns)
             entropy = entropies.mean()
         backward(g_log_probs, entropy_bonus_grad(entropies, cfg.ent_coef), cfg.vf_coef * g_values)
-    grad_norm = clip_grads(opt, cfg.max_grad_norm)
-    opt.step()
-    pg_, vf_, ent_, grad_ = torch.stack([pg, vf, entropy, grad_norm]).tolist()  # one read
+    grad_ = float(clip_and_step(opt, cfg.max_grad_norm))
+    pg_, vf_, ent_ = torch.stack([pg, vf, entropy]).tolist()  # one read
     return {
         "loss/total": pg_ + cfg.vf_coef * vf_ - cfg.ent_coef * ent_,
         "loss/policy": pg_,

@@ -9,11 +9,11 @@ import torch
 from torch import nn
 
 from ascent.kernels import gae as compiled_gae
-from ascent.optim import FlatAdam, FlatRMSprop, clip_grads, flat_optimizer_supported
+from ascent.optim import FlatAdam, FlatRMSprop, clip_and_step, clip_grads, flat_optimizer_supported
 from ascent.returns import gae
 from ascent.rollout import Rollout
 
-__all__ = ["Batch", "make_batch", "gae_batch", "normalize", "explained_variance", "clip_grads",
+__all__ = ["Batch", "make_batch", "gae_batch", "normalize", "explained_variance", "clip_grads", "clip_and_step",
            "minibatches", "gae_estimate", "adam", "rmsprop"]
 
 

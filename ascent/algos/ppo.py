@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, adam, clip_grads, explained_variance, gae_batch, minibatches, normalize
+from ascent.algos.common import Batch, adam, clip_and_step, explained_variance, gae_batch, minibatches, normalize
 from ascent.config import PPOConfig
 from ascent.kernels import ActorCriticStepKernel
 from ascent.losses import approx_kl, clipped_surrogate_loss_grad, entropy_bonus_grad, value_loss_grad
@@ -57,8 +57,7 @@ def update(
             if cfg.target_kl > 0 and float(metrics[3]) > 1.5 * cfg.target_kl:
                 stopped = True  # this minibatch already strays too far: stop before stepping
                 break
-            grad = clip_grads(opt, cfg.max_grad_norm)
-            opt.step()
+            grad = clip_and_step(opt, cfg.max_grad_norm)
             steps += 1
             sums[:5] += metrics
             sums[5] += grad

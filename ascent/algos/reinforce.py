@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, adam, clip_grads, make_batch, normalize
+from ascent.algos.common import Batch, adam, clip_and_step, make_batch, normalize
 from ascent.config import ReinforceConfig
 from ascent.losses import policy_gradient_loss, value_loss
 from ascent.policy import ActorCritic
@@ -62,8 +62,7 @@ def update(
     loss = losses(policy, batch, cfg)
     opt.zero_grad(set_to_none=True)
     loss["total"].backward()
-    grad_norm = float(clip_grads(opt, cfg.max_grad_norm))
-    opt.step()
+    grad_norm = float(clip_and_step(opt, cfg.max_grad_norm))
     metrics = {
         "loss/total": loss["total"].item(),
         "loss/policy": loss["policy"].item(),
