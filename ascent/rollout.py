@@ -100,7 +100,9 @@ class Collector:
 
     def _run(self, num_steps: int | None, until_done: bool) -> Rollout:
         env, policy, n = self.env, self.policy, self.env.num_envs
-        cols: dict[str, list[torch.Tensor]] = {k: [] for k in ("obs", "act", "logp", "rew", "term", "trunc", "next", "valid")}
+        norm = policy.obs_norm
+        cols: tuple[list[torch.Tensor], ...] = tuple([] for _ in range(8))  # one list per Rollout field
+        obs_, act_, logp_, rew_, term_, trunc_, next_, valid_ = cols
         episodes: list[tuple[float, int]] = []
         open_ = torch.ones(n, dtype=torch.bool, device=self.device)  # for episode mode: first episode running
         obs = self._obs
@@ -110,18 +112,21 @@ class Collector:
             action, log_prob = policy.sample(obs)
             step = env.step(action)
             done = step.terminated | step.truncated
-            policy.obs_norm.update(step.obs)
-            next_obs = policy.obs_norm.normalize(step.next_obs)
-            new_obs = policy.obs_norm.normalize(step.obs)
+            if norm.enabled:
+                norm.update(step.obs)
+                next_obs = norm.normalize(step.next_obs)
+                new_obs = norm.normalize(step.obs)
+            else:
+                next_obs, new_obs = step.next_obs, step.obs
             reward = self.scaler(step.reward, done) if self.scaler is not None else step.reward
-            cols["obs"].append(obs)
-            cols["act"].append(action)
-            cols["logp"].append(log_prob)
-            cols["rew"].append(reward)
-            cols["term"].append(step.terminated)
-            cols["trunc"].append(step.truncated)
-            cols["next"].append(next_obs)
-            cols["valid"].append(open_.clone() if until_done else open_)
+            obs_.append(obs)
+            act_.append(action)
+            logp_.append(log_prob)
+            rew_.append(reward)
+            term_.append(step.terminated)
+            trunc_.append(step.truncated)
+            next_.append(next_obs)
+            valid_.append(open_.clone() if until_done else open_)
             finished = self.tracker.step(step.reward, done)
             if until_done:
                 # Episodes after an env's first one are not part of this batch.
@@ -130,7 +135,7 @@ class Collector:
                     idx = torch.nonzero(done).squeeze(-1).tolist()
                     episodes.extend(e for i, e in zip(idx, finished) if bool(kept[i]))
                 open_ = open_ & ~done
-            else:
+            elif finished:
                 episodes.extend(finished)
             obs = new_obs
             t += 1
@@ -140,14 +145,14 @@ class Collector:
                 break
         self._obs = obs
         return Rollout(
-            obs=torch.stack(cols["obs"]),
-            actions=torch.stack(cols["act"]),
-            log_probs=torch.stack(cols["logp"]),
-            rewards=torch.stack(cols["rew"]),
-            terminated=torch.stack(cols["term"]),
-            truncated=torch.stack(cols["trunc"]),
-            next_obs=torch.stack(cols["next"]),
-            valid=torch.stack(cols["valid"]),
+            obs=torch.stack(obs_),
+            actions=torch.stack(act_),
+            log_probs=torch.stack(logp_),
+            rewards=torch.stack(rew_),
+            terminated=torch.stack(term_),
+            truncated=torch.stack(trunc_),
+            next_obs=torch.stack(next_),
+            valid=torch.stack(valid_),
             episodes=episodes,
             complete=not until_done,
         )

@@ -152,7 +152,8 @@ class GymnasiumVecEnv:
         return self._obs(obs)
 
     def step(self, actions: torch.Tensor) -> Step:
-        a = actions.detach().cpu().numpy()
+        # the sampler's actions are CPU tensors outside autograd: their NumPy view, without a copy
+        a = actions.numpy() if actions.is_cpu and not actions.requires_grad else actions.detach().cpu().numpy()
         if self.action.kind == "multi_binary":
             a = a.astype(np.int8)
         elif self.action.kind == "box":
@@ -186,7 +187,7 @@ class GymnasiumVecEnv:
         half as much again as stepping eight CartPoles."""
         n = self.num_envs
         obs = np.empty(self._obs_shape, dtype=np.float32)
-        reward = np.empty(n, dtype=np.float64)
+        reward = np.empty(n, dtype=np.float32)  # each float rounds as the float64 array's cast would
         terminated = np.empty(n, dtype=bool)
         truncated = np.empty(n, dtype=bool)
         final: dict[int, Any] = {}
