@@ -122,25 +122,25 @@ class _FlatOptimizer(torch.optim.Optimizer):
         """``nn.utils.clip_grad_norm_`` on the gradient buffer: scale the gradients to a total L2 norm
         of at most ``max_norm`` (``max_norm <= 0``: no clipping); return the norm before."""
         self._ensure_bound()
-        if self._kernels is not None:
-            return torch.tensor(self._kernels.ascent_clip_grad_norm(self.flat_grad.numel(), self.flat_grad.data_ptr(),
-                                                                    max_norm))
-        norm = torch.linalg.vector_norm(self.flat_grad)
-        if max_norm > 0:
-            # The same coefficient as torch's: max_norm / (norm + 1e-6), capped at 1.
-            self.flat_grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
-        return norm
+        norm = self._clip(max_norm)
+        return torch.tensor(norm) if isinstance(norm, float) else norm
 
     def clip_and_step(self, max_norm: float) -> float | torch.Tensor:
         """``clip_grad_norm`` then ``step``, checking the buffers' bindings once: the norm before
         clipping, a float from the compiled pass (a tensor on the device otherwise, unread)."""
         self._ensure_bound()  # something may have rebound a parameter since zero_grad
-        if self._kernels is not None:
-            norm: float | torch.Tensor = self._kernels.ascent_clip_grad_norm(
-                self.flat_grad.numel(), self.flat_grad.data_ptr(), max_norm)
-        else:
-            norm = self.clip_grad_norm(max_norm)
+        norm = self._clip(max_norm)
         self._step(check=False)
+        return norm
+
+    def _clip(self, max_norm: float) -> float | torch.Tensor:
+        """The clipping on bound buffers: a float from the compiled pass, else a tensor."""
+        if self._kernels is not None:
+            return self._kernels.ascent_clip_grad_norm(self.flat_grad.numel(), self.flat_grad.data_ptr(), max_norm)
+        norm = torch.linalg.vector_norm(self.flat_grad)
+        if max_norm > 0:
+            # The same coefficient as torch's: max_norm / (norm + 1e-6), capped at 1.
+            self.flat_grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
         return norm
 
     def step(self, closure: None = None) -> None:  # type: ignore[override]

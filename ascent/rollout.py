@@ -29,7 +29,7 @@ from ascent.envs import BatchedEnv
 from ascent.envs.wrappers import EpisodeTracker, RewardScaler
 from ascent.policy import ActorCritic
 
-__all__ = ["Rollout", "Collector"]
+__all__ = ["Rollout", "Collector", "add_values", "value_observations"]
 
 
 @dataclass
@@ -176,6 +176,17 @@ class Collector:
         self._obs = obs
 
 
+def value_observations(rollout: Rollout) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every observation whose value an estimate needs, as one ``[T N + N + F, obs_dim]`` batch:
+    each step's (time-major), the N after the last step, then the true final observation of each
+    of the F episodes that ended, in (t, i) order (after an episode end, obs[t + 1] is a reset
+    observation); and the rollout's dones, which place those F rows."""
+    T, N = rollout.rewards.shape
+    dones = rollout.dones
+    every = torch.cat([rollout.obs.reshape(T * N, -1), rollout.next_obs[-1], rollout.next_obs[dones]])
+    return every, dones
+
+
 @torch.no_grad()
 def add_values(policy: ActorCritic, rollout: Rollout) -> Rollout:
     """Fill ``values`` and ``next_values`` with one batched critic pass (zeros without a critic)."""
@@ -184,15 +195,11 @@ def add_values(policy: ActorCritic, rollout: Rollout) -> Rollout:
         rollout.values = torch.zeros(T, N, device=rollout.rewards.device)
         rollout.next_values = torch.zeros(T, N, device=rollout.rewards.device)
         return rollout
-    dones = rollout.dones
-    final = rollout.next_obs[dones]  # the true final observations, where an episode ended
-    # one critic pass over every observation whose value is needed: each step's, the one after
-    # the last step, and the final ones (after an episode end, obs[t + 1] is a reset observation)
-    every = torch.cat([rollout.obs.reshape(T * N, -1), rollout.next_obs[-1], final])
+    every, dones = value_observations(rollout)
     v = policy.value(every)
     values = v[:T * N].reshape(T, N)
     next_values = torch.cat([values[1:], v[T * N:T * N + N][None]], 0)
-    if final.shape[0]:
+    if every.shape[0] > T * N + N:  # some episode ended
         next_values[dones] = v[T * N + N:]
     rollout.values, rollout.next_values = values, next_values
     return rollout

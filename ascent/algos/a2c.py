@@ -12,7 +12,7 @@ from ascent.algos.common import Batch, adam, clip_and_step, explained_variance, 
 from ascent.config import A2CConfig
 from ascent.losses import entropy_bonus_grad, policy_gradient_loss_grad, value_loss_grad
 from ascent.policy import ActorCritic
-from ascent.rollout import Rollout
+from ascent.rollout import Rollout, value_observations
 
 Config = A2CConfig
 
@@ -36,14 +36,11 @@ def update_from_rollout(
     cover this policy or rollout; the loop then takes ``add_values``, ``estimate`` and ``update``.
     """
     kernel = policy.step_kernel()
-    if kernel is None or not rollout.complete or rollout.rewards.dim() != 2:
+    if kernel is None or not rollout.complete:
         return None
     opt = optimizers["all"]
     opt.zero_grad(set_to_none=True)
-    T, N = rollout.rewards.shape
-    dones = rollout.dones
-    # every observation V is needed on, in the order the kernel reads them
-    obs = torch.cat([rollout.obs.reshape(T * N, -1), rollout.next_obs[-1], rollout.next_obs[dones]])
+    obs, dones = value_observations(rollout)  # the rows in the order the kernel reads them
     metrics, _, _, _ = kernel.estimate_and_step(
         obs, rollout.actions, rollout.rewards, rollout.terminated, dones, gamma=cfg.gamma, lam=cfg.gae_lambda,
         vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef, normalize_advantages=cfg.normalize_advantages)
