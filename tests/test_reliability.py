@@ -44,7 +44,7 @@ def test_same_seed_same_numbers(algo, budget, tmp_path, cli_env):
 
 @pytest.mark.parametrize("algo, budget, every", [
     ("reinforce", ["--episodes", "240"], "3"),
-    ("ppo", ["--steps", "30000"], "5"),
+    ("ppo", ["--steps", "100000"], "5"),  # long enough to be still running 0.4 s after a checkpoint
 ])
 def test_sigkill_then_resume_equals_uninterrupted(algo, budget, every, tmp_path, cli_env):
     common = [algo, "CartPole-v1", *budget, "--seed", "7", "--quiet", "--set", f"checkpoint_every={every}",
