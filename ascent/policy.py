@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import TypeVar
 
+import numpy as np
 import torch
 from torch import nn
 from torch.distributions import Distribution
@@ -92,6 +93,17 @@ class ActorCritic(nn.Module):
             if drawn is not None:  # None: the parameters were moved off float32 CPU storage
                 return drawn
         return self.head.sample(_forward(self.actor, obs))
+
+    def rollout_sampler(self, obs: np.ndarray, actions: np.ndarray, log_probs: np.ndarray
+                        ) -> Callable[[int], None] | None:
+        """``sample(t)`` that writes ``sample(obs[t])`` into ``actions[t]`` and ``log_probs[t]`` of
+        time-major NumPy buffers, drawing what T calls of ``sample`` would: the collector's path
+        for NumPy envs (``CategoricalSampleKernel.over_rows``), or None where the compiled sampler
+        does not apply (then the collector calls ``sample``)."""
+        sampler = self._sampler if self._sampler is not None else self._sample_kernel()
+        if not sampler or torch.is_grad_enabled():
+            return None
+        return sampler.over_rows(obs, actions, log_probs)  # type: ignore[union-attr]
 
     def _sample_kernel(self) -> CategoricalSampleKernel | None:
         """The compiled sampler (``ascent.kernels``) for a Categorical MLP actor, or None."""

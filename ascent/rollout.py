@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 
 from ascent.envs import BatchedEnv
@@ -90,6 +91,10 @@ class Collector:
         """``num_steps`` steps of every env, continuing the episodes in progress."""
         if self._obs is None:
             self._obs = self._reset()
+        if self._writes_arrays():
+            rollout = self._run_arrays(num_steps)
+            if rollout is not None:
+                return rollout
         return self._run(num_steps, until_done=False)
 
     @torch.no_grad()
@@ -155,6 +160,51 @@ class Collector:
             valid=torch.stack(valid_),
             episodes=episodes,
             complete=not until_done,
+        )
+
+    def _writes_arrays(self) -> bool:
+        """Whether a fixed-length rollout can be kept in NumPy buffers end to end: an env with
+        ``step_into`` (Gymnasium's sync vector env) on the CPU, and nothing between the env and
+        the policy (observation normalising, reward scaling) that the buffers would bypass."""
+        return (getattr(self.env, "writes_arrays", False) and self.device.type == "cpu" and self.scaler is None
+                and not self.policy.obs_norm.enabled)
+
+    def _run_arrays(self, num_steps: int) -> Rollout | None:
+        """``_run(num_steps)``, value for value, with the policy's compiled sampler and the env
+        writing straight into time-major NumPy buffers: no tensor is made or stacked per step,
+        which is most of what a step costs besides the env itself for a small network on a few
+        Python envs. None (before any step) where the compiled sampler does not apply."""
+        env, n, steps = self.env, self.env.num_envs, num_steps
+        assert self._obs is not None
+        obs = np.empty((steps + 1, n, self.env.obs_dim), dtype=np.float32)  # obs[t + 1]: what step t led to
+        actions = np.empty((steps, n), dtype=np.int64)
+        log_probs = np.empty((steps, n), dtype=np.float32)
+        sample = self.policy.rollout_sampler(obs, actions, log_probs)
+        if sample is None:
+            return None
+        next_obs = np.empty((steps, n, self.env.obs_dim), dtype=np.float32)
+        rewards = np.empty((steps, n), dtype=np.float32)
+        terminated = np.empty((steps, n), dtype=bool)
+        truncated = np.empty((steps, n), dtype=bool)
+        obs[0] = self._obs.numpy()
+        step_into = env.step_into  # type: ignore[attr-defined]
+        for t in range(steps):
+            sample(t)
+            step_into(actions[t], obs[t + 1], next_obs[t], rewards[t], terminated[t], truncated[t], check=False)
+        env.check_rows(next_obs, rewards)  # type: ignore[attr-defined]
+        episodes = self.tracker.step_rows(rewards, terminated | truncated)
+        self._obs = torch.from_numpy(obs[steps].copy())
+        return Rollout(
+            obs=torch.from_numpy(obs[:steps]),
+            actions=torch.from_numpy(actions),
+            log_probs=torch.from_numpy(log_probs),
+            rewards=torch.from_numpy(rewards),
+            terminated=torch.from_numpy(terminated),
+            truncated=torch.from_numpy(truncated),
+            next_obs=torch.from_numpy(next_obs),
+            valid=torch.ones(steps, n, dtype=torch.bool),
+            episodes=episodes,
+            complete=True,
         )
 
     def stats(self) -> dict[str, float]:

@@ -5,9 +5,9 @@ value/advantage estimation, the update, and the loop's own bookkeeping (logging,
     python benchmarks/profile_ppo.py --compare /path/to/older/checkout
     python benchmarks/profile_ppo.py --pyinstrument profile.txt
 
-Runs ``ascent.train`` unchanged with timers wrapped around the env's ``step``, the collector's
-``collect``, ``add_values``, the algorithm's ``estimate`` and ``update``; the rest of the wall
-time is the loop's bookkeeping. With ``--compare`` it alternates the given checkout and this one
+Runs ``ascent.train`` unchanged with timers wrapped around the env's ``step`` and ``step_into``,
+the collector's ``collect``, ``add_values``, the algorithm's ``estimate`` and ``update``; the rest
+of the wall time is the loop's bookkeeping. With ``--compare`` it alternates the given checkout and this one
 in subprocesses (``--repeats`` times each) and prints both breakdowns, medians, and the ratio;
 results go to benchmarks/results/profile.md. ``--pyinstrument`` writes a sampling profile of one
 run instead (``pip install pyinstrument``).
@@ -41,18 +41,24 @@ def measure(algo: str, env_id: str, steps: int, sets: dict) -> dict:
     torch.set_num_threads(1)
     spent = dict.fromkeys(("env", "collect", "add_values", "estimate", "update"), 0.0)
 
+    depth = dict.fromkeys(spent, 0)
+
     def timed(key, fn):
         def wrapper(*a, **k):
+            depth[key] += 1  # a timed call inside another of the same phase (step -> step_into) counts once
             t = time.perf_counter()
             try:
                 return fn(*a, **k)
             finally:
-                spent[key] += time.perf_counter() - t
+                depth[key] -= 1
+                if depth[key] == 0:
+                    spent[key] += time.perf_counter() - t
         return wrapper
 
     for cls in {GymnasiumVecEnv, CartPoleTorch, *CartPoleTorch.__mro__[1:-1]}:
-        if "step" in vars(cls):
-            cls.step = timed("env", vars(cls)["step"])
+        for name in ("step", "step_into"):  # step_into: the collector's NumPy-buffer path
+            if name in vars(cls):
+                setattr(cls, name, timed("env", vars(cls)[name]))
     Collector.collect = timed("collect", Collector.collect)
     Collector.collect_episodes = timed("collect", Collector.collect_episodes)
     train_mod.add_values = timed("add_values", train_mod.add_values)

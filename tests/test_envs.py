@@ -148,3 +148,61 @@ def test_sync_step_equals_gymnasium_sync_vector_env(env_id):
     assert ends > 5
     env.close()
     ref.close()
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "FrozenLake-v1", "ascent/Endless-v0"])
+def test_numpy_buffer_rollouts_equal_per_step_tensor_rollouts(env_id, monkeypatch):
+    """The collector's NumPy-buffer path (Gymnasium sync envs, the compiled sampler) gives the
+    rollouts the per-step tensor path gives from the same seeds, field for field and episode for
+    episode, through terminations (CartPole, FrozenLake), flattened Discrete observations
+    (FrozenLake) and truncations (Endless' 20-step limit)."""
+    from ascent.kernels import load
+
+    if load() is None:
+        pytest.skip("no C compiler: the NumPy-buffer path needs the compiled sampler")
+    rollouts = {}
+    for buffers in (True, False):
+        torch.manual_seed(0)
+        env = make_env(env_id, 6)
+        env.writes_arrays = buffers  # type: ignore[attr-defined]
+        policy = ActorCritic(env.obs_dim, env.action, hidden=(16,))
+        collector = Collector(env, policy, seed=1, gamma=0.99)
+        with monkeypatch.context() as m:
+            if buffers:  # the per-step path must not run: the comparison would prove nothing
+                m.setattr(Collector, "_run", lambda *a, **k: pytest.fail("took the per-step path"))
+            rollouts[buffers] = [collector.collect(k) for k in (1, 37, 64, 64, 64)]
+        env.close()
+    ends = 0
+    for fast, slow in zip(rollouts[True], rollouts[False]):
+        for name in ("obs", "actions", "log_probs", "rewards", "terminated", "truncated", "next_obs", "valid"):
+            assert torch.equal(getattr(fast, name), getattr(slow, name)), name
+        assert fast.episodes == slow.episodes and fast.complete and slow.complete
+        ends += int(fast.dones.sum())
+    assert ends > 10
+    assert any(bool(r.truncated.any()) for r in rollouts[True]) == (env_id == "ascent/Endless-v0")
+
+
+def test_numpy_buffer_rollout_names_the_step_of_a_non_finite_observation():
+    env = make_env("user_envs:NaNObs-v0", 2)
+    policy = ActorCritic(env.obs_dim, env.action, hidden=(8,))
+    collector = Collector(env, policy, seed=0, gamma=0.99)
+    collector.collect(3)  # steps 1-3
+    with pytest.raises(AscentError, match=r"non-finite observation at step 7, env index 0"):
+        collector.collect(6)  # steps 4-9: the whole rollout runs, then the check names step 7
+    env.close()
+
+
+def test_episode_tracker_rows_equal_steps():
+    from ascent.envs.wrappers import EpisodeTracker
+
+    g = torch.Generator().manual_seed(1)
+    rewards = torch.randn(40, 3, generator=g).numpy()
+    dones = (torch.rand(40, 3, generator=g) < 0.1).numpy()
+    dones[10:15] = False  # one chunk without an episode end
+    by_rows, by_steps = EpisodeTracker(3, torch.device("cpu")), EpisodeTracker(3, torch.device("cpu"))
+    got = []
+    for t0 in range(0, 40, 5):  # chunks with and without an episode end
+        got.extend(by_rows.step_rows(rewards[t0:t0 + 5], dones[t0:t0 + 5]))
+    want = [e for r, d in zip(rewards, dones) for e in by_steps.step_arrays(r, d)]
+    assert got == want and len(want) > 3
+    assert torch.equal(by_rows.returns, by_steps.returns) and torch.equal(by_rows.lengths, by_steps.lengths)

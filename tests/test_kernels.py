@@ -179,6 +179,39 @@ def test_kernel_sample_draws_what_sample_categorical_draws(hidden: tuple[int, ..
     assert len(set(actions.tolist())) > 1
 
 
+def test_rollout_sampler_draws_what_per_step_samples_draw() -> None:
+    """``rollout_sampler`` (one torch.rand for the T steps, rows written in place) picks the
+    actions and log-probs T calls of ``sample`` pick from the same generator state, bit for bit;
+    bad buffers and rows out of range are refused, and it is None with gradients on."""
+    import numpy as np
+
+    torch.manual_seed(5)
+    policy = ActorCritic(4, ActionSpec("discrete", 3), hidden=(16, 16))
+    _randomise(policy)
+    T, N = 7, 5
+    obs = torch.randn(T + 1, N, 4).numpy()
+    actions = np.zeros((T, N), dtype=np.int64)
+    log_probs = np.zeros((T, N), dtype=np.float32)
+    with torch.no_grad():
+        torch.manual_seed(2)
+        sample = policy.rollout_sampler(obs, actions, log_probs)
+        assert sample is not None
+        for t in range(T):
+            sample(t)
+        torch.manual_seed(2)
+        want = [policy.sample(torch.from_numpy(obs[t])) for t in range(T)]
+        with pytest.raises(IndexError):
+            sample(T)
+        with pytest.raises(ValueError, match="over_rows takes"):
+            policy.rollout_sampler(obs[:, :, :3].copy(), actions, log_probs)
+        with pytest.raises(ValueError, match="over_rows takes"):
+            policy.rollout_sampler(obs, actions.astype(np.int32), log_probs)
+    assert np.array_equal(actions, torch.stack([a for a, _ in want]).numpy())
+    assert np.array_equal(log_probs, torch.stack([lp for _, lp in want]).numpy())
+    assert len(set(actions.ravel().tolist())) == 3
+    assert policy.rollout_sampler(obs, actions, log_probs) is None  # gradients on
+
+
 def test_sample_with_gradients_or_off_the_kernel_takes_the_tensor_path() -> None:
     policy = ActorCritic(4, ActionSpec("discrete", 2))
     obs = torch.randn(8, 4)

@@ -135,6 +135,7 @@ class GymnasiumVecEnv:
             **kwargs,
         )
         self.vector_mode = vector_mode
+        self.writes_arrays = vector_mode == "sync"  # offers step_into
         # one observation's shape as the sub-envs return it (flattened where they flatten)
         self._obs_shape = (num_envs, *self.vec.single_observation_space.shape)  # type: ignore[union-attr, misc]
         self.flatten_obs = flatten
@@ -154,68 +155,103 @@ class GymnasiumVecEnv:
     def step(self, actions: torch.Tensor) -> Step:
         # the sampler's actions are CPU tensors outside autograd: their NumPy view, without a copy
         a = actions.numpy() if actions.is_cpu and not actions.requires_grad else actions.detach().cpu().numpy()
-        if self.action.kind == "multi_binary":
-            a = a.astype(np.int8)
-        elif self.action.kind == "box":
-            # The sampled action keeps its log-prob; only what the env receives is clipped.
-            a = np.clip(a.reshape(self.num_envs, *self.action.shape), self._low, self._high)
-        if self.vector_mode == "sync":
-            obs, next_obs, reward, terminated, truncated = self._step_sync(a)
+        n = self.num_envs
+        if self.writes_arrays:
+            obs = np.empty((n, self.obs_dim), dtype=np.float32)
+            next_obs = np.empty_like(obs)
+            reward = np.empty(n, dtype=np.float32)
+            terminated = np.empty(n, dtype=bool)
+            truncated = np.empty(n, dtype=bool)
+            self.step_into(a, obs, next_obs, reward, terminated, truncated)
         else:
-            obs, reward, terminated, truncated, info = self.vec.step(a)
-            next_obs = obs
+            raw, reward, terminated, truncated, info = self.vec.step(self._env_actions(a))
+            next_raw = raw
             if "_final_obs" in info:
                 mask = info["_final_obs"]
                 if mask.any():
-                    next_obs = np.array(obs, dtype=np.float32, copy=True)
+                    next_raw = np.array(raw, dtype=np.float32, copy=True)
                     for i in np.flatnonzero(mask):
-                        next_obs[i] = info["final_obs"][i]
-        self._steps += 1
-        self._check_finite(next_obs, reward)
+                        next_raw[i] = info["final_obs"][i]
+            self._steps += 1
+            obs = np.asarray(raw, dtype=np.float32).reshape(n, -1)
+            next_obs = np.asarray(next_raw, dtype=np.float32).reshape(n, -1)
+            reward = np.asarray(reward, dtype=np.float32)
+            self._check_finite(next_obs, reward)
         return Step(
-            obs=self._obs(obs),
-            next_obs=self._obs(next_obs),
-            reward=self._tensor(np.asarray(reward, dtype=np.float32)),
+            obs=self._tensor(obs),
+            next_obs=self._tensor(next_obs),
+            reward=self._tensor(reward),
             terminated=self._tensor(np.asarray(terminated, dtype=bool)),
             truncated=self._tensor(np.asarray(truncated, dtype=bool)),
         )
 
-    def _step_sync(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
-        """``SyncVectorEnv.step`` in SAME_STEP mode, value for value (each sub-env stepped with its
-        action, reset without a seed when it ends, the ending observation kept), straight into
-        the arrays the collector takes: the vector env's info merging and batch copies cost about
-        half as much again as stepping eight CartPoles."""
-        n = self.num_envs
-        obs = np.empty(self._obs_shape, dtype=np.float32)
-        reward = np.empty(n, dtype=np.float32)  # each float rounds as the float64 array's cast would
-        terminated = np.empty(n, dtype=bool)
-        truncated = np.empty(n, dtype=bool)
-        final: dict[int, Any] = {}
-        for i, env in enumerate(self.vec.envs):  # type: ignore[attr-defined]  # a SyncVectorEnv
-            o, r, te, tr, _ = env.step(actions[i])
-            reward[i], terminated[i], truncated[i] = r, te, tr
+    def _env_actions(self, a: np.ndarray) -> np.ndarray:
+        if self.action.kind == "multi_binary":
+            return a.astype(np.int8)
+        if self.action.kind == "box":
+            # The sampled action keeps its log-prob; only what the env receives is clipped.
+            return np.clip(a.reshape(self.num_envs, *self.action.shape), self._low, self._high)
+        return a
+
+    def step_into(self, actions: np.ndarray, obs: np.ndarray, next_obs: np.ndarray, reward: np.ndarray,
+                  terminated: np.ndarray, truncated: np.ndarray, check: bool = True) -> None:
+        """``step`` written into NumPy rows (``obs``/``next_obs`` [N, obs_dim] float32, the rest
+        [N]), for a collector that keeps its rollout in preallocated buffers; sync mode only
+        (``writes_arrays``). ``check=False`` leaves the finiteness check to one ``check_rows``
+        call over the whole rollout.
+
+        ``SyncVectorEnv.step`` in SAME_STEP mode, value for value: each sub-env stepped with its
+        action, reset without a seed when it ends, the ending observation kept in ``next_obs``.
+        The vector env's info merging and batch copies cost about half as much again as stepping
+        eight CartPoles, so the sub-envs are stepped here."""
+        if not self.writes_arrays:
+            raise RuntimeError(f"step_into needs vector_mode='sync', not {self.vector_mode!r}")
+        if not (obs.flags.c_contiguous and next_obs.flags.c_contiguous):
+            raise ValueError("step_into writes obs and next_obs through reshaped views: pass C-contiguous rows")
+        observations, rewards, ends, limits = [], [], [], []
+        final = []
+        for i, (env, action) in enumerate(zip(self.vec.envs, self._env_actions(actions))):  # type: ignore[attr-defined]
+            o, r, te, tr, _ = env.step(action)
+            rewards.append(r)
+            ends.append(te)
+            limits.append(tr)
             if te or tr:
-                final[i] = o
+                final.append((i, o))
                 o, _ = env.reset()
-            obs[i] = o
-        next_obs = obs
-        if final:
-            next_obs = obs.copy()
-            for i, o in final.items():
-                next_obs[i] = o
-        return obs, next_obs, reward, terminated, truncated
+            observations.append(o)
+        # through the sub-envs' own shape, cast to float32 as ``np.asarray(obs, np.float32)`` would
+        obs.reshape(self._obs_shape)[:] = observations
+        next_obs[:] = obs
+        for i, o in final:
+            next_obs[i] = np.asarray(o, dtype=np.float32).reshape(-1)
+        reward[:] = rewards  # each float rounds to float32 as the float64 array's cast would
+        terminated[:] = ends
+        truncated[:] = limits
+        self._steps += 1
+        if check:
+            self._check_finite(next_obs, reward)
+
+    def check_rows(self, next_obs: np.ndarray, rewards: np.ndarray) -> None:
+        """The finiteness check of the last T steps (``next_obs`` [T, N, obs_dim], ``rewards``
+        [T, N]) at once, naming the first step and env that failed as the per-step check would."""
+        if np.isfinite(next_obs).all() and np.isfinite(rewards).all():
+            return
+        steps = len(rewards)
+        for t in range(steps):
+            self._check_finite(next_obs[t], rewards[t], step=self._steps - steps + t + 1)
 
     def _tensor(self, x: np.ndarray) -> torch.Tensor:
         t = torch.from_numpy(x)
         return t if self.device.type == "cpu" else t.to(self.device)
 
-    def _check_finite(self, obs: np.ndarray, reward: np.ndarray | None) -> None:
+    def _check_finite(self, obs: np.ndarray, reward: np.ndarray | None, step: int | None = None) -> None:
+        step = self._steps if step is None else step
         if not np.isfinite(obs).all():
             env = int(np.flatnonzero(~np.isfinite(np.asarray(obs).reshape(self.num_envs, -1)).all(1))[0])
-            raise AscentError(f"env {self.env_id} returned a non-finite observation at step {self._steps}, env index {env}")
+            raise AscentError(f"env {self.env_id} returned a non-finite observation at step {step}, env index {env}")
         if reward is not None and not np.isfinite(reward).all():
             env = int(np.flatnonzero(~np.isfinite(reward))[0])
-            raise AscentError(f"env {self.env_id} returned a non-finite reward at step {self._steps}, env index {env}")
+            raise AscentError(f"env {self.env_id} returned a non-finite reward at step {step}, env index {env}")
 
     # --- exact state, for resume -------------------------------------------------------------
     def get_state(self) -> dict[str, Any] | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 
 from ascent.networks import RunningNorm
@@ -22,14 +23,33 @@ class EpisodeTracker:
         self._np = (self.returns.numpy(), self.lengths.numpy()) if self.returns.device.type == "cpu" else None
 
     def step(self, reward: torch.Tensor, done: torch.Tensor) -> list[tuple[float, int]]:
-        # torch tensors, or on the CPU NumPy views of the same memory: the same ops either way
-        returns: Any = self.returns
-        lengths: Any = self.lengths
-        r: Any = reward
-        ended: Any = done
         if self._np is not None and reward.device.type == "cpu" and done.device.type == "cpu":
-            (returns, lengths), r, ended = self._np, reward.numpy(), done.numpy()
-        returns += r
+            return self.step_arrays(reward.numpy(), done.numpy())
+        return self._step(self.returns, self.lengths, reward, done)
+
+    def step_arrays(self, reward: np.ndarray, done: np.ndarray) -> list[tuple[float, int]]:
+        """``step`` for NumPy rows, on a CPU tracker."""
+        if self._np is None:
+            raise RuntimeError("step_arrays needs a CPU tracker")
+        return self._step(*self._np, reward, done)
+
+    def step_rows(self, rewards: np.ndarray, dones: np.ndarray) -> list[tuple[float, int]]:
+        """``step_arrays`` over the rows of [T, N] arrays in turn (the same sums in the same order);
+        a rollout without an episode end takes one count and T additions."""
+        if self._np is None:
+            raise RuntimeError("step_rows needs a CPU tracker")
+        if dones.any():
+            return [e for r, d in zip(rewards, dones) for e in self._step(*self._np, r, d)]
+        returns, lengths = self._np
+        for r in rewards:
+            returns += r
+        lengths += len(rewards)
+        return []
+
+    @staticmethod
+    def _step(returns: Any, lengths: Any, reward: Any, ended: Any) -> list[tuple[float, int]]:
+        # torch tensors, or on the CPU NumPy views of the same memory: the same ops either way
+        returns += reward
         lengths += 1
         if not bool(ended.any()):
             return []

@@ -21,8 +21,9 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -364,6 +365,42 @@ class CategoricalSampleKernel(_MLPKernel):
         if self._fn(self._ref) != 0:
             raise MemoryError("the sampling kernel could not allocate its scratch memory")
         return actions, log_probs
+
+    def over_rows(self, obs: np.ndarray, actions: np.ndarray, log_probs: np.ndarray) -> Callable[[int], None] | None:
+        """``sample(t)``: ``__call__(obs[t])`` written into ``actions[t]`` and ``log_probs[t]`` of
+        time-major NumPy buffers (``obs`` [T or T+1, N, obs_dim] float32, ``actions`` [T, N] int64,
+        ``log_probs`` [T, N] float32, C-contiguous), for a collector that fills ``obs[t]`` between
+        calls; None where ``bind()`` fails. The parameters are bound once, so the caller must not
+        step an optimiser between the calls. The T steps' uniforms are drawn here in one
+        ``torch.rand`` call, which takes the generator's numbers in the order T calls of
+        ``__call__`` would (torch's CPU uniforms are drawn serially)."""
+        steps, batch = actions.shape
+        if (obs.dtype != np.float32 or actions.dtype != np.int64 or log_probs.dtype != np.float32
+                or obs.shape[1:] != (batch, self.obs_dim) or obs.shape[0] < steps or log_probs.shape != actions.shape
+                or not all(x.flags.c_contiguous for x in (obs, actions, log_probs))):
+            raise ValueError(f"over_rows takes float32 obs [T, N, {self.obs_dim}], int64 actions and float32 "
+                             f"log_probs [T, N], C-contiguous; got {obs.shape} {obs.dtype}, {actions.shape} "
+                             f"{actions.dtype}, {log_probs.shape} {log_probs.dtype}")
+        if not self.bind() or steps == 0 or batch == 0:
+            return None
+        uniforms = torch.rand(steps, batch, self.num_actions)
+        a, fn, ref = self._args, self._fn, self._ref
+        obs_at, uniforms_at, actions_at, log_probs_at = (
+            obs.ctypes.data, uniforms.data_ptr(), actions.ctypes.data, log_probs.ctypes.data)
+        obs_row, uniforms_row = batch * self.obs_dim * 4, batch * self.num_actions * 4  # bytes per row
+
+        def sample(t: int) -> None:
+            if not 0 <= t < steps:
+                raise IndexError(f"row {t} of a {steps}-step buffer")
+            a.batch = batch
+            a.obs = obs_at + t * obs_row
+            a.uniforms = uniforms_at + t * uniforms_row
+            a.actions = actions_at + t * batch * 8
+            a.log_probs = log_probs_at + t * batch * 4
+            if uniforms is None or fn(ref) != 0:  # ``uniforms`` is named so the closure keeps it alive
+                raise MemoryError("the sampling kernel could not allocate its scratch memory")
+
+        return sample
 
 
 class MLPForwardKernel(_MLPKernel):
