@@ -12,6 +12,9 @@ that pauses the clock to evaluate, so its learning-rate and clip schedules see t
 ``--identical`` gives ascent the zoo's own settings for a pure implementation-speed ratio, with
 Gymnasium's envs (``--env-backend gymnasium``, the default) or ascent's native batched env of the
 same dynamics (``--env-backend torch``); without it ascent uses its presets. One torch thread each.
+The table is appended to benchmarks/results/compare.md; each seed's evaluation curve (return
+against training seconds and against env steps, both libraries) goes to
+benchmarks/results/compare-ALGO-ENV[-identical[-torch]].png.
 """
 
 from __future__ import annotations
@@ -83,7 +86,7 @@ def run_sb3(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshol
     cls, n_envs, kwargs = zoo(algo, env_id)
     venv = make_vec_env(env_id, n_envs=n_envs, seed=seed)
     model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **kwargs)
-    state = {"eval_time": 0.0, "next": chunk, "solved": None}
+    state: dict[str, Any] = {"eval_time": 0.0, "next": chunk, "solved": None, "evals": []}
 
     class Chunks(BaseCallback):
         def _on_step(self) -> bool:
@@ -91,10 +94,12 @@ def run_sb3(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshol
                 return True
             state["next"] += chunk
             t = time.perf_counter()
+            trained = t - start - state["eval_time"]  # training seconds so far, evaluations excluded
             score = evaluate_sb3(self.model, env_id)
             state["eval_time"] += time.perf_counter() - t
+            state["evals"].append((self.num_timesteps, trained, score))
             if score >= threshold:
-                state["solved"] = (self.num_timesteps, time.perf_counter() - start - state["eval_time"])
+                state["solved"] = (self.num_timesteps, trained)
                 return False
             return True
 
@@ -103,7 +108,7 @@ def run_sb3(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshol
     train = time.perf_counter() - start - state["eval_time"]
     solved = state["solved"]
     return {"solved": solved is not None, "steps": solved[0] if solved else None,
-            "seconds": solved[1] if solved else None, "sps": model.num_timesteps / train}
+            "seconds": solved[1] if solved else None, "sps": model.num_timesteps / train, "evals": state["evals"]}
 
 
 # The zoo's settings in ascent's field names, for --identical.
@@ -122,6 +127,32 @@ def run_ascent(algo: str, env_id: str, seed: int, budget: int, chunk: int, thres
 
     sets = {"env_backend": env_backend, **IDENTICAL.get((algo, env_id), {})} if identical else {}
     return solve(algo, env_id, seed, budget, chunk, threshold, sets)
+
+
+def plot(res: dict[str, list[dict]], threshold: float, title: str, path: Path) -> None:
+    """Each seed's evaluation return against training seconds and env steps, both libraries."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for (name, rows), color in zip(res.items(), ("tab:gray", "tab:blue")):
+        for i, row in enumerate(rows):
+            steps, seconds, scores = zip(*row["evals"]) if row["evals"] else ((), (), ())
+            for ax, x in zip(axes, (seconds, steps)):
+                ax.plot(x, scores, color=color, alpha=0.8, lw=1.2, marker=".", label=name if i == 0 else None)
+    for ax, label in zip(axes, ("training seconds (evaluation excluded)", "env steps")):
+        ax.axhline(threshold, color="k", ls="--", lw=0.8)
+        ax.set_xlabel(label)
+        ax.set_ylabel("mean return, 20 stochastic episodes")
+        ax.grid(alpha=0.3)
+    axes[0].set_xscale("log")
+    axes[0].legend()
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def summary(rows: list[dict], key: str) -> str:
@@ -168,6 +199,11 @@ def main() -> None:
     lines.append(f"Training steps/s ratio ascent / SB3: **{sps:.2f}×**" +
                  (f"; time-to-solve ratio SB3 / ascent (medians): **{statistics.median(b) / statistics.median(a):.2f}×**"
                   if a and b else ""))
+    name = f"compare-{args.algo}-{args.env}" + ("-identical" if args.identical else "") + (
+        "-torch" if args.identical and args.env_backend == "torch" else "")
+    figure = Path(__file__).parent / "results" / f"{name}.png"
+    plot(res, thr, f"{args.algo.upper()} on {args.env}, {mode}", figure)
+    lines.append(f"\nEvaluation curves: `benchmarks/results/{figure.name}`")
     text = "\n".join(lines) + "\n"
     print(text)
     with open(Path(__file__).parent / "results" / "compare.md", "a") as f:

@@ -35,14 +35,14 @@ def solve(algo: str, env: str, seed: int, budget: int, chunk: int, threshold: fl
         else:
             run = ascent.train(algo, resume=out, progress=False, stop_at_steps=done)
         score = ascent.evaluate(out, episodes=20)["mean_return"]
-        evals.append((run.steps, score))
+        evals.append((run.steps, run.train_seconds, score))
         if first is None and score >= threshold:
             first = (run.steps, run.train_seconds)
             break
     assert run is not None
     return {"solved": first is not None, "steps": first[0] if first else None,
-            "seconds": first[1] if first else None, "final": evals[-1][1], "sps": run.steps / run.train_seconds,
-            "best": max(s for _, s in evals)}
+            "seconds": first[1] if first else None, "final": evals[-1][2], "sps": run.steps / run.train_seconds,
+            "best": max(s for _, _, s in evals), "evals": evals}
 
 
 def main() -> None:
