@@ -29,6 +29,11 @@ class Step:
 
 
 class BatchedEnv(Protocol):
+    """What the collector steps. An env may also set ``writes_arrays = True`` and offer
+    ``step_into(actions, obs, next_obs, reward, terminated, truncated, check)`` and
+    ``check_rows(next_obs, rewards)`` (as ``GymnasiumVecEnv`` does in sync mode): then fixed-length
+    rollouts on the CPU are kept in NumPy buffers the env writes into (``Collector.collect``)."""
+
     num_envs: int
     obs_dim: int  # width of the flat float observation
     image: dict | None  # {"shape", "layout"} when that vector is an image's pixels
