@@ -187,11 +187,17 @@ class Collector:
         terminated = np.empty((steps, n), dtype=bool)
         truncated = np.empty((steps, n), dtype=bool)
         obs[0] = self._obs.numpy()
-        step_into = env.step_into  # type: ignore[attr-defined]
-        for t in range(steps):
-            sample(t)
-            step_into(actions[t], obs[t + 1], next_obs[t], rewards[t], terminated[t], truncated[t], check=False)
-        env.check_rows(next_obs, rewards)  # type: ignore[attr-defined]
+        step_into, check_rows = env.step_into, env.check_rows  # type: ignore[attr-defined]
+        t = 0
+        try:
+            for t in range(steps):
+                sample(t)
+                step_into(actions[t], obs[t + 1], next_obs[t], rewards[t], terminated[t], truncated[t], check=False)
+        except Exception:
+            # an env that fails after returning a non-finite value: that value is the error to name
+            check_rows(next_obs[:t], rewards[:t])
+            raise
+        check_rows(next_obs, rewards)
         episodes = self.tracker.step_rows(rewards, terminated | truncated)
         self._obs = torch.from_numpy(obs[steps].copy())
         return Rollout(

@@ -182,13 +182,17 @@ def test_numpy_buffer_rollouts_equal_per_step_tensor_rollouts(env_id, monkeypatc
     assert any(bool(r.truncated.any()) for r in rollouts[True]) == (env_id == "ascent/Endless-v0")
 
 
-def test_numpy_buffer_rollout_names_the_step_of_a_non_finite_observation():
-    env = make_env("user_envs:NaNObs-v0", 2)
+@pytest.mark.parametrize("env_id", ["user_envs:NaNObs-v0", "user_envs:NaNThenCrash-v0"])
+def test_numpy_buffer_rollout_names_the_step_of_a_non_finite_observation(env_id):
+    """The buffer path checks finiteness once per rollout; an env that then fails on its
+    non-finite state still gets the error naming the step and env, not its own traceback."""
+    env = make_env(env_id, 2)
+    assert env.writes_arrays  # type: ignore[attr-defined]
     policy = ActorCritic(env.obs_dim, env.action, hidden=(8,))
     collector = Collector(env, policy, seed=0, gamma=0.99)
     collector.collect(3)  # steps 1-3
     with pytest.raises(AscentError, match=r"non-finite observation at step 7, env index 0"):
-        collector.collect(6)  # steps 4-9: the whole rollout runs, then the check names step 7
+        collector.collect(6)  # steps 4-9: the check after the rollout (or at the env's failure) names step 7
     env.close()
 
 

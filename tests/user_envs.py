@@ -52,4 +52,14 @@ class NaNObs(gym.Env):
 
 gym.register("DictAction-v0", entry_point=DictAction)
 gym.register("TextObs-v0", entry_point=TextObs)
+class NaNThenCrash(NaNObs):
+    """NaNObs whose step after the NaN fails, as an env whose state has gone non-finite may."""
+
+    def step(self, action):
+        if self.t == 7:
+            raise ValueError("cannot step from a non-finite state")
+        return super().step(action)
+
+
 gym.register("NaNObs-v0", entry_point=NaNObs, max_episode_steps=50)
+gym.register("NaNThenCrash-v0", entry_point=NaNThenCrash, max_episode_steps=50)
