@@ -100,10 +100,10 @@ class ActorCritic(nn.Module):
         time-major NumPy buffers, drawing what T calls of ``sample`` would: the collector's path
         for NumPy envs (``CategoricalSampleKernel.over_rows``), or None where the compiled sampler
         does not apply (then the collector calls ``sample``)."""
-        sampler = self._sampler if self._sampler is not None else self._sample_kernel()
-        if not sampler or torch.is_grad_enabled():
+        sampler = self._sample_kernel()
+        if sampler is None or torch.is_grad_enabled():
             return None
-        return sampler.over_rows(obs, actions, log_probs)  # type: ignore[union-attr]
+        return sampler.over_rows(obs, actions, log_probs)
 
     def _sample_kernel(self) -> CategoricalSampleKernel | None:
         """The compiled sampler (``ascent.kernels``) for a Categorical MLP actor, or None."""

@@ -136,9 +136,8 @@ class RayCollector:
                         p[f] = np.concatenate([p[f], pad])
         fields: dict[str, Any] = {f: torch.from_numpy(np.concatenate([p[f] for p in parts], axis=1)) for f in _FIELDS}
         episodes = [e for p in parts for e in p["episodes"]]
-        rollout = Rollout(**fields, episodes=episodes)
-        rollout.complete = num_steps is not None  # fixed-length parts: every step is valid
-        return rollout
+        # fixed-length parts: every step is valid
+        return Rollout(**fields, episodes=episodes, complete=num_steps is not None)
 
     def collect(self, num_steps: int) -> Rollout:
         return self._gather(num_steps)

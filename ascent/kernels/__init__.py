@@ -360,11 +360,15 @@ class CategoricalSampleKernel(_MLPKernel):
         uniforms = torch.rand(batch, self.num_actions)
         actions = torch.empty(batch, dtype=torch.int64)
         log_probs = torch.empty(batch)
+        self._draw(batch, obs.data_ptr(), uniforms.data_ptr(), actions.data_ptr(), log_probs.data_ptr())
+        return actions, log_probs
+
+    def _draw(self, batch: int, obs: int, uniforms: int, actions: int, log_probs: int) -> None:
+        """One call of the compiled sampler on ``batch`` rows at these addresses (parameters bound)."""
         a = self._args
-        a.uniforms, a.actions, a.log_probs = uniforms.data_ptr(), actions.data_ptr(), log_probs.data_ptr()
+        a.batch, a.obs, a.uniforms, a.actions, a.log_probs = batch, obs, uniforms, actions, log_probs
         if self._fn(self._ref) != 0:
             raise MemoryError("the sampling kernel could not allocate its scratch memory")
-        return actions, log_probs
 
     def over_rows(self, obs: np.ndarray, actions: np.ndarray, log_probs: np.ndarray) -> Callable[[int], None] | None:
         """``sample(t)``: ``__call__(obs[t])`` written into ``actions[t]`` and ``log_probs[t]`` of
@@ -384,21 +388,16 @@ class CategoricalSampleKernel(_MLPKernel):
         if not self.bind() or steps == 0 or batch == 0:
             return None
         uniforms = torch.rand(steps, batch, self.num_actions)
-        a, fn, ref = self._args, self._fn, self._ref
+        draw = self._draw
         obs_at, uniforms_at, actions_at, log_probs_at = (
             obs.ctypes.data, uniforms.data_ptr(), actions.ctypes.data, log_probs.ctypes.data)
         obs_row, uniforms_row = batch * self.obs_dim * 4, batch * self.num_actions * 4  # bytes per row
 
-        def sample(t: int) -> None:
+        def sample(t: int, _keep_alive: torch.Tensor = uniforms) -> None:  # the kernel reads its memory
             if not 0 <= t < steps:
                 raise IndexError(f"row {t} of a {steps}-step buffer")
-            a.batch = batch
-            a.obs = obs_at + t * obs_row
-            a.uniforms = uniforms_at + t * uniforms_row
-            a.actions = actions_at + t * batch * 8
-            a.log_probs = log_probs_at + t * batch * 4
-            if uniforms is None or fn(ref) != 0:  # ``uniforms`` is named so the closure keeps it alive
-                raise MemoryError("the sampling kernel could not allocate its scratch memory")
+            draw(batch, obs_at + t * obs_row, uniforms_at + t * uniforms_row, actions_at + t * batch * 8,
+                 log_probs_at + t * batch * 4)
 
         return sample
 
