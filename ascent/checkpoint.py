@@ -12,17 +12,21 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import random
 import struct
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from ascent.errors import AscentError
 
-__all__ = ["atomic_write", "save_tensors", "load_tensors", "FORMAT_VERSION"]
+__all__ = ["atomic_write", "save_tensors", "load_tensors", "FORMAT_VERSION", "Counters", "save_model",
+           "save_checkpoint", "restore"]
 
 FORMAT_VERSION = 1
 
@@ -120,3 +124,108 @@ def unflatten_state(obj: Any, tensors: dict[str, torch.Tensor]) -> Any:
         items = [unflatten_state(v, tensors) for v in obj["__list__"]]
         return tuple(items) if obj.get("tuple") else items
     return obj
+
+
+# --- a run's model and its exact-resume checkpoint ------------------------------------------------
+
+
+@dataclass
+class Counters:
+    """How far a run has come; checkpointed, so a resumed run continues the count."""
+
+    steps: int = 0
+    episodes: int = 0
+    updates: int = 0
+    train_seconds: float = 0.0
+
+
+def save_model(run_dir: Path, policy: Any, cfg: Any, env: Any, dev: torch.device) -> None:
+    from ascent.build import versions
+    from ascent.config import to_dict
+
+    meta = {
+        "algo": cfg.algo,
+        "env_id": cfg.env_id,
+        "obs_dim": env.obs_dim,
+        "action": env.action.to_dict(),
+        "image": env.image,
+        "flatten_obs": env.flatten_obs,
+        "config": to_dict(cfg),
+        "versions": versions(dev),
+    }
+    save_tensors(run_dir / "model", policy.state_dict(), meta, "model")
+
+
+def _rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    np_state: Any = np.random.get_state()  # the legacy tuple
+    py_state = random.getstate()
+    tensors: dict[str, torch.Tensor] = {"rng.torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        tensors["rng.cuda"] = torch.cuda.get_rng_state()
+    return tensors, {
+        "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "python": [py_state[0], list(py_state[1]), py_state[2]],
+    }
+
+
+def _set_rng_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    torch.set_rng_state(tensors["rng.torch"])
+    if "rng.cuda" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state(tensors["rng.cuda"])
+    n = meta["numpy"]
+    np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
+    p = meta["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+
+
+def save_checkpoint(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, Any], collector: Any, env: Any,
+                    counters: Counters) -> None:
+    """Everything an exact resume needs: weights, optimiser state, RNGs, collector and env state."""
+    tensors: dict[str, torch.Tensor] = {f"policy.{k}": v for k, v in policy.state_dict().items()}
+    opt_meta = {name: flatten_state(f"opt.{name}", opt.state_dict(), tensors) for name, opt in optimizers.items()}
+    rng_tensors, rng_meta = _rng_state()
+    tensors.update(rng_tensors)
+    collector_meta, collector_tensors = collector.state()
+    tensors.update(collector_tensors)
+    meta = {
+        "algo": cfg.algo,
+        "counters": asdict(counters),
+        "rows": {"episodes": counters.episodes, "updates": counters.updates},
+        "optimizers": opt_meta,
+        "rng": rng_meta,
+        "collector": collector_meta,
+        "env": None if cfg.backend == "ray" else env.get_state(),
+    }
+    save_tensors(run_dir / "checkpoint", tensors, meta, "checkpoint")
+
+
+def restore(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, Any], collector: Any, env: Any,
+            dev: torch.device) -> tuple[Counters, str]:
+    """Load ``save_checkpoint``'s file into the run's objects; (the counters, one line saying how)."""
+    from ascent.logging import truncate_csv
+    from ascent.seeds import derive_seed
+
+    tensors, meta = load_tensors(run_dir / "checkpoint", "checkpoint")
+    if meta.get("algo") != cfg.algo:
+        raise AscentError(f"checkpoint in {run_dir} is for {meta.get('algo')}, config for {cfg.algo}")
+    try:
+        policy.load_state_dict({k[len("policy."):]: v.to(dev) for k, v in tensors.items() if k.startswith("policy.")})
+        for name, opt in optimizers.items():
+            opt.load_state_dict(unflatten_state(meta["optimizers"][name], tensors))
+    except (RuntimeError, KeyError, ValueError) as e:
+        raise AscentError(f"checkpoint in {run_dir} does not fit this config ({str(e).splitlines()[0]})") from None
+    counters = Counters(**meta["counters"])
+    truncate_csv(run_dir / "episodes.csv", meta["rows"]["episodes"])
+    truncate_csv(run_dir / "updates.csv", meta["rows"]["updates"])
+    _set_rng_state(tensors, meta["rng"])
+    env_state = meta.get("env")
+    done_at = f"update {counters.updates}, step {counters.steps:,}"
+    if env_state is not None:
+        env.reset(seed=cfg.seed)
+        env.set_state(env_state)
+        collector.load(meta["collector"], tensors)
+        return counters, f"resumed {run_dir} at {done_at} with the exact environment state"
+    fresh = {k: v for k, v in tensors.items() if k != "collector.obs"}
+    collector.load({**meta["collector"], "seed": derive_seed(cfg.seed, "resume", counters.updates)}, fresh)
+    return counters, (f"resumed {run_dir} at {done_at}; this env's state cannot be copied, "
+                      "so collection starts fresh episodes (the episode in progress at the checkpoint is dropped)")

@@ -192,6 +192,14 @@ class PPOConfig(Config):
     anneal_lr: bool = field(default=False, metadata=_doc("decay lr linearly to 0 over total_steps"))
     anneal_clip: bool = field(default=False, metadata=_doc("decay clip_range linearly to 0"))
 
+    def lr_at(self, progress: float) -> float:
+        """The learning rate at ``progress`` (the fraction of total_steps done)."""
+        return self.lr * (1.0 - progress) if self.anneal_lr else self.lr
+
+    def clip_at(self, progress: float) -> float:
+        """The clip range epsilon at ``progress``."""
+        return self.clip_range * (1.0 - progress) if self.anneal_clip else self.clip_range
+
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
             (self.minibatch_size >= 1, f"minibatch_size={self.minibatch_size} must be >= 1"),

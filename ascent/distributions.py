@@ -8,7 +8,6 @@ without knowing which kind it has. Heads return plain ``torch.distributions`` ob
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,8 +18,7 @@ from torch.distributions import Bernoulli, Categorical, Distribution, Independen
 __all__ = ["ActionSpec", "make_head", "CategoricalHead", "GaussianHead", "MultiCategoricalHead", "BernoulliHead",
            "MultiCategorical", "categorical", "diagonal_gaussian", "multi_categorical", "independent_bernoulli",
            "sample_categorical", "sample_gaussian", "sample_multi_categorical", "sample_bernoulli",
-           "categorical_log_prob_entropy", "gaussian_log_prob_entropy", "categorical_log_prob_entropy_vjp",
-           "gaussian_log_prob_entropy_vjp", "LogProbEntropyVJP"]
+           "categorical_log_prob_entropy", "gaussian_log_prob_entropy"]
 
 
 @dataclass(frozen=True)
@@ -132,66 +130,21 @@ def sample_bernoulli(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def categorical_log_prob_entropy(logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """log pi(a|s) and H[pi(.|s)] of ``categorical(logits)`` from one log-softmax (differentiable;
-    the forward half of ``categorical_log_prob_entropy_vjp``)."""
-    log_prob, entropy, _ = categorical_log_prob_entropy_vjp(logits, actions)
+    """log pi(a|s) and H[pi(.|s)] of ``categorical(logits)`` from one log-softmax (differentiable)."""
+    log_p = torch.log_softmax(logits, -1)
+    log_prob = log_p.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    entropy = -(log_p.exp() * log_p).sum(-1)
     return log_prob, entropy
 
 
 def gaussian_log_prob_entropy(mean: torch.Tensor, log_std: torch.Tensor,
                               actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The closed forms of ``diagonal_gaussian(mean, log_std)``'s log-prob and entropy, summed over
-    the last dimension (``log_std`` broadcasts against ``mean``; differentiable; the forward half
-    of ``gaussian_log_prob_entropy_vjp``)."""
-    log_prob, entropy, _ = gaussian_log_prob_entropy_vjp(mean, log_std, actions)
-    return log_prob, entropy
-
-
-LogProbEntropyVJP = Callable[[torch.Tensor, "torch.Tensor | None"],
-                             tuple[torch.Tensor, list[tuple[nn.Parameter, torch.Tensor]]]]
-"""``vjp(grad_log_prob, grad_entropy)`` -> (d / d actor output, [(head parameter, its gradient)])."""
-
-
-def categorical_log_prob_entropy_vjp(logits: torch.Tensor, actions: torch.Tensor
-                                     ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
-    """``categorical_log_prob_entropy`` and its vector-Jacobian product in closed form:
-    d log pi(a) / d logits = onehot(a) - p, and dH / d logits = -p * (log p + H)."""
-    log_p = torch.log_softmax(logits, -1)
-    p = log_p.exp()
-    index = actions.long().unsqueeze(-1)
-    log_prob = log_p.gather(-1, index).squeeze(-1)
-    entropy = -(p * log_p).sum(-1)
-
-    def vjp(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None) -> tuple[torch.Tensor, list]:
-        g = g_log_prob.unsqueeze(-1)
-        if g_entropy is not None:
-            g = g + g_entropy.unsqueeze(-1) * (log_p + entropy.unsqueeze(-1))
-        g_logits = -p * g
-        g_logits.scatter_add_(-1, index, g_log_prob.unsqueeze(-1))
-        return g_logits, []
-
-    return log_prob, entropy, vjp
-
-
-def gaussian_log_prob_entropy_vjp(mean: torch.Tensor, log_std: torch.Tensor, actions: torch.Tensor
-                                  ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
-    """``gaussian_log_prob_entropy`` and its vector-Jacobian product in closed form: with
-    z = (a - mu) / sigma, d log pi / d mu = z / sigma, d log pi / d log sigma = z^2 - 1, and
-    dH / d log sigma = 1 per dimension."""
-    inv_std = torch.exp(-log_std)
-    z = (actions - mean) * inv_std
+    the last dimension (``log_std`` broadcasts against ``mean``; differentiable)."""
+    z = (actions - mean) * torch.exp(-log_std)
     log_prob = (-0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1).expand_as(log_prob)
-
-    def vjp(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None) -> tuple[torch.Tensor, list]:
-        g = g_log_prob.unsqueeze(-1)
-        g_mean = g * z * inv_std
-        g_log_std = (g * (z.square() - 1.0)).reshape(-1, z.shape[-1]).sum(0)
-        if g_entropy is not None:
-            g_log_std = g_log_std + g_entropy.sum()
-        return g_mean, [(log_std, g_log_std.reshape(log_std.shape))]
-
-    return log_prob, entropy, vjp
+    return log_prob, entropy
 
 
 class CategoricalHead(nn.Module):
@@ -202,10 +155,6 @@ class CategoricalHead(nn.Module):
 
     def log_prob_entropy(self, logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return categorical_log_prob_entropy(logits, actions)
-
-    def log_prob_entropy_vjp(self, logits: torch.Tensor, actions: torch.Tensor
-                             ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
-        return categorical_log_prob_entropy_vjp(logits, actions)
 
     def sample(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_categorical(logits)
@@ -224,10 +173,6 @@ class GaussianHead(nn.Module):
     def log_prob_entropy(self, mean: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return gaussian_log_prob_entropy(mean, self.log_std, actions)
 
-    def log_prob_entropy_vjp(self, mean: torch.Tensor, actions: torch.Tensor
-                             ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
-        return gaussian_log_prob_entropy_vjp(mean, self.log_std, actions)
-
     def sample(self, mean: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return sample_gaussian(mean, self.log_std)
 
@@ -238,25 +183,6 @@ class _DistributionHead(nn.Module):
     def log_prob_entropy(self, params: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         dist = self(params)
         return dist.log_prob(actions), dist.entropy()
-
-    def log_prob_entropy_vjp(self, params: torch.Tensor, actions: torch.Tensor
-                             ) -> tuple[torch.Tensor, torch.Tensor, LogProbEntropyVJP]:
-        """Without a closed form the product comes from autograd, through the distribution."""
-        x = params.detach().requires_grad_()
-        with torch.enable_grad():
-            log_prob, entropy = self.log_prob_entropy(x, actions)
-        own = list(self.parameters())
-
-        def vjp(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None) -> tuple[torch.Tensor, list]:
-            outputs, grads = [log_prob], [g_log_prob]
-            if g_entropy is not None:
-                outputs.append(entropy)
-                grads.append(g_entropy)
-            found = torch.autograd.grad(outputs, [x, *own], grads, allow_unused=True)
-            g_params = found[0] if found[0] is not None else torch.zeros_like(x)
-            return g_params, [(p, g) for p, g in zip(own, found[1:]) if g is not None]
-
-        return log_prob.detach(), entropy.detach(), vjp
 
 
 class MultiCategoricalHead(_DistributionHead):

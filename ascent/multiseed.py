@@ -36,6 +36,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from ascent.build import build_policy, resolve_device
+from ascent.build import versions as _versions
+from ascent.checkpoint import save_model
 from ascent.config import make_config, to_toml
 from ascent.distributions import (
     categorical_log_prob_entropy,
@@ -50,7 +53,6 @@ from ascent.losses import approx_kl, clipped_surrogate_loss, policy_gradient_los
 from ascent.networks import ACTIVATIONS
 from ascent.policy import ActorCritic
 from ascent.returns import discounted_returns, gae
-from ascent.train import _versions, build_policy, resolve_device, save_model
 
 __all__ = ["BatchedActorCritic", "train_seeds", "MultiSeedResult"]
 

@@ -10,15 +10,12 @@ import torch
 from torch import nn
 from torch.distributions import Distribution
 
+from ascent.accel.layout import mlp_layers
 from ascent.distributions import ActionSpec, CategoricalHead, make_head
-from ascent.kernels import ActorCriticStepKernel, CategoricalSampleKernel, MLPForwardKernel, load
+from ascent.kernels import CategoricalSampleKernel, MLPForwardKernel, load
 from ascent.networks import ImageEncoder, RunningNorm, mlp
-from ascent.stacked import StackedActorCritic, mlp_layers, stacked_layer_order
 
-__all__ = ["ActorCritic", "Backward"]
-
-Backward = Callable[[torch.Tensor, "torch.Tensor | None", "torch.Tensor | None"], None]
-"""``backward(g_log_prob, g_entropy, g_value)`` of ``ActorCritic.evaluate_actions_vjp``."""
+__all__ = ["ActorCritic"]
 
 
 class ActorCritic(nn.Module):
@@ -54,8 +51,6 @@ class ActorCritic(nn.Module):
         self.actor = self._net(hidden, action.param_dim, activation, 0.01)
         self.head = make_head(action, log_std_init)
         self.critic = self._net(hidden, 1, activation, 1.0) if critic else None
-        self._stacked: tuple[list[nn.Parameter], tuple[int, ...], StackedActorCritic | None] | None = None
-        self._kernel: tuple[StackedActorCritic, ActorCriticStepKernel] | None = None
         # the compiled actor sample and critic forward (ascent.kernels); False: none can be had,
         # None: not looked up yet
         self._sampler: CategoricalSampleKernel | bool | None = None
@@ -68,10 +63,8 @@ class ActorCritic(nn.Module):
         return nn.Sequential(encoder, *mlp(encoder.features, hidden, out_dim, activation, out_gain=out_gain))
 
     def __getstate__(self) -> dict:
-        # the stacked views point into an optimiser's buffers: a copy rebuilds its own
+        # the compiled forward passes hold raw pointers: a copy builds its own
         state = self.__dict__.copy()
-        state["_stacked"] = None
-        state["_kernel"] = None
         state["_sampler"] = None
         state["_valuer"] = None
         return state
@@ -124,100 +117,6 @@ class ActorCritic(nn.Module):
         log_prob, entropy = self.head.log_prob_entropy(_forward(self.actor, obs), actions)
         value = None if self.critic is None else _forward(self.critic, obs).squeeze(-1)
         return log_prob, entropy, value
-
-    def evaluate_actions_vjp(self, obs: torch.Tensor, actions: torch.Tensor
-                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, Backward]:
-        """``evaluate_actions`` (detached) and ``backward(g_log_prob, g_entropy, g_value)``, which
-        accumulates into the parameters' ``.grad`` the gradient of any loss whose derivatives with
-        respect to log pi(a|s), the entropy and V(s) are those tensors (``None``: no such term).
-
-        The head's part of the chain rule is in closed form (``log_prob_entropy_vjp``) and the
-        losses supply their own derivatives (``ascent.losses.*_grad``). When a flat optimiser holds
-        the parameters in ``stacked_parameters()`` order, the two networks run as one stacked
-        network with the backward pass written out (``ascent.stacked``); otherwise autograd runs
-        through the networks. Either way the result equals ``backward()`` of the composed loss.
-        """
-        stacked = self._stacked_networks()
-        if stacked is not None:
-            return self._stacked_evaluate_actions_vjp(stacked, obs, actions)
-        out = _forward(self.actor, obs)
-        value = None if self.critic is None else _forward(self.critic, obs).squeeze(-1)
-        with torch.no_grad():
-            log_prob, entropy, head_vjp = self.head.log_prob_entropy_vjp(out.detach(), actions)
-
-        def backward(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None, g_value: torch.Tensor | None) -> None:
-            with torch.no_grad():
-                g_out, head_grads = head_vjp(g_log_prob, g_entropy)
-            roots, grads = [out], [g_out]
-            for param, grad in head_grads:
-                roots.append(param)
-                grads.append(grad)
-            if value is not None and g_value is not None:
-                roots.append(value)
-                grads.append(g_value)
-            torch.autograd.backward(roots, grads)
-
-        return log_prob, entropy, None if value is None else value.detach(), backward
-
-    def stacked_parameters(self) -> list[nn.Parameter]:
-        """Every parameter, each hidden layer's actor and critic weights (and biases) adjacent where
-        the two MLPs have the same hidden layers: in this order a flat optimiser's buffer lets
-        ``evaluate_actions_vjp`` run both networks as one stacked network (``ascent.stacked``)."""
-        order = stacked_layer_order(self.actor, self.critic)  # None for image encoders, no critic, ...
-        if order is None:
-            return list(self.parameters())
-        seen = {id(p) for p in order}
-        return order + [p for p in self.parameters() if id(p) not in seen]
-
-    def _stacked_networks(self) -> StackedActorCritic | None:
-        if self.critic is None:
-            return None
-        if self._stacked is None:
-            self._stacked = ([*self.actor.parameters(), *self.critic.parameters()], (), None)
-        params, key, stacked = self._stacked
-        # the views over the optimiser's buffers stay valid until a parameter or gradient moves
-        now = StackedActorCritic.key(params)
-        if now != key:
-            stacked = StackedActorCritic.build(self.actor, self.critic)
-            self._stacked = (params, now, stacked)
-        return stacked
-
-    def step_kernel(self) -> ActorCriticStepKernel | None:
-        """The compiled whole-minibatch gradient (``ascent.kernels``) for this policy, or None.
-
-        It covers a Categorical policy whose networks run stacked (``stacked_parameters()`` order
-        in a flat optimiser) in float32 on the CPU, and it needs a C compiler the first time; PPO
-        and A2C call it when it is there and take ``evaluate_actions_vjp`` otherwise.
-        """
-        if not isinstance(self.head, CategoricalHead) or load() is None:
-            return None
-        stacked = self._stacked_networks()
-        if stacked is None or stacked.weights[0].dtype != torch.float32 or stacked.weights[0].device.type != "cpu":
-            return None
-        if self._kernel is None or self._kernel[0] is not stacked:
-            actor = (stacked.actor_w, stacked.actor_b, stacked.g_actor_w, stacked.g_actor_b)
-            critic = (stacked.critic_w, stacked.critic_b, stacked.g_critic_w, stacked.g_critic_b)
-            self._kernel = (stacked, ActorCriticStepKernel(stacked.weights, stacked.biases, stacked.grad_weights,
-                                                           stacked.grad_biases, actor, critic, stacked.activation))
-        return self._kernel[1]
-
-    def _stacked_evaluate_actions_vjp(self, stacked: StackedActorCritic, obs: torch.Tensor, actions: torch.Tensor
-                                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, Backward]:
-        with torch.no_grad():
-            out, value, hidden = stacked.forward(obs)
-            log_prob, entropy, head_vjp = self.head.log_prob_entropy_vjp(out, actions)
-
-        def backward(g_log_prob: torch.Tensor, g_entropy: torch.Tensor | None, g_value: torch.Tensor | None) -> None:
-            with torch.no_grad():
-                g_out, head_grads = head_vjp(g_log_prob, g_entropy)
-                stacked.backward(hidden, g_out, g_value)
-                for param, grad in head_grads:
-                    if param.grad is None:
-                        param.grad = grad.clone()
-                    else:
-                        param.grad.add_(grad)
-
-        return log_prob, entropy, value, backward
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """V(s) ``[B]`` for normalised observations."""

@@ -218,18 +218,28 @@ class Collector:
         return {}
 
     # --- resume --------------------------------------------------------------------------------
-    def state(self) -> dict[str, Any]:
-        s: dict[str, Any] = {"tracker": self.tracker.state(), "seed": self._seed}
+    def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+        """What resuming needs to continue collection exactly: (JSON-able fields, named tensors)."""
+        meta: dict[str, Any] = {"tracker": self.tracker.state(), "seed": self._seed}
+        tensors: dict[str, torch.Tensor] = {}
+        if self._obs is not None:
+            tensors["collector.obs"] = self._obs
         if self.scaler is not None:
-            s["scaler_ret"] = self.scaler.ret.tolist()
-        return s
+            meta["scaler_ret"] = self.scaler.ret.tolist()
+            tensors.update({f"scaler.{k}": v for k, v in self.scaler.norm.state_dict().items()})
+        return meta, tensors
 
-    def load(self, state: dict[str, Any], obs: torch.Tensor | None) -> None:
-        self.tracker.load(state["tracker"])
-        self._seed = state["seed"]
-        if self.scaler is not None and "scaler_ret" in state:
-            self.scaler.ret.copy_(torch.tensor(state["scaler_ret"], dtype=torch.float64))
-        self._obs = obs
+    def load(self, meta: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
+        """Continue from ``state()``'s output; without ``collector.obs``, from a fresh reset."""
+        self.tracker.load(meta["tracker"])
+        self._seed = meta["seed"]
+        if self.scaler is not None:
+            if "scaler_ret" in meta:
+                self.scaler.ret.copy_(torch.tensor(meta["scaler_ret"], dtype=torch.float64))
+            self.scaler.norm.load_state_dict({k[len("scaler."):]: v for k, v in tensors.items()
+                                              if k.startswith("scaler.")})
+        obs = tensors.get("collector.obs")
+        self._obs = None if obs is None else obs.to(self.device)
 
 
 def value_observations(rollout: Rollout) -> tuple[torch.Tensor, torch.Tensor]:

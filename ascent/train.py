@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import collections
 import json
 import math
-import platform
 import random
 import shutil
 import signal
@@ -17,21 +15,23 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 
 import ascent
+from ascent.accel import Gradient
 from ascent.algos import ALGORITHMS
-from ascent.checkpoint import flatten_state, load_tensors, save_tensors, unflatten_state
-from ascent.config import Config, load_preset, make_config, to_dict, to_toml
+from ascent.build import build_policy, check_observations, resolve_device, versions
+from ascent.checkpoint import Counters, restore, save_checkpoint, save_model
+from ascent.config import Config, load_preset, make_config, to_toml
 from ascent.envs import make_env
 from ascent.errors import AscentError
-from ascent.logging import CsvLog, Progress, read_csv, truncate_csv
+from ascent.logging import read_csv
 from ascent.policy import ActorCritic
+from ascent.recording import Recorder
 from ascent.rollout import Collector, add_values
 
-__all__ = ["train", "RunResult", "resolve_device", "build_policy"]
+__all__ = ["train", "RunResult"]
 
 _RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "model.safetensors", "checkpoint.safetensors")
 
@@ -86,46 +86,6 @@ class RunResult:
                 ("100-episode average", avg), ("run directory", str(self.run_dir))]
         body = "".join(f"<tr><th style='text-align:left'>{k}</th><td>{v}</td></tr>" for k, v in rows)
         return f"<table>{body}</table>"
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise AscentError(f"device {name!r} requested but CUDA is not available here; use --device cpu")
-    return torch.device(name)
-
-
-def check_observations(cfg: Config, image: dict | None) -> None:
-    if image is not None and cfg.normalize_obs:
-        raise AscentError(f"{cfg.env_id} has image observations, which are scaled by 1/255; "
-                          "set normalize_obs=false")
-
-
-def build_policy(cfg: Config, obs_dim: int, action: Any, image: dict | None = None) -> ActorCritic:
-    critic = getattr(cfg, "baseline", "value") != "none"
-    check_observations(cfg, image)
-    return ActorCritic(
-        obs_dim,
-        action,
-        hidden=cfg.hidden_sizes,
-        activation=cfg.activation,
-        critic=critic,
-        log_std_init=cfg.log_std_init,
-        normalize_obs=cfg.normalize_obs,
-        image=image,
-    )
-
-
-def _versions(device: torch.device) -> dict[str, str]:
-    return {
-        "ascent": ascent.__version__,
-        "torch": torch.__version__,
-        "gymnasium": gym.__version__,
-        "numpy": np.__version__,
-        "python": platform.python_version(),
-        "device": str(device) if device.type == "cpu" else f"{device} ({torch.cuda.get_device_name(device)})",
-    }
 
 
 def _prepare_run_dir(out: str | Path | None, cfg: Config, force: bool) -> Path:
@@ -278,110 +238,94 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                show_progress: bool, log_every: int, stop_at_steps: int | None, policy: ActorCritic,
                optimizers: dict[str, Any], collector: Any) -> RunResult:
     target = cfg.target_return if cfg.target_return is not None else env.reward_threshold
-    counters: dict[str, Any] = {"steps": 0, "episodes": 0, "updates": 0, "train_seconds": 0.0}
-    recent: collections.deque[float] = collections.deque(maxlen=100)
-    all_returns: list[float] = []
-
+    counters = Counters()
     if resuming:
-        message = _restore(run_dir, cfg, policy, optimizers, collector, env, counters, dev)
-        eps = read_csv(run_dir / "episodes.csv")
-        all_returns = list(eps.get("return", []))
-        recent.extend(all_returns[-100:])
+        counters, message = restore(run_dir, cfg, policy, optimizers, collector, env, dev)
         print(message, file=sys.stderr)
-
-    ep_log = CsvLog(run_dir / "episodes.csv", ["step", "episode", "return", "length", "time"])
-    up_log = CsvLog(run_dir / "updates.csv")
-    meta = {"algo": cfg.algo, "env_id": cfg.env_id, "versions": _versions(dev)}
+    recorder = Recorder(run_dir, cfg, show_progress, log_every, resuming)
+    gradient = Gradient(module.loss, policy, cfg, accelerate=True)
+    meta = {"algo": cfg.algo, "env_id": cfg.env_id, "versions": versions(dev), "gradient": gradient.record()}
     (run_dir / "run.json").write_text(json.dumps(meta, indent=1))
-    bar = Progress(enabled=show_progress)
-    tb = _tensorboard(run_dir) if cfg.tensorboard else None
-    episode_mode = cfg.rollout == "episodes"
-    stop_reason = ""
-    solved = False
-    start = time.perf_counter() - counters["train_seconds"]
-    avg100: float | None = None
+    if show_progress:
+        print(gradient.describe(), file=sys.stderr)
+    start = time.perf_counter() - counters.train_seconds
 
     with _StopFlag() as stop:
         while True:
-            progress = min(counters["steps"] / cfg.total_steps, 1.0)
-            rollout = collector.collect_episodes() if episode_mode else collector.collect(cfg.num_steps)
-            # an algorithm may estimate and update in one call (A2C's compiled step); None: it does not here
-            fused = getattr(module, "update_from_rollout", None)
-            metrics = fused(policy, optimizers, rollout, cfg, progress) if fused is not None else None
-            if metrics is None:
-                batch = module.estimate(add_values(policy, rollout), cfg)
-                metrics = module.update(policy, optimizers, batch, cfg, progress)
-            metrics.update(collector.stats())
+            metrics = _iteration(cfg, module, policy, optimizers, collector, gradient, counters, recorder, start)
             if not all(math.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
                 bad = ", ".join(f"{k}={v}" for k, v in metrics.items() if k.startswith("loss/"))
                 raise AscentError(
-                    f"loss diverged at update {counters['updates'] + 1} ({bad}); the last good checkpoint is kept "
+                    f"loss diverged at update {counters.updates} ({bad}); the last good checkpoint is kept "
                     f"in {run_dir}; lower lr or set max_grad_norm"
                 )
-            step0 = counters["steps"]
-            counters["steps"] += rollout.num_steps
-            counters["updates"] += 1
-            now = time.perf_counter()
-            counters["train_seconds"] = now - start
-            rows = []
-            for ret, length in rollout.episodes:
-                counters["episodes"] += 1
-                recent.append(ret)
-                all_returns.append(ret)
-                rows.append({"step": step0 + length, "episode": counters["episodes"], "return": ret,
-                             "length": length, "time": round(counters["train_seconds"], 4)})
-            ep_log.write(rows)
-            if rows or avg100 is None:  # the average moves only when an episode ends
-                avg100 = math.fsum(recent) / 100 if len(recent) == 100 else None
-            sps = counters["steps"] / max(counters["train_seconds"], 1e-9)
-            if counters["updates"] % log_every == 0:
-                up_log.write([{"update": counters["updates"], "step": counters["steps"], "episode": counters["episodes"],
-                               "time": round(counters["train_seconds"], 4), "train/steps_per_second": round(sps, 1),
-                               "rollout/avg100": avg100 if avg100 is not None else float("nan"), **metrics}])
-            bar.update(counters["steps"], cfg.total_steps, counters["episodes"], avg100, sps,
-                       total_episodes=cfg.total_episodes)
-            if tb is not None:
-                for row in rows:
-                    tb.add_scalar("episode/return", row["return"], row["step"])
-                    tb.add_scalar("episode/length", row["length"], row["step"])
-                for key, value in {**metrics, "train/steps_per_second": sps}.items():
-                    tb.add_scalar(key, value, counters["steps"])
-            if cfg.diagnose_every and counters["updates"] % cfg.diagnose_every == 0:
-                from ascent.diagnostics import diagnose, write_csv
-
-                stats = diagnose(policy, cfg.env_id, batches=cfg.diagnose_batches, episodes=cfg.diagnose_episodes,
-                                 gamma=cfg.gamma)
-                write_csv(run_dir / "diagnostics.csv", counters["steps"], stats)
-                start += time.perf_counter() - now  # diagnosis is not training time
-
-            if target is not None and avg100 is not None and avg100 >= target:
-                stop_reason, solved = f"reached a 100-episode average of {avg100:.1f} >= {target:g}", True
-            elif counters["steps"] >= cfg.total_steps:
-                stop_reason = f"step budget {cfg.total_steps:,} reached"
-            elif cfg.total_episodes and counters["episodes"] >= cfg.total_episodes:
-                stop_reason = f"episode budget {cfg.total_episodes:,} reached"
-            elif stop_at_steps is not None and counters["steps"] >= stop_at_steps:
-                stop_reason = f"paused at {counters['steps']:,} steps"
-            elif stop.signal is not None:
-                stop_reason = f"stopped by {signal.Signals(stop.signal).name}"
+            if cfg.diagnose_every and counters.updates % cfg.diagnose_every == 0:
+                start += _diagnose(cfg, policy, run_dir, counters)  # diagnosis is not training time
+            stop_reason, solved = _stop_reason(cfg, counters, recorder.avg100, target, stop_at_steps, stop.signal)
             if stop_reason:
                 break
-            if cfg.checkpoint_every and counters["updates"] % cfg.checkpoint_every == 0:
-                ep_log.sync()
-                up_log.sync()
-                _save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters)
+            if cfg.checkpoint_every and counters.updates % cfg.checkpoint_every == 0:
+                recorder.sync()
+                save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters)
 
-    bar.update(counters["steps"], cfg.total_steps, counters["episodes"], float(np.mean(recent)) if recent else None,
-               counters["steps"] / max(counters["train_seconds"], 1e-9), force=True, total_episodes=cfg.total_episodes)
-    bar.close()
-    if tb is not None:
-        tb.close()
-    ep_log.sync()
-    up_log.sync()
-    ep_log.close()
-    up_log.close()
-    _save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters)
+    recorder.close(counters)
+    save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters)
     save_model(run_dir, policy, cfg, env, dev)
+    meta["gradient"] = gradient.record()  # with the self-check's outcome
+    (run_dir / "run.json").write_text(json.dumps(meta, indent=1))
+    _draw_curves(run_dir)
+    if stop_reason.startswith("stopped by"):
+        print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
+    return RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates,
+                     counters.train_seconds, solved, stop_reason, recorder.returns)
+
+
+def _iteration(cfg: Config, module: Any, policy: ActorCritic, optimizers: dict[str, Any], collector: Any,
+               gradient: Gradient, counters: Counters, recorder: Recorder, start: float) -> dict[str, float]:
+    """collect -> estimate -> update -> record, once."""
+    progress = min(counters.steps / cfg.total_steps, 1.0)
+    rollout = collector.collect_episodes() if cfg.rollout == "episodes" else collector.collect(cfg.num_steps)
+    if hasattr(module, "update_from_rollout"):  # it estimates itself (an accelerator may fuse the two)
+        metrics = module.update_from_rollout(policy, optimizers, rollout, cfg, progress, gradient)
+    else:
+        batch = module.estimate(add_values(policy, rollout), cfg)
+        metrics = module.update(policy, optimizers, batch, cfg, progress, gradient)
+    metrics.update(collector.stats())
+    step0 = counters.steps
+    counters.steps += rollout.num_steps
+    counters.updates += 1
+    counters.train_seconds = time.perf_counter() - start
+    recorder.record(counters, step0, rollout.episodes, metrics)
+    return metrics
+
+
+def _stop_reason(cfg: Config, counters: Counters, avg100: float | None, target: float | None,
+                 stop_at_steps: int | None, signum: int | None) -> tuple[str, bool]:
+    """(why the run stops now, or "", whether it reached its target)."""
+    if target is not None and avg100 is not None and avg100 >= target:
+        return f"reached a 100-episode average of {avg100:.1f} >= {target:g}", True
+    if counters.steps >= cfg.total_steps:
+        return f"step budget {cfg.total_steps:,} reached", False
+    if cfg.total_episodes and counters.episodes >= cfg.total_episodes:
+        return f"episode budget {cfg.total_episodes:,} reached", False
+    if stop_at_steps is not None and counters.steps >= stop_at_steps:
+        return f"paused at {counters.steps:,} steps", False
+    if signum is not None:
+        return f"stopped by {signal.Signals(signum).name}", False
+    return "", False
+
+
+def _diagnose(cfg: Config, policy: ActorCritic, run_dir: Path, counters: Counters) -> float:
+    """Gradient diagnostics into diagnostics.csv; returns the seconds it took."""
+    from ascent.diagnostics import diagnose, write_csv
+
+    began = time.perf_counter()
+    stats = diagnose(policy, cfg.env_id, batches=cfg.diagnose_batches, episodes=cfg.diagnose_episodes, gamma=cfg.gamma)
+    write_csv(run_dir / "diagnostics.csv", counters.steps, stats)
+    return time.perf_counter() - began
+
+
+def _draw_curves(run_dir: Path) -> None:
     try:
         from ascent.plots import save_curves
 
@@ -392,100 +336,3 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
         from ascent.diagnostics import plot_diagnostics
 
         plot_diagnostics(run_dir / "diagnostics.csv", run_dir / "diagnostics.png")
-    if stop_reason.startswith("stopped by"):
-        print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
-    return RunResult(run_dir, cfg, counters["steps"], counters["episodes"], counters["updates"],
-                     counters["train_seconds"], solved, stop_reason, all_returns)
-
-
-def _tensorboard(run_dir: Path) -> Any:
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        raise AscentError("--tensorboard needs TensorBoard: pip install 'ascent[tensorboard]'") from None
-    return SummaryWriter(str(run_dir / "tb"))
-
-
-def save_model(run_dir: Path, policy: ActorCritic, cfg: Config, env: Any, dev: torch.device) -> None:
-    meta = {
-        "algo": cfg.algo,
-        "env_id": cfg.env_id,
-        "obs_dim": env.obs_dim,
-        "action": env.action.to_dict(),
-        "image": env.image,
-        "flatten_obs": env.flatten_obs,
-        "config": to_dict(cfg),
-        "versions": _versions(dev),
-    }
-    save_tensors(run_dir / "model", policy.state_dict(), meta, "model")
-
-
-def _rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    np_state: Any = np.random.get_state()  # the legacy tuple
-    py_state = random.getstate()
-    tensors: dict[str, torch.Tensor] = {"rng.torch": torch.get_rng_state()}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        tensors["rng.cuda"] = torch.cuda.get_rng_state()
-    return tensors, {
-        "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
-        "python": [py_state[0], list(py_state[1]), py_state[2]],
-    }
-
-
-def _save_checkpoint(run_dir: Path, cfg: Config, policy: ActorCritic, optimizers: dict[str, Any],
-                     collector: Collector, env: Any, counters: dict[str, Any]) -> None:
-    tensors: dict[str, torch.Tensor] = {f"policy.{k}": v for k, v in policy.state_dict().items()}
-    opt_meta = {name: flatten_state(f"opt.{name}", opt.state_dict(), tensors) for name, opt in optimizers.items()}
-    rng_tensors, rng_meta = _rng_state()
-    tensors.update(rng_tensors)
-    if collector._obs is not None:
-        tensors["collector.obs"] = collector._obs
-    if collector.scaler is not None:
-        tensors.update({f"scaler.{k}": v for k, v in collector.scaler.norm.state_dict().items()})
-    ep_rows = counters["episodes"]
-    meta = {
-        "algo": cfg.algo,
-        "counters": dict(counters),
-        "rows": {"episodes": ep_rows, "updates": counters["updates"]},
-        "optimizers": opt_meta,
-        "rng": rng_meta,
-        "collector": collector.state(),
-        "env": None if cfg.backend == "ray" else env.get_state(),
-    }
-    save_tensors(run_dir / "checkpoint", tensors, meta, "checkpoint")
-
-
-def _restore(run_dir: Path, cfg: Config, policy: ActorCritic, optimizers: dict[str, Any], collector: Collector,
-             env: Any, counters: dict[str, Any], dev: torch.device) -> str:
-    tensors, meta = load_tensors(run_dir / "checkpoint", "checkpoint")
-    if meta.get("algo") != cfg.algo:
-        raise AscentError(f"checkpoint in {run_dir} is for {meta.get('algo')}, config for {cfg.algo}")
-    try:
-        policy.load_state_dict({k[len("policy."):]: v.to(dev) for k, v in tensors.items() if k.startswith("policy.")})
-        for name, opt in optimizers.items():
-            opt.load_state_dict(unflatten_state(meta["optimizers"][name], tensors))
-    except (RuntimeError, KeyError, ValueError) as e:
-        raise AscentError(f"checkpoint in {run_dir} does not fit this config ({str(e).splitlines()[0]})") from None
-    counters.update(meta["counters"])
-    truncate_csv(run_dir / "episodes.csv", meta["rows"]["episodes"])
-    truncate_csv(run_dir / "updates.csv", meta["rows"]["updates"])
-    torch.set_rng_state(tensors["rng.torch"])
-    if "rng.cuda" in tensors and torch.cuda.is_available():
-        torch.cuda.set_rng_state(tensors["rng.cuda"])
-    n = meta["rng"]["numpy"]
-    np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
-    p = meta["rng"]["python"]
-    random.setstate((p[0], tuple(p[1]), p[2]))
-    if collector.scaler is not None:
-        collector.scaler.norm.load_state_dict({k[len("scaler."):]: v for k, v in tensors.items() if k.startswith("scaler.")})
-    obs = tensors.get("collector.obs")
-    env_state = meta.get("env")
-    done_at = f"update {counters['updates']}, step {counters['steps']:,}"
-    if env_state is not None:
-        env.reset(seed=cfg.seed)
-        env.set_state(env_state)
-        collector.load(meta["collector"], obs.to(dev) if obs is not None else None)
-        return f"resumed {run_dir} at {done_at} with the exact environment state"
-    collector.load({**meta["collector"], "seed": cfg.seed + counters["updates"]}, None)
-    return (f"resumed {run_dir} at {done_at}; this env's state cannot be copied, "
-            "so collection starts fresh episodes (the episode in progress at the checkpoint is dropped)")

@@ -20,11 +20,11 @@ import gymnasium as gym
 import torch
 
 from ascent.algos import ALGORITHMS
+from ascent.build import build_policy
 from ascent.config import make_config
 from ascent.distributed.ray_collector import RayCollector, import_ray
 from ascent.envs import make_env
 from ascent.rollout import Collector, add_values
-from ascent.train import build_policy
 
 
 def main() -> None:

@@ -7,10 +7,10 @@ import torch
 from conftest import ascent_bin
 
 import ascent
+from ascent.build import build_policy
 from ascent.config import make_config
 from ascent.diagnostics import diagnose
 from ascent.envs import make_env
-from ascent.train import build_policy
 
 
 @pytest.fixture(scope="module")

@@ -5,11 +5,11 @@ import numpy as np
 import torch
 
 from ascent.algos import reinforce
+from ascent.build import build_policy
 from ascent.config import make_config
 from ascent.envs import make_env
 from ascent.envs.toy import exact_objective
 from ascent.rollout import Collector, add_values
-from ascent.train import build_policy
 
 H = 3  # the MDP's horizon: every episode has exactly H steps
 
@@ -55,8 +55,8 @@ def _estimates(cfg, env, policy, batches: int, fit: bool) -> torch.Tensor:
     out = []
     for _ in range(batches):
         batch = reinforce.estimate(add_values(policy, collector.collect_episodes()), cfg)
-        loss = reinforce.losses(policy, batch, cfg)["policy"]
-        grads = torch.autograd.grad(loss, params)
+        loss, _ = reinforce.loss(policy, batch, cfg)
+        grads = torch.autograd.grad(loss, params)  # the value term reaches no actor weight
         # The loss averages over K*H steps; -H * grad is the per-episode estimate of grad J.
         out.append(-H * torch.cat([g.reshape(-1) for g in grads]))
     return torch.stack(out).double()

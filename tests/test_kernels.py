@@ -1,5 +1,6 @@
-"""The compiled minibatch gradient equals autograd through the readable losses and networks, and
-everything it does not cover falls back to the tensor code."""
+"""The compiled library's inference-side kernels (the collector's sampler, the critic's forward, GAE)
+equal the tensor code, and the library is built and cached safely. The compiled loss gradients are
+held to autograd of the algorithms' loss() in test_accel.py."""
 
 from __future__ import annotations
 
@@ -9,11 +10,7 @@ import pytest
 import torch
 
 import ascent.kernels as kernels
-from ascent.algos import ppo
-from ascent.algos.common import Batch, adam
-from ascent.config import PPOConfig
 from ascent.distributions import ActionSpec, sample_categorical
-from ascent.losses import approx_kl, clipped_surrogate_loss, policy_gradient_loss, value_loss
 from ascent.policy import ActorCritic
 
 B = 96
@@ -31,125 +28,11 @@ def _data(policy: ActorCritic, n_actions: int, seed: int = 0) -> tuple[torch.Ten
     return obs, actions, old_log_probs, torch.randn(B, generator=g), torch.randn(B, generator=g), old_values
 
 
-def _reference(policy: ActorCritic, data: tuple[torch.Tensor, ...], ppo_clip: float | None, clip_vf: float,
-               vf_coef: float, ent_coef: float, normalize: bool) -> tuple[list[torch.Tensor], list[float]]:
-    obs, actions, old_log_probs, adv, returns, old_values = data
-    ref = copy.deepcopy(policy)
-    if normalize:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    log_probs, entropy, values = ref.evaluate_actions(obs, actions)
-    assert values is not None
-    if ppo_clip is None:
-        pg, kl, clipped = policy_gradient_loss(log_probs, adv), torch.tensor(0.0), torch.tensor(0.0)
-    else:
-        pg, ratio = clipped_surrogate_loss(log_probs, old_log_probs, adv, ppo_clip)
-        kl = approx_kl(log_probs - old_log_probs)
-        clipped = ((ratio - 1).abs() > ppo_clip).float().mean()
-    vf = value_loss(values, returns, old_values, clip_vf)
-    (pg + vf_coef * vf - ent_coef * entropy.mean()).backward()
-    pg, vf, entropy = pg.detach(), vf.detach(), entropy.detach()
-    grads = [p.grad for p in ref.stacked_parameters()]
-    assert all(g is not None for g in grads)
-    return grads, [float(pg.detach()), float(vf.detach()), float(entropy.mean().detach()), float(kl), float(clipped)]  # type: ignore[misc]
-
-
 def _randomise(policy: ActorCritic) -> None:
-    """Every weight and bias away from its initial value (zero biases, a tiny actor output layer),
-    as they are after some training: a term the kernel dropped would not vanish here."""
+    """Every weight and bias away from its initial value (zero biases, a tiny actor output layer)."""
     with torch.no_grad():
         for p in policy.parameters():
             p.add_(0.3 * torch.randn_like(p))
-
-
-CASES = [  # (hidden, activation, actions, ppo clip, value clip, vf_coef, ent_coef, normalise)
-    ((64, 64), "tanh", 2, 0.2, 0.0, 0.5, 0.0, True),
-    ((64, 64), "tanh", 3, 0.1, 0.3, 1.0, 0.01, True),
-    ((32,), "relu", 4, 0.2, 0.0, 0.5, 0.05, False),
-    ((16, 24, 8), "tanh", 2, None, 0.0, 0.25, 0.01, False),
-    ((64, 64), "relu", 2, None, 0.0, 0.5, 0.0, True),
-]
-
-
-@pytest.mark.parametrize(("hidden", "activation", "n", "clip", "clip_vf", "vf_coef", "ent_coef", "normalize"), CASES)
-def test_kernel_gradient_and_metrics_equal_autograd(hidden: tuple[int, ...], activation: str, n: int,
-                                                     clip: float | None, clip_vf: float, vf_coef: float,
-                                                     ent_coef: float, normalize: bool) -> None:
-    torch.manual_seed(1)
-    policy = ActorCritic(5, ActionSpec("discrete", n), hidden=hidden, activation=activation)
-    _randomise(policy)
-    data = _data(policy, n)
-    want, want_metrics = _reference(policy, data, clip, clip_vf, vf_coef, ent_coef, normalize)
-    opt = adam(policy.stacked_parameters(), lr=1e-3)
-    kernel = policy.step_kernel()
-    assert kernel is not None
-    opt.zero_grad()
-    metrics = kernel(*data, ppo_clip=clip, clip_vf=clip_vf, vf_coef=vf_coef, ent_coef=ent_coef,
-                     normalize_advantages=normalize)
-    for p, g in zip(policy.stacked_parameters(), want):
-        assert p.grad is not None
-        assert torch.allclose(p.grad, g, rtol=1e-4, atol=1e-6 * float(g.abs().max())), p.shape
-    assert metrics.tolist() == pytest.approx(want_metrics, rel=1e-5, abs=1e-6)
-
-
-def test_kernel_accumulates_into_existing_gradients() -> None:
-    torch.manual_seed(2)
-    policy = ActorCritic(4, ActionSpec("discrete", 2))
-    opt = adam(policy.stacked_parameters(), lr=1e-3)
-    kernel = policy.step_kernel()
-    assert kernel is not None
-    data = _data(policy, 2)
-    opt.zero_grad()
-    kernel(*data, ppo_clip=0.2)
-    once = [p.grad.clone() for p in policy.stacked_parameters()]  # type: ignore[union-attr]
-    kernel(*data, ppo_clip=0.2)
-    for p, g in zip(policy.stacked_parameters(), once):
-        assert torch.allclose(p.grad, 2 * g)  # type: ignore[arg-type]
-
-
-def test_kernel_refuses_an_action_out_of_range() -> None:
-    policy = ActorCritic(4, ActionSpec("discrete", 2))
-    adam(policy.stacked_parameters(), lr=1e-3)
-    kernel = policy.step_kernel()
-    assert kernel is not None
-    obs, actions, *rest = _data(policy, 2)
-    actions[7] = 2
-    with pytest.raises(ValueError, match=r"outside \[0, 2\)"):
-        kernel(obs, actions, *rest, ppo_clip=0.2)
-
-
-def test_what_the_kernel_does_not_cover_takes_the_tensor_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    box = ActorCritic(4, ActionSpec("box", shape=(1,), low=[-1.0], high=[1.0]))
-    adam(box.stacked_parameters(), lr=1e-3)
-    assert box.step_kernel() is None  # a Gaussian head
-    unstacked = ActorCritic(4, ActionSpec("discrete", 2))
-    torch.optim.Adam(unstacked.parameters())
-    assert unstacked.step_kernel() is None  # not in a flat buffer: no stacked network
-    elu = ActorCritic(4, ActionSpec("discrete", 2), activation="elu")
-    adam(elu.stacked_parameters(), lr=1e-3)
-    assert elu.step_kernel() is None
-    wide = ActorCritic(4, ActionSpec("discrete", 2)).double()
-    adam(wide.stacked_parameters(), lr=1e-3)
-    assert wide.step_kernel() is None  # float64
-    monkeypatch.setenv("ASCENT_KERNELS", "0")
-    policy = ActorCritic(4, ActionSpec("discrete", 2))
-    adam(policy.stacked_parameters(), lr=1e-3)
-    assert policy.step_kernel() is None
-
-
-def test_no_compiler_means_no_kernel_and_training_still_runs(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
-    monkeypatch.setattr(kernels, "_loaded", None)
-    monkeypatch.setattr(kernels, "_failed", False)
-    monkeypatch.setenv("ASCENT_KERNEL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
-    assert kernels.load() is None
-    assert not list((tmp_path / "cache").glob("*"))  # no half-written library left behind
-    policy = ActorCritic(4, ActionSpec("discrete", 2))
-    cfg = PPOConfig(env_id="CartPole-v1", epochs=1)
-    opts = ppo.make_optimizers(policy, cfg)
-    assert policy.step_kernel() is None
-    obs, actions, log_probs, adv, returns, values = _data(policy, 2)
-    metrics = ppo.update(policy, opts, Batch(obs, actions, log_probs, adv, returns, values), cfg, progress=0.0)
-    assert metrics["train/minibatch_steps"] == -(-B // cfg.minibatch_size)  # every minibatch stepped
 
 
 def test_compiled_library_is_cached(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
@@ -284,75 +167,3 @@ def test_compiled_gae_equals_the_numpy_reference_to_the_bit() -> None:
     assert kernels.gae(*args, 0.99, 0.95) is None  # float64: the NumPy reference's job
     strided = torch.randn(2, 4).t()
     assert kernels.gae(strided, strided, strided, args[3], args[4], 0.99, 0.95) is None
-
-
-A2C_CASES = [  # (hidden, activation, actions, T, N, gamma, lam, vf_coef, ent_coef, normalise)
-    ((64, 64), "tanh", 2, 5, 8, 0.99, 1.0, 0.5, 0.0, False),
-    ((32,), "relu", 3, 7, 3, 0.98, 0.9, 0.25, 0.01, True),
-    ((16, 24, 8), "tanh", 4, 1, 1, 0.9, 0.0, 1.0, 0.05, False),
-]
-
-
-@pytest.mark.parametrize(("hidden", "activation", "n", "T", "N", "gamma", "lam", "vf_coef", "ent_coef", "normalize"),
-                         A2C_CASES)
-def test_a2c_estimate_and_step_equals_critic_gae_and_autograd(hidden: tuple[int, ...], activation: str, n: int, T: int,
-                                                             N: int, gamma: float, lam: float, vf_coef: float,
-                                                             ent_coef: float, normalize: bool) -> None:
-    """The fused A2C call against the pipeline it replaces, built from independent pieces: V(s)
-    from the critic network, GAE from the NumPy reference, the losses by autograd."""
-    from ascent.returns import gae as reference_gae
-
-    torch.manual_seed(3)
-    policy = ActorCritic(5, ActionSpec("discrete", n), hidden=hidden, activation=activation)
-    _randomise(policy)
-    g = torch.Generator().manual_seed(4)
-    obs = torch.randn(T, N, 5, generator=g)
-    next_obs = torch.cat([obs[1:], torch.randn(1, N, 5, generator=g)])
-    terminated = torch.rand(T, N, generator=g) < 0.2
-    truncated = (torch.rand(T, N, generator=g) < 0.15) & ~terminated
-    dones = terminated | truncated
-    next_obs[dones] = torch.randn(int(dones.sum()), 5, generator=g)  # an ending step's true final observation
-    if T * N == 1:
-        dones[0, 0] = terminated[0, 0] = True  # the one-step case still has one episode end
-        next_obs[0, 0] = torch.randn(5, generator=g)
-    actions = torch.randint(0, n, (T, N), generator=g)
-    rewards = torch.randn(T, N, generator=g)
-
-    ref = copy.deepcopy(policy)
-    with torch.no_grad():
-        values = ref.critic(obs).squeeze(-1)  # type: ignore[misc]
-        next_values = ref.critic(next_obs).squeeze(-1)  # type: ignore[misc]
-    adv = reference_gae(rewards, values, next_values, terminated, dones, gamma, lam)
-    returns = adv + values
-    flat_adv = adv.reshape(-1)
-    if normalize:
-        flat_adv = (flat_adv - flat_adv.mean()) / (flat_adv.std() + 1e-8) if T * N > 1 else flat_adv - flat_adv.mean()
-    log_probs, entropy, v = ref.evaluate_actions(obs.reshape(-1, 5), actions.reshape(-1))
-    assert v is not None
-    pg = policy_gradient_loss(log_probs, flat_adv)
-    vf = value_loss(v, returns.reshape(-1))
-    (pg + vf_coef * vf - ent_coef * entropy.mean()).backward()
-    err = (returns - values).reshape(-1).double()
-    explained = 1 - err.var(unbiased=False) / returns.reshape(-1).double().var(unbiased=False)
-
-    opt = adam(policy.stacked_parameters(), lr=1e-3)
-    kernel = policy.step_kernel()
-    assert kernel is not None
-    opt.zero_grad()
-    rows = torch.cat([obs.reshape(-1, 5), next_obs[-1], next_obs[dones]])
-    metrics, got_values, got_adv, got_returns = kernel.estimate_and_step(
-        rows, actions, rewards, terminated, dones, gamma=gamma, lam=lam, vf_coef=vf_coef, ent_coef=ent_coef,
-        normalize_advantages=normalize)
-    assert torch.allclose(got_values, values.reshape(-1), atol=1e-5)
-    assert torch.allclose(got_adv, adv.reshape(-1), atol=1e-4)
-    assert torch.allclose(got_returns, returns.reshape(-1), atol=1e-4)
-    for p, want in zip(policy.stacked_parameters(), [p.grad for p in ref.stacked_parameters()]):
-        assert p.grad is not None and want is not None
-        assert torch.allclose(p.grad, want, rtol=1e-4, atol=1e-5 * float(want.abs().max())), p.shape
-    want_metrics = [float(pg.detach()), float(vf.detach()), float(entropy.mean().detach()), 0.0, 0.0]
-    assert metrics[:5].tolist() == pytest.approx(want_metrics, rel=1e-4, abs=1e-5)
-    if T * N > 1:
-        assert float(metrics[5]) == pytest.approx(float(explained), rel=1e-4, abs=1e-5)
-    with pytest.raises(ValueError, match="bootstrap rows"):
-        kernel.estimate_and_step(rows[:-1] if int(dones.sum()) else torch.cat([rows, rows[:1]]), actions, rewards,
-                                 terminated, dones, gamma=gamma, lam=lam)

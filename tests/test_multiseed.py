@@ -8,10 +8,10 @@ import torch
 from conftest import ascent_bin
 
 import ascent
+from ascent.build import build_policy
 from ascent.config import make_config
 from ascent.envs import make_env
 from ascent.multiseed import BatchedActorCritic, _losses, train_seeds
-from ascent.train import build_policy
 
 
 def _singles(cfg, seeds, env):

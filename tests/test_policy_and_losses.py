@@ -1,5 +1,6 @@
 """Policy heads, the fast sampler, and the losses' gradients."""
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -33,7 +34,8 @@ def test_policy_loss_sends_no_gradient_to_the_critic():
     cfg = make_config("reinforce", "CartPole-v1", preset=None)
     batch = _batch(policy)
     assert batch.advantages.requires_grad  # an attached advantage, as in the seed's listing
-    loss = reinforce.losses(policy, batch, cfg)["policy"]
+    # the whole loss without its value term: what is left must not reach the critic
+    loss, _ = reinforce.loss(policy, batch, dataclasses.replace(cfg, vf_coef=0.0))
     loss.backward(retain_graph=True)
     assert all(p.grad is None or float(p.grad.abs().max()) == 0.0 for p in policy.critic_parameters())
     assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in policy.actor_parameters())

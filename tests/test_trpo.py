@@ -4,10 +4,10 @@ import torch
 
 from ascent.algos import ALGORITHMS
 from ascent.algos.trpo import conjugate_gradient
+from ascent.build import build_policy
 from ascent.config import make_config
 from ascent.envs import make_env
 from ascent.rollout import Collector, add_values
-from ascent.train import build_policy
 
 
 def test_conjugate_gradient_solves_spd_system():

@@ -8,80 +8,74 @@ from __future__ import annotations
 
 import torch
 
-from ascent.algos.common import Batch, adam, clip_and_step, explained_variance, gae_batch, rmsprop
+from ascent.accel import Gradient, parameter_order
+from ascent.algos.common import Batch, adam, clip_and_step, explained_variance, gae_batch, normalize, rmsprop
 from ascent.config import A2CConfig
-from ascent.losses import entropy_bonus_grad, policy_gradient_loss_grad, value_loss_grad
+from ascent.losses import policy_gradient_loss, value_loss
 from ascent.policy import ActorCritic
-from ascent.rollout import Rollout, value_observations
+from ascent.rollout import Rollout, add_values
 
 Config = A2CConfig
 
 
+def loss(policy: ActorCritic, batch: Batch, cfg: A2CConfig, progress: float = 0.0
+         ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """L = -E[log pi(a|s) A] + vf_coef * E[(V(s) - G)^2] - ent_coef * E[H], A standardised over the
+    batch if configured; the metrics are detached."""
+    advantages = normalize(batch.advantages) if cfg.normalize_advantages else batch.advantages
+    log_probs, entropy, values = policy.evaluate_actions(batch.obs, batch.actions)
+    assert values is not None, "A2C needs a critic"
+    policy_loss = policy_gradient_loss(log_probs, advantages)
+    value = value_loss(values, batch.returns)
+    total = policy_loss + cfg.vf_coef * value - cfg.ent_coef * entropy.mean()
+    with torch.no_grad():
+        metrics = {"loss/policy": policy_loss.detach(), "loss/value": value.detach(), "policy/entropy": entropy.mean()}
+    return total, metrics
+
+
 def make_optimizers(policy: ActorCritic, cfg: A2CConfig) -> dict[str, torch.optim.Optimizer]:
     if cfg.optimizer == "rmsprop":
-        return {"all": rmsprop(policy.stacked_parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)}
-    return {"all": adam(policy.stacked_parameters(), lr=cfg.lr, eps=1e-5)}
+        return {"all": rmsprop(parameter_order(policy), lr=cfg.lr, alpha=0.99, eps=1e-5)}
+    return {"all": adam(parameter_order(policy), lr=cfg.lr, eps=1e-5)}
 
 
 def estimate(rollout: Rollout, cfg: A2CConfig) -> Batch:
-    return gae_batch(rollout, cfg.gamma, cfg.gae_lambda, cfg.normalize_advantages)
+    # advantages are standardised (if configured) in loss(), over the one batch
+    return gae_batch(rollout, cfg.gamma, cfg.gae_lambda, normalize_advantages=False)
 
 
 def update_from_rollout(
-    policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], rollout: Rollout, cfg: A2CConfig, progress: float
-) -> dict[str, float] | None:
-    """``estimate`` and ``update`` in one compiled call (``ActorCriticStepKernel.estimate_and_step``):
-    the kernel's forward pass gives V(s) for GAE as well as for the losses, so the critic runs
-    once per rollout instead of twice, and no batch is built. None where the kernel does not
-    cover this policy or rollout; the loop then takes ``add_values``, ``estimate`` and ``update``.
-    """
-    kernel = policy.step_kernel()
-    if kernel is None or not rollout.complete:
-        return None
+    policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], rollout: Rollout, cfg: A2CConfig,
+    progress: float, gradient: Gradient | None = None,
+) -> dict[str, float]:
+    """``estimate`` then one step on ``loss``; an accelerator may do both in one call."""
+    gradient = gradient or Gradient(loss, policy, cfg)
+
+    def reference() -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+        batch = estimate(add_values(policy, rollout), cfg)
+        return gradient.autograd(batch, progress), batch.values, batch.returns
+
     opt = optimizers["all"]
     opt.zero_grad(set_to_none=True)
-    obs, dones = value_observations(rollout)  # the rows in the order the kernel reads them
-    metrics, _, _, _ = kernel.estimate_and_step(
-        obs, rollout.actions, rollout.rewards, rollout.terminated, dones, gamma=cfg.gamma, lam=cfg.gae_lambda,
-        vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef, normalize_advantages=cfg.normalize_advantages)
-    grad_norm = clip_and_step(opt, cfg.max_grad_norm)
-    pg, vf, entropy, _, _, explained = metrics.tolist()
-    return {
-        "loss/total": pg + cfg.vf_coef * vf - cfg.ent_coef * entropy,
-        "loss/policy": pg,
-        "loss/value": vf,
-        "policy/entropy": entropy,
-        "value/explained_variance": explained,
-        "grad/norm": float(grad_norm),
-    }
+    metrics, values, returns = gradient.from_rollout(rollout, progress, reference)
+    return _step(opt, cfg, metrics, values, returns)
 
 
 def update(
-    policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: A2CConfig, progress: float
+    policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: A2CConfig, progress: float,
+    gradient: Gradient | None = None,
 ) -> dict[str, float]:
+    """One step on ``loss`` over an estimated batch."""
+    gradient = gradient or Gradient(loss, policy, cfg)
     opt = optimizers["all"]
     opt.zero_grad(set_to_none=True)
-    kernel = policy.step_kernel()  # the compiled minibatch gradient, where it covers this policy
-    if kernel is not None:
-        # advantages were standardised over the batch (if configured) by estimate()
-        pg, vf, entropy = kernel(batch.obs, batch.actions, batch.log_probs, batch.advantages, batch.returns,
-                                 batch.values, ppo_clip=None, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)[:3]
-    else:
-        # the losses and their derivatives in closed form; autograd runs only through the networks
-        log_probs, entropies, values, backward = policy.evaluate_actions_vjp(batch.obs, batch.actions)
-        assert values is not None
-        with torch.no_grad():
-            pg, g_log_probs = policy_gradient_loss_grad(log_probs, batch.advantages)
-            vf, g_values = value_loss_grad(values, batch.returns)
-            entropy = entropies.mean()
-        backward(g_log_probs, entropy_bonus_grad(entropies, cfg.ent_coef), cfg.vf_coef * g_values)
-    grad_ = float(clip_and_step(opt, cfg.max_grad_norm))
-    pg_, vf_, ent_ = torch.stack([pg, vf, entropy]).tolist()  # one read
-    return {
-        "loss/total": pg_ + cfg.vf_coef * vf_ - cfg.ent_coef * ent_,
-        "loss/policy": pg_,
-        "loss/value": vf_,
-        "policy/entropy": ent_,
-        "value/explained_variance": explained_variance(batch.values, batch.returns),
-        "grad/norm": grad_,
-    }
+    return _step(opt, cfg, gradient(batch, progress), batch.values, batch.returns)
+
+
+def _step(opt: torch.optim.Optimizer, cfg: A2CConfig, metrics: dict[str, torch.Tensor], values: torch.Tensor,
+          returns: torch.Tensor) -> dict[str, float]:
+    grad_norm = float(clip_and_step(opt, cfg.max_grad_norm))
+    out = dict(zip(metrics, torch.stack(list(metrics.values())).tolist()))  # one read
+    out["value/explained_variance"] = explained_variance(values, returns)
+    out["grad/norm"] = grad_norm
+    return out

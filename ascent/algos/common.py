@@ -8,9 +8,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from ascent.kernels import gae as compiled_gae
+from ascent.accel import gae
 from ascent.optim import FlatAdam, FlatRMSprop, clip_and_step, clip_grads, flat_optimizer_supported
-from ascent.returns import gae
 from ascent.rollout import Rollout
 
 __all__ = ["Batch", "make_batch", "gae_batch", "normalize", "explained_variance", "clip_grads", "clip_and_step",
@@ -55,11 +54,7 @@ def make_batch(rollout: Rollout, advantages: torch.Tensor, returns: torch.Tensor
 def gae_estimate(rollout: Rollout, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Advantages and value targets (advantage + value) for a fixed-length rollout."""
     assert rollout.values is not None and rollout.next_values is not None
-    args = (rollout.rewards, rollout.values, rollout.next_values, rollout.terminated, rollout.dones, gamma, lam)
-    # the compiled pass (equal to the bit) where it applies: NumPy's loop costs ~T ops of dispatch
-    adv = compiled_gae(*args)
-    if adv is None:
-        adv = gae(*args)
+    adv = gae(rollout.rewards, rollout.values, rollout.next_values, rollout.terminated, rollout.dones, gamma, lam)
     return adv, adv + rollout.values
 
 

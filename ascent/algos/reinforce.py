@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from ascent.accel import Gradient
 from ascent.algos.common import Batch, adam, clip_and_step, make_batch, normalize
 from ascent.config import ReinforceConfig
 from ascent.losses import policy_gradient_loss, value_loss
@@ -38,17 +39,21 @@ def estimate(rollout: Rollout, cfg: ReinforceConfig) -> Batch:
     return batch
 
 
-def losses(policy: ActorCritic, batch: Batch, cfg: ReinforceConfig) -> dict[str, torch.Tensor]:
+def loss(policy: ActorCritic, batch: Batch, cfg: ReinforceConfig, progress: float = 0.0
+         ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """L = -E[log pi(a_t|s_t) (G_t - b(s_t))] - ent_coef * E[H] (+ vf_coef * E[(V(s_t) - G_t)^2] with
+    the value baseline); the advantage G_t - b(s_t) is a fixed weight, so the policy term never
+    trains the critic. The metrics are detached."""
     log_probs, entropy, values = policy.evaluate_actions(batch.obs, batch.actions)
-    out = {
-        "policy": policy_gradient_loss(log_probs, batch.advantages),
-        "entropy": entropy.mean(),
-    }
-    out["total"] = out["policy"] - cfg.ent_coef * out["entropy"]
+    policy_loss = policy_gradient_loss(log_probs, batch.advantages)
+    total = policy_loss - cfg.ent_coef * entropy.mean()
+    metrics = {"loss/policy": policy_loss.detach(), "policy/entropy": entropy.mean().detach()}
     if values is not None:
-        out["value"] = value_loss(values, batch.returns)
-        out["total"] = out["total"] + cfg.vf_coef * out["value"]
-    return out
+        value = value_loss(values, batch.returns)
+        total = total + cfg.vf_coef * value
+        metrics["loss/value"] = value.detach()
+    metrics["loss/total"] = total.detach()
+    return total, metrics
 
 
 def update(
@@ -57,18 +62,14 @@ def update(
     batch: Batch,
     cfg: ReinforceConfig,
     progress: float,
+    gradient: Gradient | None = None,
 ) -> dict[str, float]:
+    """One gradient step on ``loss`` over the batch of complete episodes."""
+    gradient = gradient or Gradient(loss, policy, cfg)
     opt = optimizers["all"]
-    loss = losses(policy, batch, cfg)
     opt.zero_grad(set_to_none=True)
-    loss["total"].backward()
+    metrics = gradient(batch, progress)
     grad_norm = float(clip_and_step(opt, cfg.max_grad_norm))
-    metrics = {
-        "loss/total": loss["total"].item(),
-        "loss/policy": loss["policy"].item(),
-        "policy/entropy": loss["entropy"].item(),
-        "grad/norm": grad_norm,
-    }
-    if "value" in loss:
-        metrics["loss/value"] = loss["value"].item()
-    return metrics
+    out = dict(zip(metrics, torch.stack(list(metrics.values())).tolist()))
+    out["grad/norm"] = grad_norm
+    return out

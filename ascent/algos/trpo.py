@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from torch.distributions import kl_divergence
+from torch.distributions import Distribution, kl_divergence
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 from ascent.algos.common import Batch, adam, explained_variance, gae_batch, minibatches
@@ -66,38 +66,40 @@ def estimate(rollout: Rollout, cfg: TRPOConfig) -> Batch:
     return gae_batch(rollout, cfg.gamma, cfg.gae_lambda, cfg.normalize_advantages)
 
 
+def loss(policy: ActorCritic, batch: Batch, old_dist: Distribution) -> tuple[torch.Tensor, torch.Tensor]:
+    """TRPO's problem: minimise L = -E[pi(a|s) / pi_old(a|s) A] subject to E[KL(pi_old || pi)] <= max_kl.
+    Returns (L, the mean KL), both differentiable in the actor's parameters."""
+    dist = policy.dist(batch.obs)
+    ratio = torch.exp(dist.log_prob(batch.actions) - batch.log_probs)
+    return -(ratio * batch.advantages).mean(), kl_divergence(old_dist, dist).mean()
+
+
 def update(
-    policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: TRPOConfig, progress: float
+    policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: TRPOConfig, progress: float,
+    gradient: object | None = None,
 ) -> dict[str, float]:
+    """One natural-gradient step on ``loss`` within the trust region, then the critic's epochs."""
     params = policy.actor_parameters()
     with torch.no_grad():
         old_dist = policy.dist(batch.obs)
-
-    def surrogate() -> torch.Tensor:
-        ratio = torch.exp(policy.dist(batch.obs).log_prob(batch.actions) - batch.log_probs)
-        return (ratio * batch.advantages).mean()
-
-    def mean_kl() -> torch.Tensor:
-        return kl_divergence(old_dist, policy.dist(batch.obs)).mean()
-
-    surr = surrogate()
-    g = parameters_to_vector(torch.autograd.grad(surr, params))
-
-    fisher_vector = fisher_vector_product(mean_kl(), params, cfg.cg_damping)
+    surrogate_loss, mean_kl = loss(policy, batch, old_dist)
+    g = parameters_to_vector(torch.autograd.grad(-surrogate_loss, params, retain_graph=True))
+    fisher_vector = fisher_vector_product(mean_kl, params, cfg.cg_damping)
     direction = conjugate_gradient(fisher_vector, g, cfg.cg_iters)
     quad = direction @ fisher_vector(direction)
     step_size = torch.sqrt(2.0 * cfg.max_kl / quad.clamp_min(1e-12))
     full_step = step_size * direction
     old_params = parameters_to_vector(params).detach().clone()
-    old_surr = surr.item()
+    old_surr = -surrogate_loss.item()
 
     accepted, kl_after, improvement, fraction = False, 0.0, 0.0, 1.0
     with torch.no_grad():
         for i in range(cfg.line_search_steps):
             fraction = cfg.line_search_shrink**i
             vector_to_parameters(old_params + fraction * full_step, params)
-            kl_after = float(mean_kl())
-            improvement = float(surrogate()) - old_surr
+            new_loss, new_kl = loss(policy, batch, old_dist)
+            kl_after = float(new_kl)
+            improvement = -float(new_loss) - old_surr
             if kl_after <= cfg.max_kl and improvement > 0:
                 accepted = True
                 break

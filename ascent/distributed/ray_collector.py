@@ -23,6 +23,7 @@ import torch
 
 from ascent.errors import AscentError
 from ascent.rollout import Rollout
+from ascent.seeds import derive_seed
 
 __all__ = ["RayCollector", "import_ray"]
 
@@ -42,10 +43,10 @@ class _Worker:
 
     def __init__(self, cfg_values: dict, algo: str, num_envs: int, seed: int) -> None:
         torch.set_num_threads(1)
+        from ascent.build import build_policy
         from ascent.config import make_config
         from ascent.envs import make_env
         from ascent.rollout import Collector
-        from ascent.train import build_policy
 
         # The full run's config (its num_envs included, so it validates); this worker steps its share.
         cfg = make_config(algo, cfg_values["env_id"], {k: v for k, v in cfg_values.items()
@@ -89,7 +90,7 @@ class RayCollector:
         values = to_dict(cfg)
         actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(_Worker)
         per = cfg.num_envs // workers
-        self.workers = [actor.remote(values, cfg.algo, per, cfg.seed * 1000 + i) for i in range(workers)]
+        self.workers = [actor.remote(values, cfg.algo, per, derive_seed(cfg.seed, "ray worker", i)) for i in range(workers)]
         self.policy = policy
         self.log = log or (lambda msg: print(msg, file=sys.stderr))
         self.restarts = 0
@@ -149,11 +150,12 @@ class RayCollector:
         return {"ray/worker_restarts": float(self.restarts), "ray/collect_seconds_max": max(self.last_seconds),
                 "ray/broadcast_seconds": self.broadcast_seconds}
 
-    def state(self) -> dict[str, Any]:
-        return {"tracker": {"returns": [], "lengths": []}, "seed": self._seed}
+    def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+        """The workers' envs cannot be copied: a resume starts fresh episodes from the seed."""
+        return {"tracker": {"returns": [], "lengths": []}, "seed": self._seed}, {}
 
-    def load(self, state: dict[str, Any], obs: Any) -> None:
-        self._seed = state.get("seed")
+    def load(self, meta: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
+        self._seed = meta.get("seed")
 
     def close(self) -> None:
         for w in self.workers:

@@ -1,0 +1,58 @@
+"""What a run is built from: its device, its policy for a config, and the versions it records.
+Below the loop, so the loop, the batched seeds and the Ray workers share it."""
+
+from __future__ import annotations
+
+import platform
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import ascent
+from ascent.config import Config
+from ascent.errors import AscentError
+from ascent.policy import ActorCritic
+
+__all__ = ["resolve_device", "check_observations", "build_policy", "versions"]
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise AscentError(f"device {name!r} requested but CUDA is not available here; use --device cpu")
+    return torch.device(name)
+
+
+def check_observations(cfg: Config, image: dict | None) -> None:
+    if image is not None and cfg.normalize_obs:
+        raise AscentError(f"{cfg.env_id} has image observations, which are scaled by 1/255; "
+                          "set normalize_obs=false")
+
+
+def build_policy(cfg: Config, obs_dim: int, action: Any, image: dict | None = None) -> ActorCritic:
+    critic = getattr(cfg, "baseline", "value") != "none"
+    check_observations(cfg, image)
+    return ActorCritic(
+        obs_dim,
+        action,
+        hidden=cfg.hidden_sizes,
+        activation=cfg.activation,
+        critic=critic,
+        log_std_init=cfg.log_std_init,
+        normalize_obs=cfg.normalize_obs,
+        image=image,
+    )
+
+
+def versions(device: torch.device) -> dict[str, str]:
+    return {
+        "ascent": ascent.__version__,
+        "torch": torch.__version__,
+        "gymnasium": gym.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "device": str(device) if device.type == "cpu" else f"{device} ({torch.cuda.get_device_name(device)})",
+    }

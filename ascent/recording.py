@@ -1,0 +1,90 @@
+"""Everything a run records, behind one object: episodes.csv, updates.csv, the progress line and,
+optionally, TensorBoard. The loop hands it finished episodes and each update's metrics."""
+
+from __future__ import annotations
+
+import collections
+import math
+from pathlib import Path
+from typing import Any
+
+from ascent.checkpoint import Counters
+from ascent.errors import AscentError
+from ascent.logging import CsvLog, Progress, read_csv
+
+__all__ = ["Recorder"]
+
+EPISODE_COLUMNS = ["step", "episode", "return", "length", "time"]
+
+
+class Recorder:
+    """The run's records; ``avg100`` is the mean of the last 100 episode returns (None before 100)."""
+
+    def __init__(self, run_dir: Path, cfg: Any, show_progress: bool, log_every: int, resuming: bool) -> None:
+        self.cfg, self.log_every = cfg, log_every
+        self.recent: collections.deque[float] = collections.deque(maxlen=100)
+        self.returns: list[float] = []
+        if resuming:
+            self.returns = list(read_csv(run_dir / "episodes.csv").get("return", []))
+            self.recent.extend(self.returns[-100:])
+        self.avg100: float | None = self._average()
+        self.episodes = CsvLog(run_dir / "episodes.csv", EPISODE_COLUMNS)
+        self.updates = CsvLog(run_dir / "updates.csv")
+        self.bar = Progress(enabled=show_progress)
+        self.tb = _tensorboard(run_dir) if cfg.tensorboard else None
+
+    def _average(self) -> float | None:
+        return math.fsum(self.recent) / 100 if len(self.recent) == 100 else None
+
+    def record(self, counters: Counters, step0: int, finished: list[tuple[float, int]],
+               metrics: dict[str, float]) -> None:
+        """One update: the episodes that ended in its rollout (return, length) and its metrics."""
+        rows = []
+        for ret, length in finished:
+            counters.episodes += 1
+            self.recent.append(ret)
+            self.returns.append(ret)
+            rows.append({"step": step0 + length, "episode": counters.episodes, "return": ret, "length": length,
+                         "time": round(counters.train_seconds, 4)})
+        self.episodes.write(rows)
+        if rows:  # the average moves only when an episode ends
+            self.avg100 = self._average()
+        sps = counters.steps / max(counters.train_seconds, 1e-9)
+        if counters.updates % self.log_every == 0:
+            self.updates.write([{"update": counters.updates, "step": counters.steps, "episode": counters.episodes,
+                                 "time": round(counters.train_seconds, 4), "train/steps_per_second": round(sps, 1),
+                                 "rollout/avg100": self.avg100 if self.avg100 is not None else float("nan"),
+                                 **metrics}])
+        self.bar.update(counters.steps, self.cfg.total_steps, counters.episodes, self.avg100, sps,
+                        total_episodes=self.cfg.total_episodes)
+        if self.tb is not None:
+            for row in rows:
+                self.tb.add_scalar("episode/return", row["return"], row["step"])
+                self.tb.add_scalar("episode/length", row["length"], row["step"])
+            for key, value in {**metrics, "train/steps_per_second": sps}.items():
+                self.tb.add_scalar(key, value, counters.steps)
+
+    def sync(self) -> None:
+        """Flush both CSVs to disk (before a checkpoint names their row counts)."""
+        self.episodes.sync()
+        self.updates.sync()
+
+    def close(self, counters: Counters) -> None:
+        recent = math.fsum(self.recent) / len(self.recent) if self.recent else None
+        self.bar.update(counters.steps, self.cfg.total_steps, counters.episodes, recent,
+                        counters.steps / max(counters.train_seconds, 1e-9), force=True,
+                        total_episodes=self.cfg.total_episodes)
+        self.bar.close()
+        if self.tb is not None:
+            self.tb.close()
+        self.sync()
+        self.episodes.close()
+        self.updates.close()
+
+
+def _tensorboard(run_dir: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise AscentError("--tensorboard needs TensorBoard: pip install 'ascent[tensorboard]'") from None
+    return SummaryWriter(str(run_dir / "tb"))

@@ -1,0 +1,309 @@
+"""Every registered accelerator is held to autograd of its algorithm's ``loss()``: over randomised
+parameters and configs it gives the same gradient and metrics (the differential test); it steps
+aside for what it does not declare; and its self-check drops it when ``loss()`` changes under it."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import random
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+import torch
+
+import ascent.kernels as kernels
+from ascent import accel
+from ascent.accel import Gradient, parameter_order, registered, select
+from ascent.algos import ALGORITHMS, a2c, ppo
+from ascent.algos.common import Batch, adam
+from ascent.config import A2CConfig, PPOConfig, make_config
+from ascent.distributions import ActionSpec
+from ascent.policy import ActorCritic
+from ascent.returns import gae as reference_gae
+from ascent.rollout import Rollout, add_values
+from ascent.train import train
+
+B = 96
+GRAD_RTOL = 1e-4  # per tensor, relative to its largest entry: float32 reassociation is ~1e-6
+METRIC_RTOL = 1e-4
+
+
+def _randomised_policy(rng: random.Random, obs_dim: int, n_actions: int) -> ActorCritic:
+    depth = rng.randint(1, 3)
+    hidden = tuple(rng.choice([8, 16, 33, 64]) for _ in range(depth))
+    policy = ActorCritic(obs_dim, ActionSpec("discrete", n_actions), hidden=hidden,
+                         activation=rng.choice(["tanh", "relu"]))
+    # every weight and bias away from its initial value (zero biases, a tiny output layer), as after
+    # some training: a term an accelerator dropped would not vanish here
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return policy
+
+
+def _randomised_config(rng: random.Random, algo: str) -> Any:
+    common = {"vf_coef": rng.choice([0.0, 0.25, 0.5, 1.0]), "ent_coef": rng.choice([0.0, 0.01, 0.05]),
+              "normalize_advantages": rng.random() < 0.5}
+    if algo == "ppo":
+        return PPOConfig(clip_range=rng.uniform(0.05, 0.3), clip_range_vf=rng.choice([0.0, 0.1, 0.5]),
+                         anneal_clip=rng.random() < 0.3, **common)
+    return A2CConfig(**common)
+
+
+def _batch(policy: ActorCritic, n_actions: int, g: torch.Generator) -> Batch:
+    obs = torch.randn(B, policy.obs_dim, generator=g)
+    actions = torch.randint(0, n_actions, (B,), generator=g)
+    with torch.no_grad():
+        log_probs, _, values = policy.evaluate_actions(obs, actions)
+    assert values is not None
+    old_log_probs = log_probs + 0.3 * torch.randn(B, generator=g)  # ratios leave the clip range
+    old_values = values + 0.2 * torch.randn(B, generator=g)
+    return Batch(obs, actions, old_log_probs, torch.randn(B, generator=g), torch.randn(B, generator=g), old_values)
+
+
+def _autograd(policy: ActorCritic, algo: str, batch: Batch, cfg: Any, progress: float
+              ) -> tuple[list[torch.Tensor], dict[str, float]]:
+    ref = copy.deepcopy(policy)
+    loss, metrics = ALGORITHMS[algo].loss(ref, batch, cfg, progress)
+    loss.backward()
+    return [p.grad for p in parameter_order(ref)], {k: float(v) for k, v in metrics.items()}  # type: ignore[misc]
+
+
+def _assert_close(got: list[torch.Tensor | None], want: list[torch.Tensor]) -> None:
+    for g, w in zip(got, want):
+        assert g is not None and w is not None
+        assert torch.allclose(g, w, rtol=GRAD_RTOL, atol=GRAD_RTOL * float(w.abs().max()) + 1e-8), w.shape
+
+
+ACCELERATED = [acc for acc in registered()]
+
+
+def test_the_compiled_steps_are_registered() -> None:
+    if kernels.load() is None:
+        pytest.skip("no C compiler here: nothing is registered that can run")
+    assert {acc.algo for acc in ACCELERATED} >= {"ppo", "a2c"}
+
+
+@pytest.mark.parametrize("acc", ACCELERATED, ids=lambda a: a.name)
+@pytest.mark.parametrize("case", range(12))
+def test_every_accelerator_equals_autograd_of_its_loss(acc: Any, case: int) -> None:
+    """The differential test: randomised heads' sizes, activations, depths, clip, value-clip,
+    entropy and value coefficients, advantage normalisation and clip annealing."""
+    rng = random.Random(1000 * case + 7)
+    torch.manual_seed(case)
+    n_actions = rng.randint(2, 5)
+    policy = _randomised_policy(rng, obs_dim=rng.randint(1, 9), n_actions=n_actions)
+    cfg = _randomised_config(rng, acc.algo)
+    progress = rng.random()
+    batch = _batch(policy, n_actions, torch.Generator().manual_seed(case))
+    want, want_metrics = _autograd(policy, acc.algo, batch, cfg, progress)
+    opt = adam(parameter_order(policy), lr=1e-3)
+    if acc.supports(policy, cfg) is not None:
+        pytest.skip(f"{acc.name}: {acc.supports(policy, cfg)}")
+    opt.zero_grad()
+    metrics = acc.gradient(policy, batch, cfg, progress)
+    assert metrics is not None
+    _assert_close([p.grad for p in parameter_order(policy)], want)
+    assert set(metrics) == set(want_metrics)
+    for key, w in want_metrics.items():
+        assert float(metrics[key]) == pytest.approx(w, rel=METRIC_RTOL, abs=1e-6), key
+
+
+def _rollout(T: int, N: int, obs_dim: int, n_actions: int, g: torch.Generator) -> Rollout:
+    obs = torch.randn(T, N, obs_dim, generator=g)
+    next_obs = torch.randn(T, N, obs_dim, generator=g)
+    next_obs[:-1] = obs[1:]
+    terminated = torch.rand(T, N, generator=g) < 0.15
+    truncated = (torch.rand(T, N, generator=g) < 0.1) & ~terminated
+    return Rollout(obs=obs, actions=torch.randint(0, n_actions, (T, N), generator=g),
+                   log_probs=torch.zeros(T, N), rewards=torch.randn(T, N, generator=g), terminated=terminated,
+                   truncated=truncated, next_obs=next_obs, valid=torch.ones(T, N, dtype=torch.bool), complete=True)
+
+
+@pytest.mark.parametrize("acc", [a for a in ACCELERATED if hasattr(a, "estimate_and_gradient")],
+                         ids=lambda a: a.name)
+@pytest.mark.parametrize("case", range(6))
+def test_fused_estimate_and_gradient_equals_the_algorithm_estimate_and_autograd(acc: Any, case: int) -> None:
+    rng = random.Random(case)
+    torch.manual_seed(case)
+    n_actions, obs_dim = rng.randint(2, 4), rng.randint(1, 6)
+    policy = _randomised_policy(rng, obs_dim, n_actions)
+    cfg = dataclasses.replace(_randomised_config(rng, acc.algo), gamma=rng.choice([0.9, 0.99]),
+                              gae_lambda=rng.choice([0.0, 0.9, 1.0]))
+    T, N = rng.randint(1, 7), rng.randint(1, 5)
+    rollout = _rollout(T, N, obs_dim, n_actions, torch.Generator().manual_seed(case))
+    module = ALGORITHMS[acc.algo]
+    ref = copy.deepcopy(policy)
+    batch = module.estimate(add_values(ref, copy.copy(rollout)), cfg)
+    # the estimate itself against the plain GAE of the critic's values
+    with torch.no_grad():
+        values = ref.value(rollout.obs.reshape(T * N, -1)).reshape(T, N)
+    loss, want_metrics = module.loss(ref, batch, cfg, 0.0)
+    loss.backward()
+    opt = adam(parameter_order(policy), lr=1e-3)
+    if acc.supports(policy, cfg) is not None:
+        pytest.skip(f"{acc.name}: {acc.supports(policy, cfg)}")
+    opt.zero_grad()
+    got = acc.estimate_and_gradient(policy, rollout, cfg, 0.0)
+    assert got is not None
+    metrics, got_values, got_returns = got
+    assert torch.allclose(got_values, values.reshape(-1), atol=1e-5)
+    assert torch.allclose(got_returns, batch.returns, atol=1e-4)
+    _assert_close([p.grad for p in parameter_order(policy)], [p.grad for p in parameter_order(ref)])  # type: ignore[misc]
+    for key, w in want_metrics.items():
+        assert float(metrics[key]) == pytest.approx(float(w), rel=METRIC_RTOL, abs=1e-5), key
+
+
+def test_reference_gae_is_what_the_estimate_uses() -> None:
+    g = torch.Generator().manual_seed(3)
+    r = _rollout(6, 3, 2, 2, g)
+    args = (r.rewards, torch.randn(6, 3, generator=g), torch.randn(6, 3, generator=g), r.terminated, r.dones)
+    assert torch.equal(accel.gae(*args, 0.99, 0.95), reference_gae(*args, 0.99, 0.95))
+
+
+def test_what_an_accelerator_does_not_declare_takes_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = PPOConfig()
+    box = ActorCritic(4, ActionSpec("box", shape=(1,), low=[-1.0], high=[1.0]))
+    adam(parameter_order(box), lr=1e-3)
+    acc, reason = select("ppo", box, cfg)
+    assert acc is None and "Categorical" in reason
+    unflat = ActorCritic(4, ActionSpec("discrete", 2))
+    torch.optim.Adam(unflat.parameters())
+    assert select("ppo", unflat, cfg)[0] is None  # not in a flat buffer
+    elu = ActorCritic(4, ActionSpec("discrete", 2), activation="elu")
+    adam(parameter_order(elu), lr=1e-3)
+    assert select("ppo", elu, cfg)[0] is None
+    wide = ActorCritic(4, ActionSpec("discrete", 2)).double()
+    adam(parameter_order(wide), lr=1e-3)
+    assert select("ppo", wide, cfg)[0] is None  # float64
+    assert select("trpo", wide, make_config("trpo", "CartPole-v1", preset=None))[0] is None
+    monkeypatch.setenv("ASCENT_KERNELS", "0")
+    policy = ActorCritic(4, ActionSpec("discrete", 2))
+    adam(parameter_order(policy), lr=1e-3)
+    acc, reason = select("ppo", policy, cfg)
+    assert acc is None and "ASCENT_KERNELS" in reason
+
+
+@dataclass
+class PPOWithKLPenalty(PPOConfig):
+    """A config field no accelerator knows: the shape of the worked example in the docs."""
+
+    kl_coef: float = field(default=0.0)
+
+
+def test_a_config_field_the_accelerator_does_not_know_sends_the_run_to_autograd() -> None:
+    if kernels.load() is None:
+        pytest.skip("no C compiler here")
+    policy = ActorCritic(4, ActionSpec("discrete", 2))
+    adam(parameter_order(policy), lr=1e-3)
+    assert select("ppo", policy, PPOConfig())[0] is not None
+    acc, reason = select("ppo", policy, PPOWithKLPenalty(kl_coef=0.1))
+    assert acc is None and "kl_coef" in reason
+
+
+def _kl_penalised_loss(policy: ActorCritic, mb: Batch, cfg: Any, progress: float = 0.0
+                       ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """ppo.loss with one more term, as an edit to ppo.loss would add it (no config field changed)."""
+    total, metrics = ppo.loss(policy, mb, cfg, progress)
+    log_probs, _, _ = policy.evaluate_actions(mb.obs, mb.actions)
+    return total + 0.5 * (log_probs - mb.log_probs).square().mean(), metrics
+
+
+def test_self_check_drops_an_accelerator_that_no_longer_matches_the_loss() -> None:
+    if kernels.load() is None:
+        pytest.skip("no C compiler here")
+    torch.manual_seed(0)
+    policy = _randomised_policy(random.Random(0), 4, 3)
+    cfg = PPOConfig()
+    opt = adam(parameter_order(policy), lr=1e-3)
+    notices: list[str] = []
+    gradient = Gradient(_kl_penalised_loss, policy, cfg, accelerate=True, notice=notices.append)
+    assert gradient.accelerator is not None  # nothing in the config tells it apart
+    batch = _batch(policy, 3, torch.Generator().manual_seed(0))
+    want, _ = _autograd_of(_kl_penalised_loss, policy, batch, cfg)
+    opt.zero_grad()
+    gradient(batch, 0.0)
+    assert gradient.accelerator is None and gradient.path == "autograd"
+    assert len(notices) == 1 and "disagrees with autograd" in notices[0] and "continuing on autograd" in notices[0]
+    assert "failed" in gradient.record()["self_check"]
+    _assert_close([p.grad for p in parameter_order(policy)], want)  # the step uses the edited loss
+
+
+def test_self_check_keeps_an_accelerator_that_matches() -> None:
+    if kernels.load() is None:
+        pytest.skip("no C compiler here")
+    torch.manual_seed(0)
+    policy = _randomised_policy(random.Random(1), 4, 3)
+    cfg = PPOConfig()
+    opt = adam(parameter_order(policy), lr=1e-3)
+    notices: list[str] = []
+    gradient = Gradient(ppo.loss, policy, cfg, accelerate=True, notice=notices.append)
+    batch = _batch(policy, 3, torch.Generator().manual_seed(1))
+    want, _ = _autograd_of(ppo.loss, policy, batch, cfg)
+    for _ in range(2):  # the checked call, then the accelerator alone
+        opt.zero_grad()
+        gradient(batch, 0.0)
+        _assert_close([p.grad for p in parameter_order(policy)], want)
+    assert gradient.accelerator is not None and not notices
+    assert gradient.record()["self_check"].startswith("passed")
+
+
+def _autograd_of(loss_fn: Any, policy: ActorCritic, batch: Batch, cfg: Any) -> tuple[list[torch.Tensor], Any]:
+    ref = copy.deepcopy(policy)
+    loss, metrics = loss_fn(ref, batch, cfg, 0.0)
+    loss.backward()
+    return [p.grad for p in parameter_order(ref)], metrics  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("algo", ["ppo", "a2c", "reinforce", "trpo"])
+def test_the_run_records_and_announces_its_gradient_path(algo: str, tmp_path: Any,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    result = train(algo, "CartPole-v1", steps=2048, out=tmp_path / "run", overrides={"num_envs": 2, "num_steps": 256}
+                   if algo in ("ppo", "trpo") else None, progress=True, preset=None, episodes=5 if algo == "reinforce"
+                   else None)
+    record = json.loads((result.run_dir / "run.json").read_text())["gradient"]
+    assert record["loss"] == f"ascent.algos.{algo}.loss"
+    err = capsys.readouterr().err
+    assert "gradient: " in err
+    if algo in ("ppo", "a2c") and kernels.load() is not None:
+        assert record["path"].startswith("compiled") and record["self_check"].startswith("passed")
+    else:
+        assert record["path"] == "autograd" and "accelerator" in record
+
+
+def test_without_a_compiler_training_runs_on_autograd(monkeypatch: pytest.MonkeyPatch, tmp_path: Any) -> None:
+    monkeypatch.setattr(kernels, "_loaded", None)
+    monkeypatch.setattr(kernels, "_failed", False)
+    monkeypatch.setenv("ASCENT_KERNEL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+    assert kernels.load() is None
+    assert not list((tmp_path / "cache").glob("*"))  # no half-written library left behind
+    policy = ActorCritic(4, ActionSpec("discrete", 2))
+    cfg = PPOConfig(env_id="CartPole-v1", epochs=1)
+    opts = ppo.make_optimizers(policy, cfg)
+    gradient = Gradient(ppo.loss, policy, cfg, accelerate=True)
+    assert gradient.path == "autograd"
+    batch = _batch(policy, 2, torch.Generator().manual_seed(0))
+    metrics = ppo.update(policy, opts, batch, cfg, progress=0.0, gradient=gradient)
+    assert metrics["train/minibatch_steps"] == -(-B // cfg.minibatch_size)  # every minibatch stepped
+    a2c_policy = ActorCritic(4, ActionSpec("discrete", 2))
+    a2c_cfg = A2CConfig()
+    out = a2c.update_from_rollout(a2c_policy, a2c.make_optimizers(a2c_policy, a2c_cfg),
+                                  _rollout(5, 2, 4, 2, torch.Generator().manual_seed(0)), a2c_cfg, 0.0)
+    assert set(out) >= {"loss/policy", "loss/value", "policy/entropy", "grad/norm"}
+
+
+def test_an_action_out_of_range_is_refused_by_the_compiled_step() -> None:
+    if kernels.load() is None:
+        pytest.skip("no C compiler here")
+    policy = ActorCritic(4, ActionSpec("discrete", 2))
+    adam(parameter_order(policy), lr=1e-3)
+    acc, _ = select("ppo", policy, PPOConfig())
+    assert acc is not None
+    batch = _batch(policy, 2, torch.Generator().manual_seed(0))
+    batch.actions[7] = 2
+    with pytest.raises(ValueError, match=r"outside \[0, 2\)"):
+        acc.gradient(policy, batch, PPOConfig(), 0.0)
