@@ -111,7 +111,32 @@ class _FlatOptimizer(torch.optim.Optimizer):
         if not groups or groups[0].get("layout") != self.param_groups[0]["layout"]:
             raise ValueError("the saved optimiser state orders the parameters differently from this policy's "
                              "(a checkpoint from another ascent version or network); start the run afresh")
-        super().load_state_dict(state_dict)
+        group = self.param_groups[0]
+        group.update({k: v for k, v in groups[0].items() if k != "params"})
+        # as torch.optim does: moments on the parameters' device and dtype, the step count as saved
+        self.state[self._params[0]] = {
+            k: t.to(self.flat.device).clone() if k == "step" else t.to(self.flat.device, self.flat.dtype).clone()
+            for k, t in saved.get(0, {}).items()}
+
+    # torch.optim.Optimizer's add_param_group, state_dict and load_state_dict are wrapped so that
+    # their first call imports torch._dynamo (~1.4 s here, longer than a CartPole run); one flat
+    # group and one state entry need none of their generality, so these write the same format.
+    def add_param_group(self, param_group: dict) -> None:
+        if self.param_groups:
+            raise ValueError("a flat optimiser takes one parameter group")
+        params = list(param_group["params"])
+        if any(not isinstance(p, torch.Tensor) or not p.is_leaf for p in params):
+            raise ValueError("a flat optimiser optimises leaf tensors only")
+        if len({id(p) for p in params}) != len(params):
+            raise ValueError("a parameter appears twice in the optimiser's list")
+        self.param_groups.append({**self.defaults, **param_group, "params": params})
+
+    def state_dict(self) -> dict:
+        """``torch.optim.Optimizer.state_dict``'s format: parameters by index, the state under 0."""
+        group = {k: v for k, v in self.param_groups[0].items() if k != "params"}
+        group["params"] = list(range(len(self._params)))
+        state = self.state.get(self._params[0])
+        return {"state": {0: dict(state)} if state else {}, "param_groups": [group]}
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         """Zero the gradient buffer (``set_to_none`` is ignored: the gradients stay views of it)."""

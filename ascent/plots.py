@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -11,7 +14,7 @@ import numpy as np
 from ascent.errors import AscentError
 from ascent.logging import read_csv
 
-__all__ = ["plot_runs", "save_curves", "moving_average"]
+__all__ = ["plot_runs", "save_curves", "moving_average", "CurvesDrawer"]
 
 
 def moving_average(x: Sequence[float] | np.ndarray, window: int = 100) -> np.ndarray:
@@ -92,3 +95,65 @@ def save_curves(run_dir: str | Path, out: str | Path | None = None) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+class CurvesDrawer:
+    """Draws a run's curves.png in a helper process started with the run.
+
+    Importing matplotlib and laying out a first figure take longer than a short training run
+    (~0.7 s here); the helper does that on the other core while the run trains, then waits for the
+    run directory. ``draw`` hands it over and waits for the file, so the figure still exists when
+    ``train`` returns. Where the helper cannot start or fails, ``draw`` draws in this process.
+    """
+
+    def __init__(self) -> None:
+        package_root = str(Path(__file__).resolve().parent.parent)
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (package_root, os.environ.get("PYTHONPATH"))
+                                                           if p), "MPLBACKEND": "Agg"}
+        try:
+            self._proc: subprocess.Popen[bytes] | None = subprocess.Popen(
+                [sys.executable, "-c", "from ascent.plots import _serve; _serve()"], stdin=subprocess.PIPE,
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+        except OSError:
+            self._proc = None
+
+    def draw(self, run_dir: Path) -> Path:
+        proc, self._proc = self._proc, None
+        out = Path(run_dir) / "curves.png"
+        if proc is not None:
+            try:
+                _, err = proc.communicate(f"{Path(run_dir).resolve()}\n".encode(), timeout=120)
+                if proc.returncode == 0 and out.exists():
+                    return out
+            except (OSError, subprocess.SubprocessError):
+                proc.kill()
+        return save_curves(run_dir)
+
+    def close(self) -> None:
+        """Stop the helper without drawing (the run failed)."""
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.wait()
+            self._proc = None
+
+
+def _serve() -> None:
+    """The helper's side of ``CurvesDrawer``: import and warm up, then draw the run it is given."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import io
+
+    # a throwaway figure with lines, text and a legend loads the fonts and the PNG writer now,
+    # while the run trains, rather than after it
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], label="warm-up")
+    ax.set(title="warm-up", xlabel="x", ylabel="y")
+    ax.legend()
+    fig.savefig(io.BytesIO(), format="png", dpi=110)
+    plt.close(fig)
+    line = sys.stdin.readline().strip()
+    if line:
+        save_curves(line)

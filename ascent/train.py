@@ -27,6 +27,7 @@ from ascent.config import Config, load_preset, make_config, to_toml
 from ascent.envs import make_env
 from ascent.errors import AscentError
 from ascent.logging import read_csv
+from ascent.plots import CurvesDrawer
 from ascent.policy import ActorCritic
 from ascent.recording import Recorder
 from ascent.rollout import Collector, add_values
@@ -237,7 +238,6 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
 def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
                show_progress: bool, log_every: int, stop_at_steps: int | None, policy: ActorCritic,
                optimizers: dict[str, Any], collector: Any) -> RunResult:
-    target = cfg.target_return if cfg.target_return is not None else env.reward_threshold
     counters = Counters()
     if resuming:
         counters, message = restore(run_dir, cfg, policy, optimizers, collector, env, dev)
@@ -249,7 +249,19 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     if show_progress:
         print(gradient.describe(), file=sys.stderr)
     start = time.perf_counter() - counters.train_seconds
+    drawer = CurvesDrawer()
+    try:
+        return _train_until_stop(cfg, module, env, dev, run_dir, stop_at_steps, policy, optimizers, collector,
+                                 counters, recorder, gradient, meta, start, drawer)
+    finally:
+        drawer.close()
 
+
+def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path,
+                      stop_at_steps: int | None, policy: ActorCritic, optimizers: dict[str, Any], collector: Any,
+                      counters: Counters, recorder: Recorder, gradient: Gradient, meta: dict[str, Any],
+                      start: float, drawer: CurvesDrawer) -> RunResult:
+    target = cfg.target_return if cfg.target_return is not None else env.reward_threshold
     with _StopFlag() as stop:
         while True:
             metrics = _iteration(cfg, module, policy, optimizers, collector, gradient, counters, recorder, start)
@@ -273,7 +285,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     save_model(run_dir, policy, cfg, env, dev)
     meta["gradient"] = gradient.record()  # with the self-check's outcome
     (run_dir / "run.json").write_text(json.dumps(meta, indent=1))
-    _draw_curves(run_dir)
+    _draw_curves(run_dir, drawer)
     if stop_reason.startswith("stopped by"):
         print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
     return RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates,
@@ -325,11 +337,9 @@ def _diagnose(cfg: Config, policy: ActorCritic, run_dir: Path, counters: Counter
     return time.perf_counter() - began
 
 
-def _draw_curves(run_dir: Path) -> None:
+def _draw_curves(run_dir: Path, drawer: CurvesDrawer) -> None:
     try:
-        from ascent.plots import save_curves
-
-        save_curves(run_dir)
+        drawer.draw(run_dir)
     except Exception as e:  # noqa: BLE001 - a plot must never cost the run
         print(f"warning: could not draw curves.png: {e}", file=sys.stderr)
     if (run_dir / "diagnostics.csv").exists():
