@@ -78,15 +78,39 @@ def load(run_dir: str | Path) -> Agent:
     path = Path(run_dir)
     stem = path / "model" if path.is_dir() else path.with_suffix("")
     tensors, meta = load_tensors(stem, "model")
+    bad = _bad_metadata(meta)
+    if bad:
+        raise AscentError(f"model in {path} has bad metadata ({bad}); it was altered or damaged; retrain or restore it")
+    cfg = make_config(meta["algo"], meta["env_id"], {k: v for k, v in meta["config"].items()
+                                                     if k not in ("algo", "env_id")}, preset=None)
     try:
-        cfg = meta["config"]
         action = ActionSpec.from_dict(meta["action"])
         policy = ActorCritic(
-            int(meta["obs_dim"]), action, hidden=cfg["hidden_sizes"], activation=cfg["activation"],
-            critic=cfg.get("baseline", "value") != "none", log_std_init=cfg["log_std_init"],
-            normalize_obs=cfg["normalize_obs"], image=meta.get("image"),
+            meta["obs_dim"], action, hidden=cfg.hidden_sizes, activation=cfg.activation,
+            critic=getattr(cfg, "baseline", "value") != "none", log_std_init=cfg.log_std_init,
+            normalize_obs=cfg.normalize_obs, image=meta.get("image"),
         )
         policy.load_state_dict(tensors)
-    except (KeyError, TypeError, RuntimeError) as e:
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise AscentError(f"model in {path} is inconsistent with its metadata ({str(e).splitlines()[0]})") from None
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise AscentError(f"model in {path} has non-finite weights ({name}); retrain, or load an earlier checkpoint")
     return Agent(policy, meta, stem.parent)
+
+
+def _bad_metadata(meta: dict[str, Any]) -> str:
+    """What is wrong with a model's metadata, or ""."""
+    checks = [
+        (isinstance(meta.get("algo"), str), "algo"),
+        (isinstance(meta.get("env_id"), str), "env_id"),
+        (isinstance(meta.get("obs_dim"), int) and not isinstance(meta.get("obs_dim"), bool)
+         and 0 < meta["obs_dim"] < 2**31, "obs_dim"),
+        (isinstance(meta.get("action"), dict), "action"),
+        (isinstance(meta.get("config"), dict), "config"),
+        (meta.get("image") is None or isinstance(meta.get("image"), dict), "image"),
+    ]
+    for ok, key in checks:
+        if not ok:
+            return f"{key}: {meta.get(key)!r}"
+    return ""

@@ -9,6 +9,7 @@ A ``.json`` copy of the metadata is written beside it for people to read; loadin
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -32,17 +33,37 @@ FORMAT_VERSION = 1
 
 
 def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``path`` whole or not at all: a temporary file beside it, flushed, fsynced, renamed.
+    A failure (a full or read-only disk) leaves the previous file intact and no temporary file,
+    and is one line naming the file and the cause."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except OSError as e:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        kept = " (the previous version is intact)" if path.exists() else ""
+        raise AscentError(f"cannot write {path}: {e.strerror or e}{kept}; {_fix_for(e)}") from None
+
+
+def _fix_for(e: OSError) -> str:
+    if e.errno == errno.ENOSPC:
+        return "free some space, then continue with ascent train --resume"
+    if e.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        return "choose a writable directory"
+    return "check the disk and the directory's permissions"
 
 
 def _digest(tensors: dict[str, torch.Tensor]) -> str:
@@ -137,6 +158,69 @@ class Counters:
     episodes: int = 0
     updates: int = 0
     train_seconds: float = 0.0
+    finished: str = ""  # why the run ended, once it has; "" while it can go on
+
+
+def read_counters(run_dir: Path) -> Counters:
+    """The counters of ``run_dir``'s checkpoint (checked as ``restore`` checks them)."""
+    _, meta = load_tensors(run_dir / "checkpoint", "checkpoint")
+    return _counters(meta, run_dir)
+
+
+def _counters(meta: dict[str, Any], run_dir: Path) -> Counters:
+    raw = meta.get("counters")
+    if not isinstance(raw, dict):
+        raise AscentError(f"checkpoint in {run_dir} has no counters; it is damaged; start the run afresh")
+    kinds = {"steps": int, "episodes": int, "updates": int, "train_seconds": float, "finished": str}
+    values: dict[str, Any] = {}
+    for key, kind in kinds.items():
+        v = raw.get(key, "" if kind is str else None)
+        ok = (isinstance(v, str) if kind is str else
+              isinstance(v, (int, float)) and not isinstance(v, bool) and (kind is float or float(v).is_integer())
+              and v >= 0)
+        if not ok:
+            raise AscentError(f"checkpoint in {run_dir} has a bad counters.{key} ({v!r}); it is damaged")
+        values[key] = kind(v)
+    return Counters(**values)
+
+
+def _bad_checkpoint(tensors: dict[str, torch.Tensor], meta: dict[str, Any], counters: Counters, policy: Any,
+                    run_dir: Path) -> str:
+    """What is wrong with a checkpoint's fields (type, range, presence), or ""."""
+    from ascent.logging import read_csv
+
+    rows = meta.get("rows")
+    if not isinstance(rows, dict) or rows.get("episodes") != counters.episodes or rows.get("updates") != counters.updates:
+        return f"rows {rows!r} do not match counters episodes={counters.episodes}, updates={counters.updates}"
+    for name, wanted in (("episodes.csv", counters.episodes), ("updates.csv", counters.updates)):
+        have = len(next(iter(read_csv(run_dir / name).values()), [])) if (run_dir / name).exists() else 0
+        if name == "episodes.csv" and have < wanted:
+            return f"{name} has {have} rows where the checkpoint counts {wanted}"
+    state = policy.state_dict()
+    for key, want in state.items():
+        got = tensors.get(f"policy.{key}")
+        if got is None or got.dtype != want.dtype or got.shape != want.shape:
+            what = "missing" if got is None else f"{got.dtype} {tuple(got.shape)}"
+            return f"policy.{key} is {what}, expected {want.dtype} {tuple(want.shape)}"
+    param_dtype = next(iter(policy.parameters())).dtype
+    for key, t in tensors.items():
+        if key.startswith("opt.") and t.dtype != param_dtype:
+            return f"{key} is {t.dtype}, expected {param_dtype}"
+    rng = tensors.get("rng.torch")
+    if rng is None or rng.dtype != torch.uint8 or rng.dim() != 1:
+        return "no torch RNG state"
+    r = meta.get("rng")
+    ok = (isinstance(r, dict) and isinstance(r.get("numpy"), list) and len(r["numpy"]) == 5
+          and isinstance(r["numpy"][1], list) and len(r["numpy"][1]) == 624
+          and isinstance(r.get("python"), list) and len(r["python"]) == 3 and isinstance(r["python"][1], list))
+    if not ok:
+        return "no NumPy/Python RNG state"
+    if not isinstance(meta.get("optimizers"), dict) or not isinstance(meta.get("collector"), dict):
+        return "no optimiser or collector state"
+    obs = tensors.get("collector.obs")
+    if obs is not None and (obs.dtype != param_dtype or not bool(torch.isfinite(obs).all())):
+        return f"collector.obs is {obs.dtype}"
+    return ""
 
 
 def save_model(run_dir: Path, policy: Any, cfg: Any, env: Any, dev: torch.device) -> None:
@@ -179,7 +263,7 @@ def _set_rng_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> No
 
 
 def save_checkpoint(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, Any], collector: Any, env: Any,
-                    counters: Counters) -> None:
+                    counters: Counters, gradient: dict[str, str] | None = None) -> None:
     """Everything an exact resume needs: weights, optimiser state, RNGs, collector and env state."""
     tensors: dict[str, torch.Tensor] = {f"policy.{k}": v for k, v in policy.state_dict().items()}
     opt_meta = {name: flatten_state(f"opt.{name}", opt.state_dict(), tensors) for name, opt in optimizers.items()}
@@ -195,26 +279,31 @@ def save_checkpoint(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, 
         "rng": rng_meta,
         "collector": collector_meta,
         "env": None if cfg.backend == "ray" else env.get_state(),
+        "gradient": gradient,
     }
     save_tensors(run_dir / "checkpoint", tensors, meta, "checkpoint")
 
 
 def restore(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, Any], collector: Any, env: Any,
-            dev: torch.device) -> tuple[Counters, str]:
-    """Load ``save_checkpoint``'s file into the run's objects; (the counters, one line saying how)."""
+            dev: torch.device) -> tuple[Counters, str, dict[str, str] | None]:
+    """Load ``save_checkpoint``'s file into the run's objects; (the counters, one line saying how,
+    the gradient path's record)."""
     from ascent.logging import truncate_csv
     from ascent.seeds import derive_seed
 
     tensors, meta = load_tensors(run_dir / "checkpoint", "checkpoint")
     if meta.get("algo") != cfg.algo:
         raise AscentError(f"checkpoint in {run_dir} is for {meta.get('algo')}, config for {cfg.algo}")
+    counters = _counters(meta, run_dir)
+    problem = _bad_checkpoint(tensors, meta, counters, policy, run_dir)
+    if problem:
+        raise AscentError(f"checkpoint in {run_dir} is damaged ({problem}); restore it, or start the run afresh")
     try:
         policy.load_state_dict({k[len("policy."):]: v.to(dev) for k, v in tensors.items() if k.startswith("policy.")})
         for name, opt in optimizers.items():
             opt.load_state_dict(unflatten_state(meta["optimizers"][name], tensors))
-    except (RuntimeError, KeyError, ValueError) as e:
+    except (RuntimeError, KeyError, ValueError, TypeError) as e:
         raise AscentError(f"checkpoint in {run_dir} does not fit this config ({str(e).splitlines()[0]})") from None
-    counters = Counters(**meta["counters"])
     truncate_csv(run_dir / "episodes.csv", meta["rows"]["episodes"])
     truncate_csv(run_dir / "updates.csv", meta["rows"]["updates"])
     _set_rng_state(tensors, meta["rng"])
@@ -224,8 +313,9 @@ def restore(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, Any], co
         env.reset(seed=cfg.seed)
         env.set_state(env_state)
         collector.load(meta["collector"], tensors)
-        return counters, f"resumed {run_dir} at {done_at} with the exact environment state"
+        return counters, f"resumed {run_dir} at {done_at} with the exact environment state", meta.get("gradient")
     fresh = {k: v for k, v in tensors.items() if k != "collector.obs"}
     collector.load({**meta["collector"], "seed": derive_seed(cfg.seed, "resume", counters.updates)}, fresh)
     return counters, (f"resumed {run_dir} at {done_at}; this env's state cannot be copied, "
-                      "so collection starts fresh episodes (the episode in progress at the checkpoint is dropped)")
+                      "so collection starts fresh episodes (the episode in progress at the checkpoint is dropped)"
+                      ), meta.get("gradient")

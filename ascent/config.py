@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
@@ -85,6 +86,7 @@ class Config:
     def checks(self) -> list[tuple[bool, str]]:
         """(ok, message) pairs; a failed one becomes a one-line AscentError."""
         return [
+            (0 <= self.seed < 2**32, f"seed={self.seed} must be in [0, 2**32 - 1]"),
             (0.0 <= self.gamma <= 1.0, f"gamma={self.gamma} must be in [0, 1]"),
             (self.lr > 0 and math.isfinite(self.lr), f"lr={self.lr} must be a positive number"),
             (self.num_envs >= 1, f"num_envs={self.num_envs} must be at least 1"),
@@ -250,6 +252,42 @@ class TRPOConfig(Config):
 CONFIGS: dict[str, type[Config]] = {
     c.algo: c for c in (ReinforceConfig, A2CConfig, PPOConfig, TRPOConfig)
 }
+
+
+def _memory_bytes() -> int:
+    """What this machine can give a run: MemAvailable, else the physical memory."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 2**40
+
+
+def check_sizes(cfg: Config, obs_dim: int, action_dim: int, memory: int | None = None) -> None:
+    """Refuse, before anything is allocated, a rollout or network whose buffers cannot fit in memory."""
+    memory = _memory_bytes() if memory is None else memory
+    gib = 2**30
+    widths = [obs_dim, *cfg.hidden_sizes]
+    per_net = sum(a * b + b for a, b in zip(widths, widths[1:])) + widths[-1] * max(action_dim, 1) + max(action_dim, 1)
+    # weights, gradients, two optimiser moments and a copy, for actor and critic, in float32
+    network = 2 * per_net * 4 * 5
+    if network > memory:
+        raise AscentError(f"bad config: hidden_sizes={cfg.hidden_sizes} needs ~{network / gib:,.1f} GiB for the "
+                          f"networks and their optimiser state, more than the {memory / gib:,.1f} GiB available; "
+                          "use smaller widths")
+    if cfg.rollout == "steps":
+        rows = cfg.num_envs * cfg.num_steps
+        # observations and next observations, action, and ~10 scalars a step, float32; activations of a batch
+        rollout = rows * 4 * (2 * obs_dim + action_dim + 10) + rows * 4 * 3 * max(cfg.hidden_sizes)
+        if rollout > memory:
+            raise AscentError(f"bad config: num_envs*num_steps={rows:,} needs ~{rollout / gib:,.1f} GiB of rollout "
+                              f"buffers, more than the {memory / gib:,.1f} GiB available; lower num_steps or num_envs")
 
 
 def config_class(algo: str) -> type[Config]:

@@ -9,14 +9,18 @@ log-std). Image policies take the flat pixel vector, as the rollout stores it.
 
 from __future__ import annotations
 
+import io
+import tempfile
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from ascent.agent import load
+from ascent.checkpoint import atomic_write
 from ascent.errors import AscentError
 from ascent.policy import ActorCritic
+from ascent.rundir import is_run_file
 
 __all__ = ["DeployedPolicy", "export"]
 
@@ -60,20 +64,30 @@ class DeployedPolicy(nn.Module):
 
 
 def export(run_dir: str | Path, out: str | Path, fmt: str = "onnx", distribution: bool = False) -> Path:
+    """Write the run's policy to ``out`` (atomically); never over a file of the run itself."""
+    if fmt not in ("onnx", "torchscript"):
+        raise AscentError(f"unknown export format {fmt!r}; use onnx or torchscript")
+    out = Path(out)
+    if out.resolve().parent == Path(run_dir).resolve() and is_run_file(out.name):
+        raise AscentError(f"{out} is one of the run's own files; export to another name, e.g. {out.with_suffix('.' + fmt)}")
+    if out.is_dir():
+        raise AscentError(f"{out} is a directory; give a file name, e.g. {out / ('policy.' + fmt)}")
     agent = load(run_dir)
     model = DeployedPolicy(agent.policy, distribution).eval()
     example = torch.zeros(2, agent.policy.obs_dim)
-    out = Path(out)
+    buffer = io.BytesIO()
     if fmt == "torchscript":
-        torch.jit.trace(model, example).save(str(out))
-        return out
-    if fmt != "onnx":
-        raise AscentError(f"unknown export format {fmt!r}; use onnx or torchscript")
-    try:
-        import onnx  # noqa: F401
-    except ImportError:
-        raise AscentError("ONNX export needs onnx: pip install 'ascent[export]'") from None
-    names = ["logits"] if model.discrete and distribution else (["mean", "log_std"] if distribution else ["action"])
-    torch.onnx.export(model, (example,), str(out), dynamo=False, input_names=["obs"], output_names=names,
-                      dynamic_axes={"obs": {0: "batch"}, **{n: {0: "batch"} for n in names}})
+        torch.jit.save(torch.jit.trace(model, example), buffer)
+    else:
+        try:
+            import onnx  # noqa: F401
+        except ImportError:
+            raise AscentError("ONNX export needs onnx: pip install 'ascent[export]'") from None
+        names = ["logits"] if model.discrete and distribution else (["mean", "log_std"] if distribution else ["action"])
+        with tempfile.TemporaryDirectory() as tmp:  # the exporter writes a path; its bytes go through atomic_write
+            path = Path(tmp) / "policy.onnx"
+            torch.onnx.export(model, (example,), str(path), dynamo=False, input_names=["obs"], output_names=names,
+                              dynamic_axes={"obs": {0: "batch"}, **{n: {0: "batch"} for n in names}})
+            buffer.write(path.read_bytes())
+    atomic_write(out, buffer.getvalue())
     return out

@@ -107,13 +107,14 @@ class CurvesDrawer:
     """
 
     def __init__(self) -> None:
-        package_root = str(Path(__file__).resolve().parent.parent)
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (package_root, os.environ.get("PYTHONPATH"))
-                                                           if p), "MPLBACKEND": "Agg"}
+        # The helper loads this module without running ascent/__init__.py (which imports torch, ~1 s):
+        # an empty package object stands in for ``ascent``, and its submodules load from this folder.
+        code = ("import sys, types; pkg = types.ModuleType('ascent'); pkg.__path__ = [sys.argv[1]]; "
+                "sys.modules['ascent'] = pkg; from ascent.plots import _serve; _serve()")
         try:
             self._proc: subprocess.Popen[bytes] | None = subprocess.Popen(
-                [sys.executable, "-c", "from ascent.plots import _serve; _serve()"], stdin=subprocess.PIPE,
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+                [sys.executable, "-c", code, str(Path(__file__).resolve().parent)], stdin=subprocess.PIPE,
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "MPLBACKEND": "Agg"})
         except OSError:
             self._proc = None
 
@@ -142,9 +143,9 @@ def _serve() -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     import io
+
+    import matplotlib.pyplot as plt
 
     # a throwaway figure with lines, text and a legend loads the fonts and the PNG writer now,
     # while the run trains, rather than after it

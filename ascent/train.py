@@ -2,28 +2,28 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import random
-import shutil
 import signal
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 
 import ascent
+from ascent import rundir
 from ascent.accel import Gradient
 from ascent.algos import ALGORITHMS
 from ascent.build import build_policy, check_observations, resolve_device, versions
-from ascent.checkpoint import Counters, restore, save_checkpoint, save_model
-from ascent.config import Config, load_preset, make_config, to_toml
+from ascent.checkpoint import Counters, atomic_write, read_counters, restore, save_checkpoint, save_model
+from ascent.config import Config, check_sizes, load_preset, make_config, to_toml
 from ascent.envs import make_env
 from ascent.errors import AscentError
 from ascent.logging import read_csv
@@ -34,7 +34,6 @@ from ascent.rollout import Collector, add_values
 
 __all__ = ["train", "RunResult"]
 
-_RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "model.safetensors", "checkpoint.safetensors")
 
 
 @dataclass
@@ -87,26 +86,6 @@ class RunResult:
                 ("100-episode average", avg), ("run directory", str(self.run_dir))]
         body = "".join(f"<tr><th style='text-align:left'>{k}</th><td>{v}</td></tr>" for k, v in rows)
         return f"<table>{body}</table>"
-
-
-def _prepare_run_dir(out: str | Path | None, cfg: Config, force: bool) -> Path:
-    if out is None:
-        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-        out = Path("runs") / f"{cfg.algo}-{cfg.env_id.split(':')[-1]}-s{cfg.seed}-{stamp}"
-    run_dir = Path(out)
-    if run_dir.exists() and not run_dir.is_dir():
-        raise AscentError(f"run directory {run_dir} is a file; choose another --out")
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not force:
-            raise AscentError(
-                f"run directory {run_dir} is not empty; pass --resume {run_dir} to continue it, "
-                "--force to replace it, or choose another --out"
-            )
-        if not any((run_dir / f).exists() for f in _RUN_FILES):
-            raise AscentError(f"--force refuses to clear {run_dir}: it does not look like an ascent run directory")
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return run_dir
 
 
 class _StopFlag:
@@ -170,15 +149,18 @@ def train(
                            preset=preset if isinstance(preset, str) or preset is None else str(preset),
                            device=device, progress=progress)
     if resume is not None:
-        run_dir = Path(resume)
-        if not (run_dir / "config.toml").exists():
-            raise AscentError(f"cannot resume {run_dir}: no config.toml there; is it a run directory?")
-        if not (run_dir / "checkpoint.safetensors").exists():
-            raise AscentError(f"cannot resume {run_dir}: it has no checkpoint yet; start it again with --force")
-        saved = load_preset(run_dir / "config.toml")
-        algo = saved.pop("algo", algo)
-        env_id = saved.pop("env_id")
-        cfg = make_config(algo, env_id, {**saved, **(overrides or {})}, preset=None)
+        others = {"seed": seed, "target": target, "overrides": overrides or None, "config": config, "device": device,
+                  "force": force or None, "preset": None if preset == "auto" else preset}
+        given = [k for k, v in others.items() if v is not None]
+        if given:
+            raise AscentError(f"--resume continues a run as it was configured; it takes --steps or --episodes "
+                              f"(a new budget), not {', '.join(given)}; start a new run for other settings")
+        cfg, run_dir, finished = _resumed_config(Path(resume), algo, steps, episodes)
+        if finished and all((run_dir / f).exists() for f in ("model.safetensors", "run.json", "curves.png")):
+            done = _finished_result(run_dir, cfg)
+            print(f"{run_dir} is finished ({done.stop_reason}); nothing changed; extend it with: "
+                  f"ascent train --resume {run_dir} --steps N", file=sys.stderr)
+            return done
     else:
         if env_id is None:
             raise AscentError("give an env id, e.g. ascent train ppo CartPole-v1")
@@ -192,7 +174,7 @@ def train(
         if steps is not None and episodes is None and algo == "reinforce":
             values.setdefault("total_episodes", 0)  # --steps alone means a step budget
         cfg = make_config(algo, env_id, values, preset=None if config is not None else preset)
-        run_dir = None  # created only once everything has been checked
+        run_dir, finished = None, False  # created only once everything has been checked
 
     dev = resolve_device(cfg.device)
     torch.set_num_threads(cfg.torch_threads)
@@ -202,12 +184,77 @@ def train(
                    vector_mode=cfg.vector_mode, device=dev)
     try:
         check_observations(cfg, env.image)
+        check_sizes(cfg, env.obs_dim, env.action.param_dim)
         if run_dir is None:
-            run_dir = _prepare_run_dir(out, cfg, force)
-            (run_dir / "config.toml").write_text(to_toml(cfg))
-        return _loop(cfg, module, env, dev, run_dir, resume is not None, progress, log_every, stop_at_steps)
+            run_dir = Path(out) if out is not None else rundir.default_name(cfg.algo, cfg.env_id, cfg.seed)
+            lock, created = rundir.prepare(run_dir, force)
+            started: list[bool] = []
+            try:
+                atomic_write(run_dir / "config.toml", to_toml(cfg).encode())
+                return _loop(cfg, module, env, dev, run_dir, False, progress, log_every, stop_at_steps,
+                             on_start=lambda: started.append(True))
+            except BaseException:
+                if not started:  # a failed start leaves no run directory behind
+                    _remove_failed_start(run_dir, created)
+                raise
+            finally:
+                lock.release()
+        with rundir.RunLock(run_dir):
+            return _loop(cfg, module, env, dev, run_dir, True, progress, log_every, stop_at_steps, finished=finished)
     finally:
         env.close()
+
+
+def _finished_result(run_dir: Path, cfg: Config) -> RunResult:
+    counters = read_counters(run_dir)
+    returns = read_csv(run_dir / "episodes.csv").get("return", [])
+    return RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates, counters.train_seconds,
+                     counters.finished.startswith("reached"), counters.finished, list(returns))
+
+
+def _remove_failed_start(run_dir: Path, created: bool) -> None:
+    for name in rundir.RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    if created:
+        try:
+            run_dir.rmdir()
+        except OSError:
+            pass
+
+
+def _resumed_config(run_dir: Path, algo: str, steps: int | None, episodes: int | None) -> tuple[Config, Path, bool]:
+    """The run's own config, with a new budget where one is given; and whether the run has
+    finished and the budget does not extend it (then nothing is left to train)."""
+    if not (run_dir / "config.toml").exists():
+        raise AscentError(f"cannot resume {run_dir}: no config.toml there; is it a run directory?")
+    if not (run_dir / "checkpoint.safetensors").exists():
+        raise AscentError(f"cannot resume {run_dir}: it has no checkpoint yet; start it again with --force")
+    saved = load_preset(run_dir / "config.toml")
+    saved_algo = saved.pop("algo", None)
+    if algo and saved_algo and algo != saved_algo:
+        raise AscentError(f"{run_dir} is a {saved_algo} run; resume it with: ascent train --resume {run_dir}")
+    env_id = saved.pop("env_id", None)
+    if not isinstance(saved_algo, str) or not isinstance(env_id, str):
+        raise AscentError(f"cannot resume {run_dir}: its config.toml names no algo and env_id")
+    cfg = make_config(saved_algo, env_id, saved, preset=None)
+    counters = read_counters(run_dir)
+    budget = ""
+    if steps is not None:
+        if steps <= counters.steps:
+            raise AscentError(f"--steps {steps:,} does not extend {run_dir}, which has done {counters.steps:,} steps")
+        budget = f"step budget {cfg.total_steps:,} -> {steps:,}"
+        cfg = dataclasses.replace(cfg, total_steps=steps, total_episodes=0)
+    elif episodes is not None:
+        if episodes <= counters.episodes:
+            raise AscentError(f"--episodes {episodes:,} does not extend {run_dir}, which has done "
+                              f"{counters.episodes:,} episodes")
+        budget = f"episode budget {cfg.total_episodes or 'none'} -> {episodes:,}"
+        cfg = dataclasses.replace(cfg, total_episodes=episodes, total_steps=max(cfg.total_steps, 2**62))
+    if budget:
+        cfg.validate()
+        print(f"extending {run_dir}: {budget}", file=sys.stderr)
+        atomic_write(run_dir / "config.toml", to_toml(cfg).encode())
+    return cfg, run_dir, bool(counters.finished) and not budget
 
 
 def _seed_everything(seed: int) -> None:
@@ -217,7 +264,8 @@ def _seed_everything(seed: int) -> None:
 
 
 def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
-          show_progress: bool, log_every: int, stop_at_steps: int | None = None) -> RunResult:
+          show_progress: bool, log_every: int, stop_at_steps: int | None = None,
+          on_start: Callable[[], None] = lambda: None, finished: bool = False) -> RunResult:
     _seed_everything(cfg.seed)
     policy = build_policy(cfg, env.obs_dim, env.action, env.image).to(dev)
     optimizers = module.make_optimizers(policy, cfg)
@@ -229,7 +277,7 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
         collector = Collector(env, policy, seed=cfg.seed, gamma=cfg.gamma, scale_rewards=cfg.scale_rewards, device=dev)
     try:
         return _loop_body(cfg, module, env, dev, run_dir, resuming, show_progress, log_every, stop_at_steps,
-                          policy, optimizers, collector)
+                          policy, optimizers, collector, on_start, finished)
     finally:
         if cfg.backend == "ray":
             collector.close()
@@ -237,22 +285,26 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
 
 def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
                show_progress: bool, log_every: int, stop_at_steps: int | None, policy: ActorCritic,
-               optimizers: dict[str, Any], collector: Any) -> RunResult:
-    counters = Counters()
+               optimizers: dict[str, Any], collector: Any, on_start: Callable[[], None],
+               finished: bool) -> RunResult:
+    counters, saved_gradient = Counters(), None
     if resuming:
-        counters, message = restore(run_dir, cfg, policy, optimizers, collector, env, dev)
+        counters, message, saved_gradient = restore(run_dir, cfg, policy, optimizers, collector, env, dev)
         print(message, file=sys.stderr)
     recorder = Recorder(run_dir, cfg, show_progress, log_every, resuming)
     gradient = Gradient(module.loss, policy, cfg, accelerate=True)
+    if saved_gradient is not None:
+        gradient.resume(saved_gradient)  # a run that fell back to autograd stays there
     meta = {"algo": cfg.algo, "env_id": cfg.env_id, "versions": versions(dev), "gradient": gradient.record()}
-    (run_dir / "run.json").write_text(json.dumps(meta, indent=1))
-    if show_progress:
-        print(gradient.describe(), file=sys.stderr)
+    if not finished:
+        atomic_write(run_dir / "run.json", json.dumps(meta, indent=1).encode())
+        if show_progress:
+            print(gradient.describe(), file=sys.stderr)
     start = time.perf_counter() - counters.train_seconds
     drawer = CurvesDrawer()
     try:
         return _train_until_stop(cfg, module, env, dev, run_dir, stop_at_steps, policy, optimizers, collector,
-                                 counters, recorder, gradient, meta, start, drawer)
+                                 counters, recorder, gradient, meta, start, drawer, on_start, finished)
     finally:
         drawer.close()
 
@@ -260,36 +312,44 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
 def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path,
                       stop_at_steps: int | None, policy: ActorCritic, optimizers: dict[str, Any], collector: Any,
                       counters: Counters, recorder: Recorder, gradient: Gradient, meta: dict[str, Any],
-                      start: float, drawer: CurvesDrawer) -> RunResult:
+                      start: float, drawer: CurvesDrawer, on_start: Callable[[], None], finished: bool) -> RunResult:
     target = cfg.target_return if cfg.target_return is not None else env.reward_threshold
-    with _StopFlag() as stop:
-        while True:
-            metrics = _iteration(cfg, module, policy, optimizers, collector, gradient, counters, recorder, start)
-            if not all(math.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
-                bad = ", ".join(f"{k}={v}" for k, v in metrics.items() if k.startswith("loss/"))
-                raise AscentError(
-                    f"loss diverged at update {counters.updates} ({bad}); the last good checkpoint is kept "
-                    f"in {run_dir}; lower lr or set max_grad_norm"
-                )
-            if cfg.diagnose_every and counters.updates % cfg.diagnose_every == 0:
-                start += _diagnose(cfg, policy, run_dir, counters)  # diagnosis is not training time
-            stop_reason, solved = _stop_reason(cfg, counters, recorder.avg100, target, stop_at_steps, stop.signal)
-            if stop_reason:
-                break
-            if cfg.checkpoint_every and counters.updates % cfg.checkpoint_every == 0:
-                recorder.sync()
-                save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters)
+    if finished:  # killed after its final checkpoint: only the files written after it are left to write
+        stop_reason = counters.finished
+    else:
+        on_start()
+        counters.finished = ""
+        with _StopFlag() as stop:
+            while True:
+                metrics = _iteration(cfg, module, policy, optimizers, collector, gradient, counters, recorder, start)
+                if not all(math.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
+                    bad = ", ".join(f"{k}={v}" for k, v in metrics.items() if k.startswith("loss/"))
+                    raise AscentError(
+                        f"loss diverged at update {counters.updates} ({bad}); the last good checkpoint is kept "
+                        f"in {run_dir}; lower lr or set max_grad_norm"
+                    )
+                if cfg.diagnose_every and counters.updates % cfg.diagnose_every == 0:
+                    start += _diagnose(cfg, policy, run_dir, counters)  # diagnosis is not training time
+                stop_reason = _stop_reason(cfg, counters, recorder.avg100, target, stop_at_steps, stop.signal)
+                if stop_reason:
+                    break
+                if cfg.checkpoint_every and counters.updates % cfg.checkpoint_every == 0:
+                    recorder.sync()
+                    save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters, gradient.record())
+        if not stop_reason.startswith(("paused", "stopped by")):
+            counters.finished = stop_reason  # a resume of this checkpoint has nothing left to train
 
     recorder.close(counters)
-    save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters)
+    if not finished:
+        save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters, gradient.record())
     save_model(run_dir, policy, cfg, env, dev)
     meta["gradient"] = gradient.record()  # with the self-check's outcome
-    (run_dir / "run.json").write_text(json.dumps(meta, indent=1))
+    atomic_write(run_dir / "run.json", json.dumps(meta, indent=1).encode())
     _draw_curves(run_dir, drawer)
     if stop_reason.startswith("stopped by"):
         print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
     return RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates,
-                     counters.train_seconds, solved, stop_reason, recorder.returns)
+                     counters.train_seconds, stop_reason.startswith("reached"), stop_reason, recorder.returns)
 
 
 def _iteration(cfg: Config, module: Any, policy: ActorCritic, optimizers: dict[str, Any], collector: Any,
@@ -312,19 +372,19 @@ def _iteration(cfg: Config, module: Any, policy: ActorCritic, optimizers: dict[s
 
 
 def _stop_reason(cfg: Config, counters: Counters, avg100: float | None, target: float | None,
-                 stop_at_steps: int | None, signum: int | None) -> tuple[str, bool]:
-    """(why the run stops now, or "", whether it reached its target)."""
+                 stop_at_steps: int | None, signum: int | None) -> str:
+    """Why the run stops now, or ""."""
     if target is not None and avg100 is not None and avg100 >= target:
-        return f"reached a 100-episode average of {avg100:.1f} >= {target:g}", True
+        return f"reached a 100-episode average of {avg100:.1f} >= {target:g}"
     if counters.steps >= cfg.total_steps:
-        return f"step budget {cfg.total_steps:,} reached", False
+        return f"step budget {cfg.total_steps:,} reached"
     if cfg.total_episodes and counters.episodes >= cfg.total_episodes:
-        return f"episode budget {cfg.total_episodes:,} reached", False
+        return f"episode budget {cfg.total_episodes:,} reached"
     if stop_at_steps is not None and counters.steps >= stop_at_steps:
-        return f"paused at {counters.steps:,} steps", False
+        return f"paused at {counters.steps:,} steps"
     if signum is not None:
-        return f"stopped by {signal.Signals(signum).name}", False
-    return "", False
+        return f"stopped by {signal.Signals(signum).name}"
+    return ""
 
 
 def _diagnose(cfg: Config, policy: ActorCritic, run_dir: Path, counters: Counters) -> float:

@@ -138,6 +138,15 @@ class Gradient:
             out["self_check"] = self.check_result
         return out
 
+    def resume(self, saved: dict[str, str]) -> None:
+        """Carry a resumed run's self-check over: a run that fell back to autograd stays there."""
+        result = saved.get("self_check", "")
+        if result.startswith("failed") and self.accelerator is not None:
+            self.reason = f"{self.accelerator.name} failed its self-check"
+            self.accelerator = None
+        if result:
+            self.check_result, self.checked = result, True
+
     def autograd(self, batch: Any, progress: float) -> Metrics:
         loss, metrics = self.loss(self.policy, batch, self.cfg, progress)
         loss.backward()
@@ -217,7 +226,7 @@ class Gradient:
             self.reason = f"{self.accelerator.name} failed its self-check"
             self.accelerator = None
             return want
-        self.check_result = f"passed (gradient within {rel:.1e} relative)"
+        self.check_result = f"passed (gradient within {rel:.1e} relative)"  # checkpointed: a resume keeps it
         # the accelerator's own gradients go on, so that a run's trajectory does not depend on
         # which update was its first (a resumed run checks again)
         for p, g in zip(params, got_grads):

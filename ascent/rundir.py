@@ -1,0 +1,101 @@
+"""A run directory's life: created empty (or replaced with ``--force``, ascent's own files only),
+locked for as long as one process trains in it, and removed again if the run fails to start."""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from ascent.errors import AscentError
+
+__all__ = ["RUN_FILES", "RUN_DIRS", "prepare", "RunLock", "is_run_file"]
+
+RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "model.safetensors", "model.json",
+             "checkpoint.safetensors", "checkpoint.json", "run.json", "curves.png", "diagnostics.csv",
+             "diagnostics.png", ".lock")
+"""Every file a run writes into its directory (and its temporary files, ``.NAME.tmp``)."""
+RUN_DIRS = ("tb",)
+LOCK = ".lock"
+
+
+def is_run_file(name: str) -> bool:
+    return name in RUN_FILES or (name.startswith(".") and name.endswith(".tmp") and name[1:-4] in RUN_FILES)
+
+
+def _foreign(run_dir: Path) -> list[str]:
+    """What in ``run_dir`` ascent did not write."""
+    return sorted(p.name + ("/" if p.is_dir() else "") for p in run_dir.iterdir()
+                  if not (is_run_file(p.name) or (p.name in RUN_DIRS and p.is_dir())))
+
+
+def default_name(algo: str, env_id: str, seed: int) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{algo}-{env_id.split(':')[-1].replace('/', '-')}-s{seed}-{stamp}"
+
+
+def prepare(run_dir: Path, force: bool) -> tuple[RunLock, bool]:
+    """Create (or, with ``force``, clear) ``run_dir`` and lock it; (the lock, whether this call
+    created the directory). Refuses a directory in use, a non-empty one without ``force``, and with
+    ``force`` one that holds anything ascent did not write."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise AscentError(f"run directory {run_dir} is a file; choose another --out")
+    created = not run_dir.exists()
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise AscentError(f"cannot create run directory {run_dir}: {e.strerror}; choose another --out") from None
+    lock = RunLock(run_dir)  # before looking inside: two fresh runs cannot both find it empty
+    try:
+        contents = [p for p in run_dir.iterdir() if p.name != LOCK]
+        if contents:
+            if not force:
+                raise AscentError(f"run directory {run_dir} is not empty; pass --resume {run_dir} to continue it, "
+                                  "--force to replace it, or choose another --out")
+            foreign = _foreign(run_dir)
+            if foreign:
+                shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+                raise AscentError(f"--force refuses to clear {run_dir}: it holds files ascent did not write "
+                                  f"({shown}); move them or choose another --out")
+            for p in contents:
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+    except BaseException:
+        lock.release()
+        raise
+    return lock, created
+
+
+class RunLock:
+    """An exclusive ``flock`` on ``RUN_DIR/.lock``, held for the life of the run."""
+
+    def __init__(self, run_dir: Path) -> None:
+        import fcntl
+
+        self.path = run_dir / LOCK
+        try:
+            self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise AscentError(f"cannot write to run directory {run_dir}: {e.strerror}") from None
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            os.close(self._fd)
+            self._fd = None
+            if e.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise AscentError(f"run directory {run_dir} is in use by another ascent process; wait for it "
+                                  "to finish or choose another --out") from None
+            raise AscentError(f"cannot lock run directory {run_dir}: {e.strerror}") from None
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> RunLock:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
