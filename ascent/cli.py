@@ -263,6 +263,10 @@ def main(argv: list[str] | None = None) -> int:
     except AscentError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a full, read-only or missing disk path met outside ascent's own writes
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"error: {e.strerror or e}{where}; check the path, its permissions and the free space", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
@@ -71,6 +72,8 @@ class Config:
     backend: str = field(default="local", metadata=_doc("'local', or 'ray' for rollout workers on Ray"))
     workers: int = field(default=2, metadata=_doc("Ray rollout workers (num_envs is split over them)"))
     ray_address: str = field(default="", metadata=_doc("Ray cluster to join ('auto' or an address); '' starts one"))
+    ray_restart_timeout: float = field(
+        default=120.0, metadata=_doc("seconds a dead Ray worker may take to come back before the run stops"))
     tensorboard: bool = field(default=False, metadata=_doc("also write TensorBoard event files to RUN_DIR/tb"))
     diagnose_every: int = field(default=0, metadata=_doc("gradient diagnostics every N updates (0: off)"))
     diagnose_batches: int = field(default=10, metadata=_doc("batches per diagnosis"))
@@ -107,6 +110,7 @@ class Config:
             (self.checkpoint_every >= 0, f"checkpoint_every={self.checkpoint_every} must be >= 0"),
             (self.backend in ("local", "ray"), f"backend={self.backend!r}: use 'local' or 'ray'"),
             (self.workers >= 1, f"workers={self.workers} must be at least 1"),
+            (self.ray_restart_timeout > 0, f"ray_restart_timeout={self.ray_restart_timeout} must be > 0"),
             (self.diagnose_every >= 0, f"diagnose_every={self.diagnose_every} must be >= 0"),
             (self.diagnose_batches >= 2, f"diagnose_batches={self.diagnose_batches} must be >= 2"),
             (self.diagnose_episodes >= 1, f"diagnose_episodes={self.diagnose_episodes} must be >= 1"),
@@ -307,6 +311,10 @@ def _coerce(cls: type[Config], key: str, value: Any) -> Any:
     if key not in types:
         raise AscentError(f"unknown config key {key!r} for {cls.algo}{suggest(key, types)}")
     kind = types[key]
+    numeric = kind in (int, float) or float in typing.get_args(kind)
+    if isinstance(value, str) and numeric and value.strip().lower() not in ("none", "null", "inf", "+inf", "-inf", "nan"):
+        if not _DECIMAL.fullmatch(value.strip().replace("_", "")):
+            raise AscentError(f"bad value for {key}: {value!r} is not a decimal number (e.g. {key}=3e-4)")
     if isinstance(value, str) and kind is not str:
         try:
             value = tomllib.loads(f"v = {value}")["v"]
@@ -334,11 +342,14 @@ def _coerce(cls: type[Config], key: str, value: Any) -> Any:
         return value
     if typing.get_origin(kind) is list:
         if isinstance(value, int) and not isinstance(value, bool):
-            value = [value]
+            raise AscentError(f"bad value for {key}: {value!r} is not a list; write {key}=[{value}]")
         if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
             raise AscentError(f"bad value for {key}: {value!r} is not a list of integers like [64, 64]")
         return list(value)
     return value
+
+
+_DECIMAL = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?")
 
 
 def _type_name(kind: Any) -> str:

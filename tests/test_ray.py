@@ -31,7 +31,24 @@ def test_ppo_on_ray_learns_like_local(tmp_path):
     assert ascent.evaluate(run.run_dir, episodes=10)["mean_return"] > 150
 
 
-def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd):
+@pytest.fixture
+def busy_cpus():
+    """Both cores kept busy by other processes, as on a loaded CI machine."""
+    burners = [subprocess.Popen(["nice", "-n", "5", sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    time.sleep(0.5)
+    yield
+    for b in burners:
+        b.kill()
+        b.wait()
+
+
+def test_killed_worker_comes_back_on_a_busy_machine(tmp_path, capfd, busy_cpus):
+    test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=30_000, kill_after=0.3)
+    err = capfd.readouterr().err
+    assert "is lost" not in err
+
+
+def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=200_000, kill_after=1.0):
     from ascent.distributed import ray_collector
 
     killed = []
@@ -42,7 +59,7 @@ def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd):
         pid = self.pids()[1]
 
         def kill():
-            time.sleep(1.0)
+            time.sleep(kill_after)
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
 
@@ -50,13 +67,13 @@ def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd):
 
     ray_collector.RayCollector.__init__ = init_and_schedule_kill
     try:
-        run = ascent.train("ppo", "CartPole-v1", seed=1, steps=200_000, out=tmp_path / "k", progress=False,
+        run = ascent.train("ppo", "CartPole-v1", seed=1, steps=steps, out=tmp_path / "k", progress=False,
                            target=float("inf"), overrides={"backend": "ray", "workers": 2})
     finally:
         ray_collector.RayCollector.__init__ = original
-    assert killed and run.steps >= 200_000
+    assert killed and run.steps >= steps
     err = capfd.readouterr().err
-    assert "worker 1 died during collection" in err
+    assert err.count("worker 1 died during collection") == 1, err  # one restart logged for one kill
     last = (tmp_path / "k" / "updates.csv").read_text().splitlines()[-1].split(",")
     header = (tmp_path / "k" / "updates.csv").read_text().splitlines()[0].split(",")
     assert float(last[header.index("ray/worker_restarts")]) >= 1

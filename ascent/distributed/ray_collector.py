@@ -94,11 +94,9 @@ class RayCollector:
         self.policy = policy
         self.log = log or (lambda msg: print(msg, file=sys.stderr))
         self.restarts = 0
+        self.restart_timeout = float(getattr(cfg, "ray_restart_timeout", 120.0))
         self.last_seconds: list[float] = []
         self.broadcast_seconds = 0.0
-        # The trainer's checkpoint code reads these; a Ray run resumes with fresh episodes.
-        self._obs = None
-        self.scaler = None
         self._seed: int | None = cfg.seed
 
     def pids(self) -> list[int]:
@@ -111,19 +109,27 @@ class RayCollector:
         pending = {i: w.collect.remote(weights, num_steps) for i, w in enumerate(self.workers)}
         results: dict[int, dict] = {}
         tries = dict.fromkeys(pending, 0)
+        lost_since: dict[int, float] = {}  # when each failing worker first failed in this collection
         while pending:
             i, ref = next(iter(pending.items()))
             try:
                 results[i] = self.ray.get(ref)
                 del pending[i]
             except self.ray.exceptions.RayActorError as e:
-                tries[i] += 1
-                if tries[i] > 3:
+                now = time.monotonic()
+                if i not in lost_since:  # one death, however many calls fail while Ray restarts it
+                    lost_since[i] = now
+                    self.restarts += 1
+                    self.log(f"ray: worker {i} died during collection; Ray restarts it and its share is collected "
+                             f"again ({self.restarts} restart(s) so far)")
+                elif now - lost_since[i] > self.restart_timeout:
                     cause = str(e).strip().splitlines()[-1][:300]
-                    raise AscentError(f"ray worker {i} keeps failing ({cause})") from None
-                self.restarts += 1
-                self.log(f"ray: worker {i} died during collection; Ray restarts it and its share is collected again "
-                         f"({self.restarts} restart(s) so far)")
+                    raise AscentError(f"ray worker {i} is lost: it did not come back within {self.restart_timeout:g} s "
+                                      f"of restarting ({cause}); check the cluster, or raise ray_restart_timeout"
+                                      ) from None
+                # a restarting actor refuses calls for a while (longer on a busy machine): back off
+                time.sleep(min(0.05 * 2 ** tries[i], 2.0))
+                tries[i] += 1
                 pending[i] = self.workers[i].collect.remote(weights, num_steps)
         parts = [results[i] for i in range(len(self.workers))]
         self.last_seconds = [p["seconds"] for p in parts]

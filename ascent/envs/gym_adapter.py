@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -24,15 +26,32 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     try:
         if ":" in env_id:
             module, name = env_id.split(":", 1)
-            importlib.import_module(module)
+            _import_env_module(env_id, module)
         return gym.spec(name)
     except ModuleNotFoundError as e:
-        raise AscentError(f"cannot import the module of env {env_id!r}: {e}; check the 'module:Env-vN' form") from None
+        raise AscentError(f"cannot import the module of env {env_id!r}: {e}; check the 'module:Env-vN' form, "
+                          "and run from the directory that holds the module (or put it on PYTHONPATH)") from None
     except gym.error.Error:
         raise AscentError(
             f"unknown env id {env_id!r}{suggest(name, gym.registry.keys())}; "
             "give a registered Gymnasium id or 'module:EnvName-vN'"
         ) from None
+
+
+def _import_env_module(env_id: str, module: str) -> None:
+    """Import the module that registers a ``module:Env-vN`` env; the current directory is
+    searched too, as ``python -m`` would (the ``ascent`` script's own folder is on the path instead)."""
+    cwd = os.getcwd()
+    if cwd not in sys.path and "" not in sys.path:
+        sys.path.append(cwd)
+    try:
+        importlib.import_module(module)
+    except ModuleNotFoundError:
+        raise
+    except SystemExit as e:
+        raise AscentError(f"the module of env {env_id!r} called sys.exit({e.code}) on import; fix {module}") from None
+    except Exception as e:  # noqa: BLE001 - the user's module: one line naming it, not its traceback
+        raise AscentError(f"importing the module of env {env_id!r} raised {type(e).__name__}: {e}") from None
 
 
 def action_spec(space: gym.Space) -> ActionSpec:
@@ -148,7 +167,15 @@ class GymnasiumVecEnv:
         return self._tensor(np.asarray(obs, dtype=np.float32).reshape(self.num_envs, -1))
 
     def reset(self, seed: int | list[int] | None = None) -> torch.Tensor:
-        obs, _ = self.vec.reset(seed=seed)  # type: ignore[arg-type]  # a list seeds env i with seed[i]
+        try:
+            obs, _ = self.vec.reset(seed=seed)  # type: ignore[arg-type]  # a list seeds env i with seed[i]
+        except AscentError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+            if self.writes_arrays:  # find the sub-env whose reset does not fit its space
+                for i, env in enumerate(self.vec.envs):  # type: ignore[attr-defined]
+                    self._check_observation(self._call(env.reset, None, 0, i)[0], 0, i, "reset observation")
+            raise AscentError(f"env {self.env_id} raised {type(e).__name__} in reset(): {e}") from None
         self._check_finite(obs, None)
         return self._obs(obs)
 
@@ -164,7 +191,13 @@ class GymnasiumVecEnv:
             truncated = np.empty(n, dtype=bool)
             self.step_into(a, obs, next_obs, reward, terminated, truncated)
         else:
-            raw, reward, terminated, truncated, info = self.vec.step(self._env_actions(a))
+            try:
+                raw, reward, terminated, truncated, info = self.vec.step(self._env_actions(a))
+            except AscentError:
+                raise
+            except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+                raise AscentError(f"env {self.env_id} failed at step {self._steps + 1}: {type(e).__name__}: "
+                                  f"{str(e).splitlines()[0] if str(e) else ''}") from None
             next_raw = raw
             if "_final_obs" in info:
                 mask = info["_final_obs"]
@@ -210,17 +243,26 @@ class GymnasiumVecEnv:
             raise ValueError("step_into writes obs and next_obs through reshaped views: pass C-contiguous rows")
         observations, rewards, ends, limits = [], [], [], []
         final = []
+        step = self._steps + 1
+        first = self._steps == 0
         for i, (env, action) in enumerate(zip(self.vec.envs, self._env_actions(actions))):  # type: ignore[attr-defined]
-            o, r, te, tr, _ = env.step(action)
+            o, r, te, tr, _ = self._call(env.step, action, step, i)
+            if first:
+                self._check_step(o, r, te, tr, step, i)
             rewards.append(r)
             ends.append(te)
             limits.append(tr)
             if te or tr:
                 final.append((i, o))
-                o, _ = env.reset()
+                o, _ = self._call(env.reset, None, step, i)
             observations.append(o)
         # through the sub-envs' own shape, cast to float32 as ``np.asarray(obs, np.float32)`` would
-        obs.reshape(self._obs_shape)[:] = observations
+        try:
+            obs.reshape(self._obs_shape)[:] = observations
+        except (ValueError, TypeError):
+            for i, o in enumerate(observations):
+                self._check_observation(o, step, i)
+            raise
         next_obs[:] = obs
         for i, o in final:
             next_obs[i] = np.asarray(o, dtype=np.float32).reshape(-1)
@@ -230,6 +272,38 @@ class GymnasiumVecEnv:
         self._steps += 1
         if check:
             self._check_finite(next_obs, reward)
+
+    def _call(self, fn: Any, arg: Any, step: int, i: int) -> Any:
+        """A sub-env's step or reset; what it raises becomes one line naming the env and the step."""
+        try:
+            return fn(arg) if arg is not None else fn()
+        except AscentError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+            what = getattr(fn, "__name__", "step")
+            raise AscentError(f"env {self.env_id} raised {type(e).__name__} in {what}() at step {step} "
+                              f"(env index {i}): {e}") from None
+
+    def _check_observation(self, o: Any, step: int, i: int, field: str = "observation") -> None:
+        space = self.vec.single_observation_space
+        arr = np.asarray(o)
+        if arr.dtype.kind not in "biuf":
+            raise AscentError(f"env {self.env_id} returned a {field} of dtype {arr.dtype} at step {step} "
+                              f"(env index {i}); its observation_space declares {space}")
+        if arr.shape != space.shape:
+            raise AscentError(f"env {self.env_id} returned a {field} of shape {arr.shape} at step {step} "
+                              f"(env index {i}); its observation_space declares shape {space.shape}")
+
+    def _check_step(self, o: Any, r: Any, te: Any, tr: Any, step: int, i: int) -> None:
+        """The first step's outputs against the declared spaces and types (once: it costs a few µs)."""
+        self._check_observation(o, step, i)
+        if isinstance(r, (bool, np.bool_)) or not isinstance(r, (int, float, np.integer, np.floating)):
+            raise AscentError(f"env {self.env_id} returned a reward of type {type(r).__name__} ({r!r}) at step "
+                              f"{step} (env index {i}); a reward is a number")
+        for name, flag in (("terminated", te), ("truncated", tr)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise AscentError(f"env {self.env_id} returned {name}={flag!r} ({type(flag).__name__}) at step "
+                                  f"{step} (env index {i}); it must be a bool")
 
     def check_rows(self, next_obs: np.ndarray, rewards: np.ndarray) -> None:
         """The finiteness check of the last T steps (``next_obs`` [T, N, obs_dim], ``rewards``

@@ -75,22 +75,46 @@ def _cache_dir() -> Path:
 
 
 def _compile() -> Path | None:
+    """The compiled library in the per-user cache, built (or rebuilt) where it is missing, foreign
+    or broken. The cache key is a hash of source, flags, compiler and CPU; a file under that name is
+    trusted only if its own SHA-256 matches the one recorded beside it when it was built, and the
+    directory and file belong to this user and are writable by no one else."""
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if compiler is None:
         return None
     source = _SOURCE.read_bytes()
     key = " ".join([compiler, *_FLAGS, *_NATIVE, sys.platform, platform.machine(), _cpu_flags()])
-    target = _cache_dir() / f"actor_critic_step-{hashlib.sha256(source + key.encode()).hexdigest()[:16]}.so"
-    if target.exists():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    # compile beside the target and rename: another process never loads a half-written library
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    cache = _cache_dir()
+    target = cache / f"actor_critic_step-{hashlib.sha256(source + key.encode()).hexdigest()[:16]}.so"
+    digest_file = target.with_suffix(".sha256")
+    try:
+        cache.mkdir(parents=True, exist_ok=True, mode=0o700)
+    except OSError:
+        return None
+    unsafe = _unsafe(cache)
+    if unsafe:
+        _warn(f"not using the kernel cache {cache}: {unsafe}; the compiled kernels are off (set "
+              "ASCENT_KERNEL_CACHE to a private directory)")
+        return None
+    if target.exists() or digest_file.exists():
+        problem = _unsafe(target) or _digest_mismatch(target, digest_file)
+        if not problem:
+            return target
+        _warn(f"rebuilding the compiled kernels: the cached {target.name} {problem}")
+    # compile into a fresh file beside the target and rename: no process loads a half-written
+    # library, and a file planted under the temporary name is never used
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
     os.close(fd)
     try:
         for flags in ([*_FLAGS, *_NATIVE], _FLAGS):  # a compiler without -march=native gets the plain build
             done = subprocess.run([compiler, *flags, "-o", tmp, str(_SOURCE), "-lm"], capture_output=True, timeout=120)
             if done.returncode == 0:
+                os.chmod(tmp, 0o700)
+                digest = hashlib.sha256(Path(tmp).read_bytes()).hexdigest()
+                fd2, tmp_digest = tempfile.mkstemp(suffix=".sha256", dir=cache)
+                with os.fdopen(fd2, "w") as f:
+                    f.write(digest)
+                os.replace(tmp_digest, digest_file)
                 os.replace(tmp, target)
                 return target
         return None
@@ -99,6 +123,34 @@ def _compile() -> Path | None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _unsafe(path: Path) -> str:
+    """Why ``path`` cannot be trusted (another user's, or writable by others), or ""."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return "is missing"
+    except OSError as e:
+        return f"cannot be read ({e.strerror})"
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        return f"belongs to another user (uid {st.st_uid})"
+    if st.st_mode & 0o022:
+        return "is writable by other users"
+    return ""
+
+
+def _digest_mismatch(target: Path, digest_file: Path) -> str:
+    try:
+        want = digest_file.read_text().strip()
+        got = hashlib.sha256(target.read_bytes()).hexdigest()
+    except OSError:
+        return "has no recorded hash"
+    return "" if want == got else "does not match the hash recorded when it was built"
+
+
+def _warn(line: str) -> None:
+    print(f"warning: {line}", file=sys.stderr)
 
 
 def _cpu_flags() -> str:
@@ -130,6 +182,8 @@ def load() -> tuple[ctypes.CDLL, int | None] | None:
         try:
             path = _compile()
             lib = None if path is None else ctypes.CDLL(str(path))
+            if lib is not None and not hasattr(lib, "ascent_actor_critic_step"):
+                raise OSError("not ascent's library")
         except OSError:
             lib = None
         if lib is None:
