@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import subprocess
 import sys
@@ -12,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from ascent.errors import AscentError
+from ascent.files import atomic_write
 from ascent.logging import read_csv
 
 __all__ = ["plot_runs", "save_curves", "moving_average", "CurvesDrawer"]
@@ -92,8 +94,10 @@ def save_curves(run_dir: str | Path, out: str | Path | None = None) -> Path:
 
     fig = plot_runs([run_dir])
     path = Path(out) if out else Path(run_dir) / "curves.png"
-    fig.savefig(path, dpi=110)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
+    atomic_write(path, buffer.getvalue())  # a kill mid-draw leaves the old figure or none, never half of one
     return path
 
 

@@ -48,6 +48,7 @@ def prepare(run_dir: Path, force: bool) -> tuple[RunLock, bool]:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise AscentError(f"cannot create run directory {run_dir}: {e.strerror}; choose another --out") from None
+    had_lock = (run_dir / LOCK).exists()
     lock = RunLock(run_dir)  # before looking inside: two fresh runs cannot both find it empty
     try:
         contents = [p for p in run_dir.iterdir() if p.name != LOCK]
@@ -64,6 +65,10 @@ def prepare(run_dir: Path, force: bool) -> tuple[RunLock, bool]:
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
     except BaseException:
         lock.release()
+        if not had_lock:  # leave the directory as it was found
+            (run_dir / LOCK).unlink(missing_ok=True)
+            if created:
+                run_dir.rmdir()
         raise
     return lock, created
 

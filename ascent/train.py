@@ -194,7 +194,7 @@ def train(
                 return _loop(cfg, module, env, dev, run_dir, False, progress, log_every, stop_at_steps,
                              on_start=lambda: started.append(True))
             except BaseException:
-                if not started:  # a failed start leaves no run directory behind
+                if not started:  # a run that fails before its first update leaves no run directory behind
                     _remove_failed_start(run_dir, created)
                 raise
             finally:
@@ -251,9 +251,8 @@ def _resumed_config(run_dir: Path, algo: str, steps: int | None, episodes: int |
         budget = f"episode budget {cfg.total_episodes or 'none'} -> {episodes:,}"
         cfg = dataclasses.replace(cfg, total_episodes=episodes, total_steps=max(cfg.total_steps, 2**62))
     if budget:
-        cfg.validate()
+        cfg.validate()  # config.toml takes the new budget once the checkpoint has loaded (_loop_body)
         print(f"extending {run_dir}: {budget}", file=sys.stderr)
-        atomic_write(run_dir / "config.toml", to_toml(cfg).encode())
     return cfg, run_dir, bool(counters.finished) and not budget
 
 
@@ -291,6 +290,9 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     if resuming:
         counters, message, saved_gradient = restore(run_dir, cfg, policy, optimizers, collector, env, dev)
         print(message, file=sys.stderr)
+        text = to_toml(cfg)
+        if (run_dir / "config.toml").read_text() != text:  # a new budget (see _resumed_config)
+            atomic_write(run_dir / "config.toml", text.encode())
     recorder = Recorder(run_dir, cfg, show_progress, log_every, resuming)
     gradient = Gradient(module.loss, policy, cfg, accelerate=True)
     if saved_gradient is not None:
@@ -317,11 +319,11 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
     if finished:  # killed after its final checkpoint: only the files written after it are left to write
         stop_reason = counters.finished
     else:
-        on_start()
         counters.finished = ""
         with _StopFlag() as stop:
             while True:
                 metrics = _iteration(cfg, module, policy, optimizers, collector, gradient, counters, recorder, start)
+                on_start()  # one update done: from here on the run directory holds a run
                 if not all(math.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
                     bad = ", ".join(f"{k}={v}" for k, v in metrics.items() if k.startswith("loss/"))
                     raise AscentError(
@@ -340,12 +342,14 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
             counters.finished = stop_reason  # a resume of this checkpoint has nothing left to train
 
     recorder.close(counters)
-    if not finished:
-        save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters, gradient.record())
     save_model(run_dir, policy, cfg, env, dev)
     meta["gradient"] = gradient.record()  # with the self-check's outcome
     atomic_write(run_dir / "run.json", json.dumps(meta, indent=1).encode())
     _draw_curves(run_dir, drawer)
+    if not finished:
+        # last: the checkpoint that says "finished" is written only once every other file is, so a
+        # kill before it resumes from the previous checkpoint and writes them all again
+        save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters, gradient.record())
     if stop_reason.startswith("stopped by"):
         print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
     return RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates,

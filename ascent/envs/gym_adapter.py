@@ -38,6 +38,10 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
         ) from None
 
 
+def _a(noun: str) -> str:
+    return ("an " if noun[0] in "aeiou" else "a ") + noun
+
+
 def _import_env_module(env_id: str, module: str) -> None:
     """Import the module that registers a ``module:Env-vN`` env; the current directory is
     searched too, as ``python -m`` would (the ``ascent`` script's own folder is on the path instead)."""
@@ -288,10 +292,10 @@ class GymnasiumVecEnv:
         space = self.vec.single_observation_space
         arr = np.asarray(o)
         if arr.dtype.kind not in "biuf":
-            raise AscentError(f"env {self.env_id} returned a {field} of dtype {arr.dtype} at step {step} "
+            raise AscentError(f"env {self.env_id} returned {_a(field)} of dtype {arr.dtype} at step {step} "
                               f"(env index {i}); its observation_space declares {space}")
         if arr.shape != space.shape:
-            raise AscentError(f"env {self.env_id} returned a {field} of shape {arr.shape} at step {step} "
+            raise AscentError(f"env {self.env_id} returned {_a(field)} of shape {arr.shape} at step {step} "
                               f"(env index {i}); its observation_space declares shape {space.shape}")
 
     def _check_step(self, o: Any, r: Any, te: Any, tr: Any, step: int, i: int) -> None:

@@ -1,0 +1,46 @@
+"""Envs that break their own contract, one way each, registered for the 'hostile_envs:Name-v0' form."""
+
+import gymnasium as gym
+import numpy as np
+
+
+class _Base(gym.Env):
+    observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(3, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(3, np.float32), 1.0, False, False, {}
+
+
+class WrongShape(_Base):
+    def step(self, action):
+        return np.zeros(5, np.float32), 1.0, False, False, {}
+
+
+class WrongDtype(_Base):
+    def step(self, action):
+        return np.array(["a", "b", "c"]), 1.0, False, False, {}
+
+
+class WrongResetShape(_Base):
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(5, np.float32), {}
+
+
+class StringReward(_Base):
+    def step(self, action):
+        return np.zeros(3, np.float32), "1.0", False, False, {}
+
+
+class StepRaises(_Base):
+    def step(self, action):
+        raise RuntimeError("the simulator lost its connection")
+
+
+for cls in (WrongShape, WrongDtype, WrongResetShape, StringReward, StepRaises):
+    gym.register(f"{cls.__name__}-v0", entry_point=cls, max_episode_steps=50)
