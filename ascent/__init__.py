@@ -14,7 +14,7 @@ from ascent.agent import Agent, load  # noqa: E402
 from ascent.config import A2CConfig, PPOConfig, ReinforceConfig, TRPOConfig, make_config  # noqa: E402
 from ascent.errors import AscentError  # noqa: E402
 from ascent.evaluate import evaluate  # noqa: E402
-from ascent.train import RunResult, train  # noqa: E402
+from ascent.train import RunResult, UpdateEvent, train  # noqa: E402
 
 __all__ = [
     "train",
@@ -22,6 +22,7 @@ __all__ = [
     "evaluate",
     "Agent",
     "RunResult",
+    "UpdateEvent",
     "make_config",
     "ReinforceConfig",
     "A2CConfig",

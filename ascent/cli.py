@@ -6,6 +6,7 @@ User mistakes print one line (``error: ...``) and exit with status 2, never a tr
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 from pathlib import Path
@@ -33,6 +34,9 @@ def _parse_sets(items: list[str]) -> dict[str, Any]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="ascent", description="Policy-gradient RL: REINFORCE, A2C, PPO, TRPO on Gymnasium envs.")
+    from ascent import __version__
+
+    p.add_argument("--version", action="version", version=f"ascent {__version__}")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
 
     t = sub.add_parser("train", help="train an agent; writes a run directory")
@@ -42,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     budget = t.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=int, help="env-step budget")
     budget.add_argument("--episodes", type=int, help="episode budget")
-    t.add_argument("--target", type=float, help="stop when the 100-episode average reaches it (default: env threshold)")
+    t.add_argument("--target", help="stop when the 100-episode average reaches it: a number, 'none' (train to the "
+                   "budget) or 'auto' (default: the env's registered threshold)")
     t.add_argument("--out", help="run directory (default: runs/ALGO-ENV-sSEED-TIME)")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config field; repeatable")
     t.add_argument("--config", help="TOML file of config fields (a run's config.toml reruns it)")
@@ -72,7 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("plot", help="plot and overlay runs")
     pl.add_argument("run_dirs", nargs="+")
-    pl.add_argument("-o", "--output", help="image file (default: RUN_DIR/curves.png for one run, else curves.png)")
+    pl.add_argument("-o", "--output", help="image file (default: RUN_DIR/curves.png for one run; for several, "
+                    "FIRST_RUN-compare.png beside the first run)")
+    pl.add_argument("--x", choices=["episodes", "steps"], default="episodes", help="the x axis")
 
     d = sub.add_parser("diagnose", help="variance, SNR and bias of the policy-gradient estimators",
                        description="ascent diagnose RUN_DIR  |  ascent diagnose ALGO ENV_ID [--steps N --points P]")
@@ -104,8 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("report", help="IQM/median with bootstrap CIs, probability of improvement, curves")
     r.add_argument("run_dirs", nargs="+", help="run directories, or directories holding them (multi-seed, sweeps)")
-    r.add_argument("--group-by", choices=["path", "algo"], default="path",
-                   help="'path': one group per argument; 'algo': by each run's algorithm")
+    r.add_argument("--group-by", choices=["path", "algo", "env"], default="path",
+                   help="'path': one group per argument; 'algo': by each run's algorithm; 'env': by algorithm "
+                   "and env (the only grouping that accepts runs of different envs)")
     r.add_argument("-o", "--output", help="directory for report.md/.csv/.png (default: the first argument)")
 
     c = sub.add_parser("config", help="list an algorithm's config fields and defaults")
@@ -140,12 +148,12 @@ def _train(args: argparse.Namespace) -> int:
             sets[key] = str(value) if key != "ray_address" else value
     result = ascent.train(
         args.algo or "", args.env_id, seed=args.seed, steps=args.steps, episodes=args.episodes,
-        target=args.target, out=args.out, overrides=sets, config=args.config,
+        target="auto" if args.target is None else args.target, out=args.out, overrides=sets, config=args.config,
         preset=preset, device=args.device, force=args.force, resume=args.resume, progress=not args.quiet,
     )
     print(result)
     print(f"curves: {result.run_dir / 'curves.png'}")
-    return 0 if not result.stop_reason.startswith("stopped by") else 130
+    return 0 if not result.stop_reason.startswith("stopped by SIG") else 130
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -179,13 +187,17 @@ def _plot(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ascent.files import atomic_write
     from ascent.plots import plot_runs
 
-    fig = plot_runs(args.run_dirs)
+    fig = plot_runs(args.run_dirs, x=args.x)
+    first = Path(args.run_dirs[0])
     out = Path(args.output) if args.output else (
-        Path(args.run_dirs[0]) / "curves.png" if len(args.run_dirs) == 1 else Path("curves.png"))
-    fig.savefig(out, dpi=110)
+        first / "curves.png" if len(args.run_dirs) == 1 else first.parent / f"{first.resolve().name}-compare.png")
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
+    atomic_write(out, buffer.getvalue())
     print(out)
     return 0
 

@@ -46,11 +46,14 @@ class Config:
     rollout: ClassVar[str] = "steps"  # "steps": fixed [T, N] chunks; "episodes": complete episodes
 
     env_id: str = field(default="CartPole-v1", metadata=_doc("Gymnasium id, or 'module:EnvName-vN'"))
+    env_kwargs: dict[str, Any] = field(default_factory=dict,
+                                       metadata=_doc("keyword arguments for gym.make (env parameters)"))
     seed: int = field(default=0, metadata=_doc("seeds torch, numpy, Python and the environments"))
     total_steps: int = field(default=1_000_000, metadata=_doc("stop after this many env steps"))
     total_episodes: int = field(default=0, metadata=_doc("stop after this many episodes (0: no limit)"))
     target_return: float | None = field(
-        default=None, metadata=_doc("stop when the 100-episode average reaches it (None: env threshold)")
+        default=None, metadata=_doc("stop when the 100-episode average reaches it (unset: the env's registered "
+                                    "threshold; inf: train to the budget)")
     )
     num_envs: int = field(default=1, metadata=_doc("parallel environments"))
     num_steps: int = field(default=2048, metadata=_doc("steps per env per update (rollout length T)"))
@@ -170,7 +173,8 @@ class A2CConfig(Config):
 
     num_envs: int = 8
     num_steps: int = 5
-    gae_lambda: float = field(default=1.0, metadata=_doc("GAE lambda; 1.0 gives n-step returns"))
+    gae_lambda: float = field(default=1.0, metadata=_doc("GAE lambda: 0 is the one-step TD error, 1 the n-step "
+                                                          "return minus V(s); between trades bias for variance"))
     lr: float = 7e-4
     optimizer: str = field(default="rmsprop", metadata=_doc("'rmsprop' (as A2C's paper) or 'adam'"))
     normalize_advantages: bool = field(default=False, metadata=_doc("standardise advantages per batch"))
@@ -193,8 +197,10 @@ class PPOConfig(Config):
     clip_range: float = field(default=0.2, metadata=_doc("epsilon of the clipped ratio"))
     clip_range_vf: float = field(default=0.0, metadata=_doc("value clipping range (0: off)"))
     target_kl: float = field(default=0.0, metadata=_doc("stop the epochs once approx KL exceeds it (0: off)"))
-    gae_lambda: float = 0.95
-    normalize_advantages: bool = True
+    gae_lambda: float = field(default=0.95, metadata=_doc("GAE lambda: 0 is the one-step TD error, 1 the Monte "
+                                                           "Carlo return minus V(s); between trades bias for variance"))
+    normalize_advantages: bool = field(default=True, metadata=_doc("standardise advantages to zero mean, unit "
+                                                                   "std (per minibatch in PPO, per batch in TRPO)"))
     anneal_lr: bool = field(default=False, metadata=_doc("decay lr linearly to 0 over total_steps"))
     anneal_clip: bool = field(default=False, metadata=_doc("decay clip_range linearly to 0"))
 
@@ -234,8 +240,10 @@ class TRPOConfig(Config):
     line_search_shrink: float = field(default=0.8, metadata=_doc("step shrink factor per backtrack"))
     critic_epochs: int = field(default=10, metadata=_doc("critic passes per batch"))
     minibatch_size: int = field(default=128, metadata=_doc("critic minibatch size"))
-    gae_lambda: float = 0.95
-    normalize_advantages: bool = True
+    gae_lambda: float = field(default=0.95, metadata=_doc("GAE lambda: 0 is the one-step TD error, 1 the Monte "
+                                                           "Carlo return minus V(s); between trades bias for variance"))
+    normalize_advantages: bool = field(default=True, metadata=_doc("standardise advantages to zero mean, unit "
+                                                                   "std (per minibatch in PPO, per batch in TRPO)"))
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -305,10 +313,23 @@ def _field_types(cls: type[Config]) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
 
+SB3_NAMES = {
+    # the names Stable-Baselines3 (and the zoo's hyperparameter files) use, and ascent's
+    "learning_rate": "lr", "n_steps": "num_steps", "batch_size": "minibatch_size", "n_epochs": "epochs",
+    "n_envs": "num_envs", "n_timesteps": "total_steps", "total_timesteps": "total_steps",
+    "normalize_advantage": "normalize_advantages", "cg_max_steps": "cg_iters", "n_critic_updates": "critic_epochs",
+    "net_arch": "hidden_sizes", "activation_fn": "activation", "normalize": "normalize_obs",
+    "use_rms_prop": "optimizer",
+}
+
+
 def _coerce(cls: type[Config], key: str, value: Any) -> Any:
     """Check ``value`` against the field's type; strings from the command line are parsed as TOML."""
     types = _field_types(cls)
     if key not in types:
+        if SB3_NAMES.get(key) in types:
+            raise AscentError(f"unknown config key {key!r} for {cls.algo}: ascent calls it {SB3_NAMES[key]} "
+                              f"(--set {SB3_NAMES[key]}=...)")
         raise AscentError(f"unknown config key {key!r} for {cls.algo}{suggest(key, types)}")
     kind = types[key]
     numeric = kind in (int, float) or float in typing.get_args(kind)
@@ -340,6 +361,15 @@ def _coerce(cls: type[Config], key: str, value: Any) -> Any:
         if not isinstance(value, str):
             raise AscentError(f"bad value for {key}: {value!r} is not a string")
         return value
+    if typing.get_origin(kind) is dict:
+        if isinstance(value, str):
+            try:
+                value = tomllib.loads(f"v = {value}")["v"]
+            except tomllib.TOMLDecodeError:
+                pass
+        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+            raise AscentError(f"bad value for {key}: {value!r} is not a table like {{ length = 10 }}")
+        return dict(value)
     if typing.get_origin(kind) is list:
         if isinstance(value, int) and not isinstance(value, bool):
             raise AscentError(f"bad value for {key}: {value!r} is not a list; write {key}=[{value}]")
@@ -414,12 +444,16 @@ def _toml_value(v: Any) -> str:
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {v!r} as TOML")
 
 
-def to_toml(cfg: Config) -> str:
-    """The resolved config as TOML (None fields are left out and come back as their default)."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in to_dict(cfg).items() if v is not None]
+def to_toml(cfg: Config, note: str = "") -> str:
+    """The resolved config as TOML (None fields are left out and come back as their default);
+    ``note`` becomes a comment at the top."""
+    lines = [f"# {line}" for line in note.splitlines()]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in to_dict(cfg).items() if v is not None]
     return "\n".join(lines) + "\n"
 
 

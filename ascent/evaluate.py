@@ -16,14 +16,14 @@ __all__ = ["evaluate", "run_episodes"]
 @torch.no_grad()
 def run_episodes(
     policy: ActorCritic, env_id: str, episodes: int, *, seed: int = 10_000, deterministic: bool = False,
-    num_envs: int | None = None, backend: str = "gymnasium",
+    num_envs: int | None = None, backend: str = "gymnasium", env_kwargs: dict | None = None,
 ) -> list[float]:
     """Returns of exactly ``episodes`` episodes: each env's first episode, in rounds of envs.
 
     Counting only each env's first episode avoids the bias towards short episodes that taking
     whichever episodes finish first would have."""
     per_round = min(num_envs or 32, episodes)
-    env = make_env(env_id, per_round, backend=backend)
+    env = make_env(env_id, per_round, backend=backend, env_kwargs=env_kwargs)
     returns: list[float] = []
     try:
         obs = env.reset(seed=seed)
@@ -51,7 +51,8 @@ def evaluate(agent_or_run: Any, episodes: int = 20, deterministic: bool = False,
     from ascent.agent import Agent, load
 
     agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
-    returns = run_episodes(agent.policy, agent.env_id, episodes, seed=seed, deterministic=deterministic)
+    returns = run_episodes(agent.policy, agent.env_id, episodes, seed=seed, deterministic=deterministic,
+                           env_kwargs=agent.config.env_kwargs)
     return {
         "env_id": agent.env_id,
         "mean_return": float(np.mean(returns)),
@@ -74,11 +75,11 @@ def record_video(agent_or_run: Any, video_dir: str, episodes: int = 1, determini
 
     agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
     try:
-        env = gym.make(agent.env_id, render_mode="rgb_array")
+        env = gym.make(agent.env_id, render_mode="rgb_array", **agent.config.env_kwargs)
     except Exception as e:  # noqa: BLE001 - any env that cannot render is the same user problem
         raise AscentError(f"{agent.env_id} cannot render rgb_array frames ({str(e).splitlines()[0]})") from None
     try:
-        env = RecordVideo(env, video_dir, episode_trigger=lambda _: True, name_prefix=agent.env_id.replace("/", "-"))
+        env = RecordVideo(env, video_dir, episode_trigger=lambda _: True, name_prefix=_file_safe(agent.env_id))
     except gym.error.DependencyNotInstalled:
         raise AscentError("recording videos needs moviepy: pip install 'ascent[video]'") from None
     for i in range(episodes):
@@ -104,7 +105,7 @@ def frame_strip(agent_or_run: Any, out: str, frames: int = 6, every: int = 40, s
     from ascent.agent import Agent, load
 
     agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
-    env = gym.make(agent.env_id, render_mode="rgb_array")
+    env = gym.make(agent.env_id, render_mode="rgb_array", **agent.config.env_kwargs)
     obs, _ = env.reset(seed=seed)
     shots: list[tuple[int, Any]] = []
     t, done = 0, False
@@ -123,3 +124,8 @@ def frame_strip(agent_or_run: Any, out: str, frames: int = 6, every: int = 40, s
     fig.savefig(out, dpi=90)
     plt.close(fig)
     return out
+
+
+def _file_safe(name: str) -> str:
+    """An env id as a file-name prefix: 'corridor:Corridor-v0' -> 'corridor-Corridor-v0'."""
+    return "".join(c if c.isalnum() or c in "-_." else "-" for c in name)

@@ -95,18 +95,26 @@ class Progress:
         self._last = 0.0
         self._every = 0.2 if self.tty else 5.0
 
-    def update(self, steps: int, total: int, episodes: int, avg100: float | None, sps: float, force: bool = False,
-               total_episodes: int = 0) -> None:
+    def update(self, steps: int, total: int, episodes: int | list[int], avg100: float | None, sps: float,
+               force: bool = False, total_episodes: int = 0) -> None:
+        """``episodes``: the count so far, or each seed's count in a multi-seed run."""
         if not self.enabled:
             return
         now = time.perf_counter()
         if not force and now - self._last < self._every:
             return
         self._last = now
-        frac = min(max(steps / max(total, 1), episodes / total_episodes if total_episodes else 0.0), 1.0)
+        seeds = len(episodes) if isinstance(episodes, list) else 1
+        count = min(episodes) if isinstance(episodes, list) and episodes else int(episodes)  # type: ignore[arg-type]
+        frac = min(max(steps / max(total, 1), count / total_episodes if total_episodes else 0.0), 1.0)
         bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))
         avg = "  n/a" if avg100 is None else f"{avg100:7.1f}"
-        line = f"[{bar}] steps {steps:>9,d}  episodes {episodes:>6,d}  avg100 {avg}  {sps:>9,.0f} steps/s"
+        if isinstance(episodes, list):
+            shown = f"episodes/seed {min(episodes):,d}-{max(episodes):,d}" if episodes else "episodes/seed 0"
+        else:
+            shown = f"episodes {episodes:>6,d}"
+        line = (f"[{bar}] steps {steps:>9,d}  {shown}  avg100 {avg}  {sps:>9,.0f} steps/s  "
+                f"ETA {_eta(steps, total, count, total_episodes, sps, seeds)}")
         if self.tty:
             self.stream.write("\r" + line)
         else:
@@ -117,6 +125,21 @@ class Progress:
         if self.enabled and self.tty:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def _eta(steps: int, total: int, episodes: int, total_episodes: int, sps: float, seeds: int) -> str:
+    """Time left at the current rate to whichever budget comes first (a target may stop it sooner);
+    ``sps`` counts every seed's steps, ``steps`` and ``episodes`` one seed's."""
+    rate = sps / max(seeds, 1)
+    if rate <= 0 or steps <= 0:
+        return "--"
+    left = [(total - steps) / rate] if 0 < total < 2**60 else []
+    if total_episodes and episodes:
+        left.append((total_episodes - episodes) * (steps / rate) / episodes)
+    if not left:
+        return "--"
+    seconds = max(min(left), 0.0)
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{int(seconds // 60)}:{int(seconds % 60):02d}"
 
 
 def _in_notebook() -> bool:

@@ -217,7 +217,8 @@ def train_seeds(
     run_dir = Path(out)
     if run_dir.exists() and any(run_dir.iterdir()):
         raise AscentError(f"run directory {run_dir} is not empty; choose another --out")
-    env = make_env(cfg.env_id, K * N, backend=cfg.env_backend, vector_mode=cfg.vector_mode, device=dev)
+    env = make_env(cfg.env_id, K * N, backend=cfg.env_backend, vector_mode=cfg.vector_mode, device=dev,
+                   env_kwargs=cfg.env_kwargs)
     try:
         if env.action.kind not in ("discrete", "box") or env.image is not None:
             what = "image observations" if env.image is not None else f"{env.action.kind} actions"
@@ -342,7 +343,7 @@ def _run(cfg: Any, seed_list: list[int], env: Any, dev: torch.device, run_dir: P
                                "train/steps_per_second": round(steps / max(elapsed, 1e-9), 1), "rollout/avg100": avg,
                                **{m: v[k] for m, v in metric_lists.items()}, "value/explained_variance": ev[k]}])
         done_avgs = [float(np.mean(r[-100:])) for r in recents if len(r) >= 100]
-        bar.update(steps, cfg.total_steps, sum(episodes), float(np.mean(done_avgs)) if done_avgs else None,
+        bar.update(steps, cfg.total_steps, list(episodes), float(np.mean(done_avgs)) if done_avgs else None,
                    steps * K / max(elapsed, 1e-9))
     seconds = time.perf_counter() - start
     bar.close()

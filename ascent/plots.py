@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import json
+import math
 import os
 import subprocess
 import sys
@@ -37,47 +39,77 @@ def _loss_key(cols: dict[str, list[float]]) -> str | None:
     return None
 
 
-def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = None) -> Any:
-    """Reward per episode with its 100-episode average, and the loss per update, for each run."""
+def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = None, x: str = "episodes") -> Any:
+    """Reward per episode with its 100-episode average, and the losses per update, for each run:
+    one colour per run in every panel, the run's target (or the env's threshold) as a dotted line,
+    against episodes or env steps (``x="steps"``)."""
     import matplotlib
 
     if matplotlib.get_backend().lower() not in ("agg",) and not _interactive():
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    fig, (ax_r, ax_a, ax_l) = plt.subplots(1, 3, figsize=(15, 4))
+    if x not in ("episodes", "steps"):
+        raise AscentError(f"x={x!r}: plot against 'episodes' or 'steps'")
+    fig, (ax_r, ax_a, ax_l) = plt.subplots(1, 3, figsize=(15, 4.2))
     ax_v = None
+    targets: set[float] = set()
     for i, run in enumerate(run_dirs):
         run = Path(run)
         if not (run / "episodes.csv").exists():
             raise AscentError(f"{run} has no episodes.csv; is it an ascent run directory?")
+        colour = f"C{i % 10}"
         label = labels[i] if labels else run.name
         eps = read_csv(run / "episodes.csv")
         returns = eps.get("return", [])
-        x = np.arange(1, len(returns) + 1)
-        ax_r.plot(x, returns, lw=0.6, alpha=0.5 if len(run_dirs) > 1 else 0.8, label=label)
-        ax_a.plot(x, moving_average(returns), lw=1.5, label=label)
+        xs = np.asarray(eps.get("step", [])) if x == "steps" else np.arange(1, len(returns) + 1)
+        ax_r.plot(xs, returns, lw=0.6, alpha=0.5 if len(run_dirs) > 1 else 0.8, color=colour, label=label)
+        ax_a.plot(xs, moving_average(returns), lw=1.5, color=colour, label=label)
+        target = _target(run)
+        if target is not None:
+            targets.add(target)
         ups = read_csv(run / "updates.csv") if (run / "updates.csv").exists() else {}
+        ux = ups.get("step" if x == "steps" else "update", [])
         if "loss/policy" in ups:
-            ax_l.plot(ups["update"], ups["loss/policy"], lw=0.8, label=f"{label} policy loss")
+            ax_l.plot(ux, ups["loss/policy"], lw=0.8, color=colour)
             if "loss/value" in ups:  # on its own axis: squared returns dwarf the policy loss
                 ax_v = ax_v or ax_l.twinx()
-                ax_v.plot(ups["update"], ups["loss/value"], lw=0.8, ls="--", color=f"C{i + 1}",
-                          label=f"{label} value loss (right)")
+                ax_v.plot(ux, ups["loss/value"], lw=0.8, ls="--", color=colour)
         elif (key := _loss_key(ups)) is not None:
-            ax_l.plot(ups["update"], ups[key], lw=0.8, label=f"{label} {key}")
-    ax_r.set(title="Reward per episode", xlabel="episode", ylabel="return")
-    ax_a.set(title="Average reward (last 100 episodes)", xlabel="episode", ylabel="100-episode average")
-    ax_l.set(title="Loss per update", xlabel="update", ylabel="policy loss")
-    if ax_v is not None:
-        ax_v.set_ylabel("value loss")
-        ax_v.legend(fontsize=7, loc="lower right")
+            ax_l.plot(ux, ups[key], lw=0.8, color=colour)
+    for t in sorted(targets):
+        for ax in (ax_r, ax_a):
+            ax.axhline(t, color="0.4", lw=0.8, ls=":")
+    xlabel = "env steps" if x == "steps" else "episode"
+    ax_r.set(title="Reward per episode", xlabel=xlabel, ylabel="return")
+    ax_a.set(title="Average reward (last 100 episodes)", xlabel=xlabel, ylabel="100-episode average")
+    ax_l.set(title="Loss per update", xlabel="env steps" if x == "steps" else "update", ylabel="policy loss")
     for ax in (ax_r, ax_a, ax_l):
         ax.grid(alpha=0.3)
-        if ax.has_data():
-            ax.legend(fontsize=7)
+    if ax_r.has_data():  # the runs named once, in the average panel; the loss panel says which line is which
+        handles = [Line2D([], [], color=f"C{i % 10}") for i in range(len(run_dirs))]
+        names = [str(labels[i]) if labels else Path(r).name for i, r in enumerate(run_dirs)]
+        if targets:
+            handles.append(Line2D([], [], color="0.4", ls=":"))
+            names.append("target")
+        ax_a.legend(handles, names, fontsize=7, loc="lower right")
+    styles = [Line2D([], [], color="0.2", lw=0.8, label="policy loss (left)")]
+    if ax_v is not None:
+        ax_v.set_ylabel("value loss")
+        styles.append(Line2D([], [], color="0.2", lw=0.8, ls="--", label="value loss (right)"))
+    ax_l.legend(handles=styles, fontsize=7, loc="upper right")
     fig.tight_layout()
     return fig
+
+
+def _target(run: Path) -> float | None:
+    """The return the run stopped at (run.json's target: its own, or the env's threshold)."""
+    try:
+        value = json.loads((run / "run.json").read_text()).get("target")
+    except (OSError, ValueError):
+        return None
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
 
 
 def _interactive() -> bool:
@@ -89,10 +121,10 @@ def _interactive() -> bool:
         return False
 
 
-def save_curves(run_dir: str | Path, out: str | Path | None = None) -> Path:
+def save_curves(run_dir: str | Path, out: str | Path | None = None, x: str = "episodes") -> Path:
     import matplotlib.pyplot as plt
 
-    fig = plot_runs([run_dir])
+    fig = plot_runs([run_dir], x=x)
     path = Path(out) if out else Path(run_dir) / "curves.png"
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)

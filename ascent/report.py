@@ -83,6 +83,8 @@ def find_runs(paths: Sequence[str | Path]) -> list[Run]:
 def _group_key(run: Run, roots: Sequence[Path], by: str) -> str:
     if by == "algo":
         return run.algo
+    if by == "env":
+        return f"{run.algo} on {run.env_id}"
     for root in roots:
         if run.path == root or root in run.path.parents:
             return root.name
@@ -93,6 +95,10 @@ def report(paths: Sequence[str | Path], out: str | Path | None = None, group_by:
            reps: int = 2000) -> str:
     """Print-ready Markdown summary; writes report.md, report.csv and report.png to ``out``."""
     runs = find_runs(paths)
+    envs_seen = sorted({r.env_id for r in runs})
+    if len(envs_seen) > 1 and group_by != "env":
+        raise AscentError(f"these runs are of different envs ({', '.join(envs_seen)}), whose returns do not compare; "
+                          "report each env apart, or pass --group-by env to summarise them side by side")
     roots = [Path(p) for p in paths]
     groups: dict[str, list[Run]] = {}
     for r in runs:
@@ -109,8 +115,13 @@ def report(paths: Sequence[str | Path], out: str | Path | None = None, group_by:
         m = stratified_bootstrap_ci(strata, lambda a: float(np.median(a)), reps)
         mean = float(np.concatenate(strata).mean())
         envs = ", ".join(by_env)
-        lines.append(f"| {g} | {envs} | {len(rs)} | {i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}] "
-                     f"| {m[0]:.1f} [{m[1]:.1f}, {m[2]:.1f}] | {mean:.1f} |")
+        if len(rs) < 2:  # one run has no spread to bootstrap: say so rather than print [x, x]
+            lines.append(f"| {g} | {envs} | 1 | {i[0]:.1f} [no interval: 1 run] | {m[0]:.1f} [no interval: 1 run] "
+                         f"| {mean:.1f} |")
+            i, m = (i[0], float("nan"), float("nan")), (m[0], float("nan"), float("nan"))
+        else:
+            lines.append(f"| {g} | {envs} | {len(rs)} | {i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}] "
+                         f"| {m[0]:.1f} [{m[1]:.1f}, {m[2]:.1f}] | {mean:.1f} |")
         rows.append({"group": g, "env": envs, "runs": len(rs), "iqm": i[0], "iqm_low": i[1], "iqm_high": i[2],
                      "median": m[0], "median_low": m[1], "median_high": m[2], "mean": mean})
     names = list(groups)

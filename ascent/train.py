@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -32,8 +33,21 @@ from ascent.policy import ActorCritic
 from ascent.recording import Recorder
 from ascent.rollout import Collector, add_values
 
-__all__ = ["train", "RunResult"]
+__all__ = ["train", "RunResult", "UpdateEvent"]
 
+
+
+@dataclass(frozen=True)
+class UpdateEvent:
+    """What ``train(on_update=...)`` receives after every update."""
+
+    update: int
+    steps: int
+    episodes: int
+    train_seconds: float
+    avg100: float | None  # mean of the last 100 episode returns (None before 100 episodes)
+    metrics: dict[str, float]  # the update's row of updates.csv: losses, entropy, KL, ...
+    run_dir: Path
 
 
 @dataclass
@@ -118,7 +132,7 @@ def train(
     seed: int | None = None,
     steps: int | None = None,
     episodes: int | None = None,
-    target: float | None = None,
+    target: float | str | None = "auto",
     out: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
     config: str | Path | None = None,
@@ -130,6 +144,9 @@ def train(
     log_every: int = 1,
     stop_at_steps: int | None = None,
     seeds: int | list[int] | None = None,
+    env: Any = None,
+    env_kwargs: dict[str, Any] | None = None,
+    on_update: Callable[[UpdateEvent], bool | None] | None = None,
 ) -> Any:
     """Train ``algo`` on ``env_id`` and return the run's result; every file lands in the run directory.
 
@@ -137,9 +154,18 @@ def train(
     run's own ``config.toml`` reruns it exactly); ``resume`` continues a run from its checkpoint.
     ``stop_at_steps`` pauses the run (checkpointed, resumable) once that many env steps are done,
     without touching schedules tied to ``total_steps``: for training in chunks.
+    ``on_update(event)`` is called after every update with an ``UpdateEvent``; returning False
+    stops the run there (checkpointed and resumable), for early stopping, custom logging or a live
+    plot. ``env`` may be an id, an ``EnvSpec`` or a factory (``lambda: gym.make(...)``);
+    ``env_kwargs`` go to ``gym.make`` and are recorded in config.toml.
+    ``target`` is the 100-episode average to stop at: "auto" (the env's registered threshold, if it
+    has one), None (train to the budget) or a number.
     ``seeds=K`` (or a list of seeds) trains K independent agents batched in one process
     (``ascent.multiseed.train_seeds``; reinforce, a2c, ppo) and returns a ``MultiSeedResult``.
     """
+    env_id, factory, note = _env_source(env_id if env is None else env, env_kwargs)
+    if env_kwargs:
+        overrides = {**(overrides or {}), "env_kwargs": dict(env_kwargs)}
     if seeds is not None:
         from ascent.multiseed import train_seeds
 
@@ -149,13 +175,17 @@ def train(
                            preset=preset if isinstance(preset, str) or preset is None else str(preset),
                            device=device, progress=progress)
     if resume is not None:
-        others = {"seed": seed, "target": target, "overrides": overrides or None, "config": config, "device": device,
+        others = {"seed": seed, "target": None if target == "auto" else target, "overrides": overrides or None,
+                  "env_kwargs": env_kwargs, "config": config, "device": device,
                   "force": force or None, "preset": None if preset == "auto" else preset}
         given = [k for k, v in others.items() if v is not None]
         if given:
             raise AscentError(f"--resume continues a run as it was configured; it takes --steps or --episodes "
                               f"(a new budget), not {', '.join(given)}; start a new run for other settings")
         cfg, run_dir, finished = _resumed_config(Path(resume), algo, steps, episodes)
+        if factory is None and cfg.env_id.startswith("factory:"):
+            raise AscentError(f"{run_dir}'s env was made by a Python factory; resume it from Python with "
+                              "ascent.train(resume=..., env=factory)")
         if finished and all((run_dir / f).exists() for f in ("model.safetensors", "run.json", "curves.png")):
             done = _finished_result(run_dir, cfg)
             print(f"{run_dir} is finished ({done.stop_reason}); nothing changed; extend it with: "
@@ -169,7 +199,8 @@ def train(
         if values.pop("algo", algo) != algo:
             raise AscentError(f"config file {config} is for another algorithm; run it with its own algorithm")
         values.update(overrides or {})
-        explicit = {"seed": seed, "total_steps": steps, "total_episodes": episodes, "target_return": target, "device": device}
+        explicit = {"seed": seed, "total_steps": steps, "total_episodes": episodes, "target_return": _target(target),
+                    "device": device}
         values.update({k: v for k, v in explicit.items() if v is not None})
         if steps is not None and episodes is None and algo == "reinforce":
             values.setdefault("total_episodes", 0)  # --steps alone means a step budget
@@ -180,8 +211,11 @@ def train(
     torch.set_num_threads(cfg.torch_threads)
     module = ALGORITHMS[cfg.algo]
     # With Ray the envs live in the workers; the learner keeps one env for its spaces only.
+    if factory is not None and cfg.backend == "ray":
+        raise AscentError("an env factory runs in this process only; register the env (gymnasium.register) "
+                          "and pass its id to train on Ray")
     env = make_env(cfg.env_id, 1 if cfg.backend == "ray" else cfg.num_envs, backend=cfg.env_backend,
-                   vector_mode=cfg.vector_mode, device=dev)
+                   vector_mode=cfg.vector_mode, device=dev, env_kwargs=cfg.env_kwargs, factory=factory)
     try:
         check_observations(cfg, env.image)
         check_sizes(cfg, env.obs_dim, env.action.param_dim)
@@ -190,9 +224,9 @@ def train(
             lock, created = rundir.prepare(run_dir, force)
             started: list[bool] = []
             try:
-                atomic_write(run_dir / "config.toml", to_toml(cfg).encode())
+                atomic_write(run_dir / "config.toml", to_toml(cfg, note).encode())
                 return _loop(cfg, module, env, dev, run_dir, False, progress, log_every, stop_at_steps,
-                             on_start=lambda: started.append(True))
+                             on_start=lambda: started.append(True), on_update=on_update)
             except BaseException:
                 if not started:  # a run that fails before its first update leaves no run directory behind
                     _remove_failed_start(run_dir, created)
@@ -200,9 +234,52 @@ def train(
             finally:
                 lock.release()
         with rundir.RunLock(run_dir):
-            return _loop(cfg, module, env, dev, run_dir, True, progress, log_every, stop_at_steps, finished=finished)
+            return _loop(cfg, module, env, dev, run_dir, True, progress, log_every, stop_at_steps, finished=finished,
+                         on_update=on_update)
     finally:
         env.close()
+
+
+def _env_source(env: Any, env_kwargs: dict[str, Any] | None) -> tuple[str | None, Any, str]:
+    """(the env id to record, a factory or None, a note for config.toml) for what ``train`` was
+    given as the env: an id, a ``gymnasium.envs.registration.EnvSpec`` or a factory."""
+    if env is None or isinstance(env, str):
+        return env, None, ""
+    if isinstance(env, gym.envs.registration.EnvSpec):
+        if env.id not in gym.registry:
+            gym.register(env.id, entry_point=env.entry_point, kwargs=env.kwargs,
+                         max_episode_steps=env.max_episode_steps, reward_threshold=env.reward_threshold)
+        return env.id, None, ""
+    if isinstance(env, gym.Env):
+        raise AscentError(f"env= takes an id, an EnvSpec or a factory (env=lambda: gym.make(...)), not an env "
+                          f"instance ({type(env).__name__}): ascent makes num_envs copies of it")
+    if callable(env):
+        kwargs = env_kwargs or {}
+        factory = (lambda: env(**kwargs)) if kwargs else env
+        name = getattr(env, "__qualname__", type(env).__name__)
+        probe = factory()
+        spec_id = getattr(getattr(probe, "spec", None), "id", None)
+        if hasattr(probe, "close"):
+            probe.close()
+        where = f"{getattr(env, '__module__', '?')}.{name}"
+        return (spec_id or f"factory:{name}"), factory, (
+            f"env made by the Python factory {where}, which this file cannot record: rerun or resume it\n"
+            f"from Python with the same factory (ascent.train(..., env=factory)); env_id names what it made")
+    raise AscentError(f"env= takes an id, an EnvSpec or a factory, not {type(env).__name__}")
+
+
+def _target(target: float | str | None) -> float | None:
+    """``train``'s ``target``: "auto" (the env's registered threshold, the config's None), None or
+    "none" (train to the budget: inf), or a number."""
+    if target == "auto":
+        return None
+    if target is None or (isinstance(target, str) and target.lower() == "none"):
+        return math.inf
+    try:
+        return float(target)
+    except (TypeError, ValueError):
+        raise AscentError(f"target={target!r}: give a number, 'none' (train to the budget) or 'auto' "
+                          "(the env's registered threshold)") from None
 
 
 def _finished_result(run_dir: Path, cfg: Config) -> RunResult:
@@ -264,7 +341,8 @@ def _seed_everything(seed: int) -> None:
 
 def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
           show_progress: bool, log_every: int, stop_at_steps: int | None = None,
-          on_start: Callable[[], None] = lambda: None, finished: bool = False) -> RunResult:
+          on_start: Callable[[], None] = lambda: None, finished: bool = False,
+          on_update: Callable[[UpdateEvent], bool | None] | None = None) -> RunResult:
     _seed_everything(cfg.seed)
     policy = build_policy(cfg, env.obs_dim, env.action, env.image).to(dev)
     optimizers = module.make_optimizers(policy, cfg)
@@ -276,7 +354,7 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
         collector = Collector(env, policy, seed=cfg.seed, gamma=cfg.gamma, scale_rewards=cfg.scale_rewards, device=dev)
     try:
         return _loop_body(cfg, module, env, dev, run_dir, resuming, show_progress, log_every, stop_at_steps,
-                          policy, optimizers, collector, on_start, finished)
+                          policy, optimizers, collector, on_start, finished, on_update)
     finally:
         if cfg.backend == "ray":
             collector.close()
@@ -285,7 +363,7 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
 def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
                show_progress: bool, log_every: int, stop_at_steps: int | None, policy: ActorCritic,
                optimizers: dict[str, Any], collector: Any, on_start: Callable[[], None],
-               finished: bool) -> RunResult:
+               finished: bool, on_update: Callable[[UpdateEvent], bool | None] | None) -> RunResult:
     counters, saved_gradient = Counters(), None
     if resuming:
         counters, message, saved_gradient = restore(run_dir, cfg, policy, optimizers, collector, env, dev)
@@ -297,7 +375,9 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     gradient = Gradient(module.loss, policy, cfg, accelerate=True)
     if saved_gradient is not None:
         gradient.resume(saved_gradient)  # a run that fell back to autograd stays there
-    meta = {"algo": cfg.algo, "env_id": cfg.env_id, "versions": versions(dev), "gradient": gradient.record()}
+    target = cfg.target_return if cfg.target_return is not None else env.reward_threshold
+    meta = {"algo": cfg.algo, "env_id": cfg.env_id, "versions": versions(dev), "gradient": gradient.record(),
+            "target": target if target is not None and math.isfinite(target) else None}
     if not finished:
         atomic_write(run_dir / "run.json", json.dumps(meta, indent=1).encode())
         if show_progress:
@@ -306,7 +386,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     drawer = CurvesDrawer()
     try:
         return _train_until_stop(cfg, module, env, dev, run_dir, stop_at_steps, policy, optimizers, collector,
-                                 counters, recorder, gradient, meta, start, drawer, on_start, finished)
+                                 counters, recorder, gradient, meta, start, drawer, on_start, finished, on_update)
     finally:
         drawer.close()
 
@@ -314,7 +394,8 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
 def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path,
                       stop_at_steps: int | None, policy: ActorCritic, optimizers: dict[str, Any], collector: Any,
                       counters: Counters, recorder: Recorder, gradient: Gradient, meta: dict[str, Any],
-                      start: float, drawer: CurvesDrawer, on_start: Callable[[], None], finished: bool) -> RunResult:
+                      start: float, drawer: CurvesDrawer, on_start: Callable[[], None], finished: bool,
+                      on_update: Callable[[UpdateEvent], bool | None] | None) -> RunResult:
     target = cfg.target_return if cfg.target_return is not None else env.reward_threshold
     if finished:  # killed after its final checkpoint: only the files written after it are left to write
         stop_reason = counters.finished
@@ -333,12 +414,19 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
                 if cfg.diagnose_every and counters.updates % cfg.diagnose_every == 0:
                     start += _diagnose(cfg, policy, run_dir, counters)  # diagnosis is not training time
                 stop_reason = _stop_reason(cfg, counters, recorder.avg100, target, stop_at_steps, stop.signal)
+                if on_update is not None and on_update(UpdateEvent(
+                        counters.updates, counters.steps, counters.episodes, counters.train_seconds, recorder.avg100,
+                        metrics, run_dir)) is False and not stop_reason:
+                    stop_reason = "stopped by on_update"
+                if stop_reason.startswith("reached") and cfg.target_return is None:
+                    stop_reason += (f" ({cfg.env_id}'s registered reward threshold; --target none, or "
+                                    "target=None, trains to the budget)")
                 if stop_reason:
                     break
                 if cfg.checkpoint_every and counters.updates % cfg.checkpoint_every == 0:
                     recorder.sync()
                     save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters, gradient.record())
-        if not stop_reason.startswith(("paused", "stopped by")):
+        if not stop_reason.startswith(("paused", "stopped by")):  # (a callback's stop can be resumed too)
             counters.finished = stop_reason  # a resume of this checkpoint has nothing left to train
 
     recorder.close(counters)
@@ -350,7 +438,7 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
         # last: the checkpoint that says "finished" is written only once every other file is, so a
         # kill before it resumes from the previous checkpoint and writes them all again
         save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters, gradient.record())
-    if stop_reason.startswith("stopped by"):
+    if stop_reason.startswith("stopped by SIG"):
         print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
     return RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates,
                      counters.train_seconds, stop_reason.startswith("reached"), stop_reason, recorder.returns)

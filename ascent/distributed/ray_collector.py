@@ -52,7 +52,8 @@ class _Worker:
         cfg = make_config(algo, cfg_values["env_id"], {k: v for k, v in cfg_values.items()
                                                        if k not in ("algo", "env_id")}, preset=None)
         torch.manual_seed(seed)
-        self.env = make_env(cfg.env_id, num_envs, backend=cfg.env_backend, vector_mode="sync")
+        self.env = make_env(cfg.env_id, num_envs, backend=cfg.env_backend, vector_mode="sync",
+                            env_kwargs=cfg.env_kwargs)
         self.policy = build_policy(cfg, self.env.obs_dim, self.env.action, self.env.image)
         self.collector = Collector(self.env, self.policy, seed=seed, gamma=cfg.gamma)
 

@@ -8,7 +8,7 @@ the new episode in ``obs`` and the observation that truly followed the action in
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import torch
 
@@ -61,15 +61,23 @@ def make_env(
     vector_mode: str = "sync",
     device: torch.device | str = "cpu",
     render_mode: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    factory: Callable[[], Any] | None = None,
 ) -> BatchedEnv:
-    """A batched env of ``num_envs`` copies of ``env_id``; raises AscentError for bad ids or spaces."""
+    """A batched env of ``num_envs`` copies of ``env_id`` (``gym.make(env_id, **env_kwargs)``), or of
+    what ``factory()`` returns; raises AscentError for bad ids or spaces."""
     if backend == "torch":
         from ascent.envs.native import make_native
+        from ascent.errors import AscentError
 
+        if env_kwargs or factory is not None:
+            raise AscentError("env_backend='torch' runs ascent's own envs, which take no env_kwargs or factory; "
+                              "use env_backend='gymnasium'")
         return make_native(env_id, num_envs, device=device)
     from ascent.envs.gym_adapter import GymnasiumVecEnv
 
-    return GymnasiumVecEnv(env_id, num_envs, vector_mode=vector_mode, device=device, render_mode=render_mode)
+    return GymnasiumVecEnv(env_id, num_envs, vector_mode=vector_mode, device=device, render_mode=render_mode,
+                           env_kwargs=env_kwargs, factory=factory)
 
 
 def _register_toys() -> None:

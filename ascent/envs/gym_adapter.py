@@ -5,7 +5,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
-from typing import Any
+from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
@@ -36,6 +36,20 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
             f"unknown env id {env_id!r}{suggest(name, gym.registry.keys())}; "
             "give a registered Gymnasium id or 'module:EnvName-vN'"
         ) from None
+
+
+def _make(make_one: Callable[[], gym.Env], env_id: str) -> gym.Env:
+    """One env from ``make_one``, whose failures (bad kwargs, a factory that is not one) are one line."""
+    try:
+        env = make_one()
+    except AscentError:
+        raise
+    except Exception as e:  # noqa: BLE001 - the user's env or kwargs: one line, not a traceback
+        raise AscentError(f"making env {env_id} raised {type(e).__name__}: {e}") from None
+    if not isinstance(env, gym.Env):
+        raise AscentError(f"the env factory for {env_id} returned {type(env).__name__}, not a gymnasium.Env; "
+                          "give env=lambda: gym.make(...)")
+    return env
 
 
 def _a(noun: str) -> str:
@@ -134,29 +148,39 @@ class GymnasiumVecEnv:
         vector_mode: str = "sync",
         device: torch.device | str = "cpu",
         render_mode: str | None = None,
+        env_kwargs: dict[str, Any] | None = None,
+        factory: Callable[[], gym.Env] | None = None,
     ) -> None:
-        spec = check_env_id(env_id)
+        kwargs: dict[str, Any] = {**(env_kwargs or {}), **({"render_mode": render_mode} if render_mode else {})}
+        if factory is None:
+            spec = check_env_id(env_id)
+            name = env_id.split(":", 1)[1] if ":" in env_id else env_id
+
+            def make_one() -> gym.Env:
+                return gym.make(name, **kwargs)
+        else:
+            spec = None
+            make_one = factory
         self.env_id = env_id
         self.num_envs = num_envs
         self.device = torch.device(device)
-        self.reward_threshold = spec.reward_threshold
-        self.max_episode_steps = spec.max_episode_steps
         # Check spaces on one env first, so a bad space fails before any subprocess starts.
-        probe = gym.make(env_id)
+        probe = _make(make_one, env_id)
         try:
+            spec = spec or probe.spec
             self.obs_dim, self.image, flatten = observation_layout(probe.observation_space)
             self.action = action_spec(probe.action_space)
         finally:
             probe.close()
-        kwargs: dict[str, Any] = {"render_mode": render_mode} if render_mode else {}
-        self.vec = gym.make_vec(
-            env_id,
-            num_envs=num_envs,
-            vectorization_mode=vector_mode,
-            vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
-            wrappers=[gym.wrappers.FlattenObservation] if flatten else None,
-            **kwargs,
-        )
+        self.reward_threshold = None if spec is None else spec.reward_threshold
+        self.max_episode_steps = None if spec is None else spec.max_episode_steps
+
+        def make_flat() -> gym.Env:
+            env = make_one()
+            return gym.wrappers.FlattenObservation(env) if flatten else env
+
+        vector_cls = gym.vector.SyncVectorEnv if vector_mode == "sync" else gym.vector.AsyncVectorEnv
+        self.vec: Any = vector_cls([make_flat] * num_envs, autoreset_mode=AutoresetMode.SAME_STEP)
         self.vector_mode = vector_mode
         self.writes_arrays = vector_mode == "sync"  # offers step_into
         # one observation's shape as the sub-envs return it (flattened where they flatten)
