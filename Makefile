@@ -1,28 +1,34 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+CORE := $(VENV)/.installed-core
+TEST := $(VENV)/.installed-test
 
 .PHONY: demo test docs setup clean
 
-$(STAMP): pyproject.toml
+# torch first, pinned to the CPU wheel; then ascent (demo: nothing else; test: the test extras)
+$(CORE): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e .
+	touch $(CORE)
+
+$(TEST): $(CORE) pyproject.toml
 	$(BIN)/python -m pip install -q -e ".[test]"
-	touch $(STAMP)
+	touch $(TEST)
 
-setup: $(STAMP)
+setup: $(TEST)
 
-demo: $(STAMP)
+demo: $(CORE)
 	$(BIN)/ascent train reinforce CartPole-v1 --target 495
 
-test: $(STAMP)
+test: $(TEST)
 	$(BIN)/ruff check ascent benchmarks tests
 	$(BIN)/mypy
 	$(BIN)/python -m pytest
 
-docs: $(STAMP)
+docs: $(TEST)
 	$(BIN)/mkdocs build --strict -q
 
 clean:

@@ -32,6 +32,16 @@ def _parse_sets(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def _toml_or_str(value: str) -> object:
+    """An --env-kwargs value: a TOML value (number, bool, list, quoted string), else the text itself."""
+    import tomllib
+
+    try:
+        return tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="ascent", description="Policy-gradient RL: REINFORCE, A2C, PPO, TRPO on Gymnasium envs.")
     from ascent import __version__
@@ -50,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "budget) or 'auto' (default: the env's registered threshold)")
     t.add_argument("--out", help="run directory (default: runs/ALGO-ENV-sSEED-TIME)")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config field; repeatable")
+    t.add_argument("--env-kwargs", action="append", default=[], metavar="KEY=VALUE",
+                   help="keyword argument for gym.make (env parameters); repeatable; recorded in config.toml")
     t.add_argument("--config", help="TOML file of config fields (a run's config.toml reruns it)")
     t.add_argument("--preset", default="auto", help="'auto' (the preset for ALGO-ENV if any), 'none', or a TOML path")
     t.add_argument("--device", choices=["cpu", "cuda", "auto"])
@@ -103,6 +115,18 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--ray-address", default="")
     sw.add_argument("--out", required=True, help="sweep directory")
 
+    tu = sub.add_parser("tune", help="hyperparameter search on Optuna (TPE, median pruning); writes best.toml")
+    tu.add_argument("algo")
+    tu.add_argument("env_id")
+    tu.add_argument("--trials", type=int, default=20)
+    tu.add_argument("--space", help="TOML search space (default: ascent.tune.SPACES[ALGO])")
+    tu.add_argument("--seeds", type=int, default=1, help="seeds per trial")
+    tu.add_argument("--steps", type=int, help="env steps per trial and seed (default: the config's budget)")
+    tu.add_argument("--backend", choices=["local", "ray"], default="local",
+                    help="'ray': trials in parallel as Ray tasks (no pruning)")
+    tu.add_argument("--ray-address", default="")
+    tu.add_argument("--out", required=True, help="tune directory")
+
     x = sub.add_parser("export", help="export a trained policy (ONNX or TorchScript) with its normaliser")
     x.add_argument("run_dir")
     x.add_argument("--format", choices=["onnx", "torchscript"], default="onnx")
@@ -142,6 +166,7 @@ def _train(args: argparse.Namespace) -> int:
         print(multi)
         return 0
     sets = _parse_sets(args.set)
+    env_kwargs = {k: _toml_or_str(v) for k, v in _parse_sets(args.env_kwargs).items()} or None
     for key, value in (("backend", args.backend), ("workers", args.workers), ("ray_address", args.ray_address),
                        ("diagnose_every", args.diagnose_every), ("tensorboard", "true" if args.tensorboard else None)):
         if value is not None:
@@ -150,6 +175,7 @@ def _train(args: argparse.Namespace) -> int:
         args.algo or "", args.env_id, seed=args.seed, steps=args.steps, episodes=args.episodes,
         target="auto" if args.target is None else args.target, out=args.out, overrides=sets, config=args.config,
         preset=preset, device=args.device, force=args.force, resume=args.resume, progress=not args.quiet,
+        env_kwargs=env_kwargs,
     )
     print(result)
     print(f"curves: {result.run_dir / 'curves.png'}")
@@ -257,6 +283,15 @@ def main(argv: list[str] | None = None) -> int:
             print(sweep(args.algo, args.env_id, parse_grid(args.grid), args.seeds, args.out, steps=args.steps,
                         backend=args.backend, ray_address=args.ray_address, overrides=_parse_sets(args.set)))
             print(f"sweep: {Path(args.out) / 'report.md'}, report.png")
+            return 0
+        if args.command == "tune":
+            from ascent.tune import tune
+
+            result = tune(args.algo, args.env_id, args.trials, args.out, space=args.space, seeds=args.seeds,
+                          steps=args.steps, backend=args.backend, ray_address=args.ray_address)
+            print(f"best of {len(result['trials'])} trials: {result['best_score']:.2f} (defaults "
+                  f"{result['default_score']:.2f}): {result['best']}")
+            print(f"preset: {Path(args.out) / 'best.toml'}; report: {Path(args.out) / 'report.md'}, trials.png")
             return 0
         if args.command == "report":
             from ascent.report import report

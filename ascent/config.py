@@ -3,6 +3,9 @@
 Resolution order, later wins: the algorithm's defaults, the preset for (algorithm, env) when
 one exists, ``--set key=value`` overrides, then explicit arguments (seed, steps, ...). Every run
 writes the resolved config as ``config.toml``; ``ascent train --config config.toml`` reruns it.
+
+``ASCENT_MAX_STEPS=N`` in the environment caps every new run's step budget at N (and an episode
+budget at N / 50), and a resume's extension at N more steps: for smoke-testing scripts and docs.
 """
 
 from __future__ import annotations
@@ -426,6 +429,25 @@ def make_config(
     cfg = cls(**init)
     cfg.validate()
     return cfg
+
+
+def budget_cap() -> int | None:
+    """``ASCENT_MAX_STEPS`` as an int, or None when unset."""
+    raw = os.environ.get("ASCENT_MAX_STEPS", "").strip()
+    if not raw:
+        return None
+    if not raw.isdigit() or int(raw) < 1:
+        raise AscentError(f"ASCENT_MAX_STEPS={raw!r} must be a positive integer")
+    return int(raw)
+
+
+def capped(cfg: Config) -> Config:
+    """``cfg`` with its budgets cut to ``ASCENT_MAX_STEPS`` where that is set."""
+    cap = budget_cap()
+    if cap is None:
+        return cfg
+    episodes = min(cfg.total_episodes, max(1, cap // 50)) if cfg.total_episodes else 0
+    return dataclasses.replace(cfg, total_steps=min(cfg.total_steps, cap), total_episodes=episodes)
 
 
 def to_dict(cfg: Config) -> dict[str, Any]:

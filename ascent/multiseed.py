@@ -39,7 +39,7 @@ from torch import nn
 from ascent.build import build_policy, resolve_device
 from ascent.build import versions as _versions
 from ascent.checkpoint import save_model
-from ascent.config import make_config, to_toml
+from ascent.config import capped, make_config, to_toml
 from ascent.distributions import (
     categorical_log_prob_entropy,
     gaussian_log_prob_entropy,
@@ -204,7 +204,7 @@ def train_seeds(
         values["total_steps"] = steps
     if device is not None:
         values["device"] = device
-    cfg = make_config(algo, env_id, values, preset=preset)
+    cfg = capped(make_config(algo, env_id, values, preset=preset))
     if getattr(cfg, "target_kl", 0) > 0:
         raise AscentError("target_kl is not supported with batched seeds (a per-seed early stop); set target_kl=0")
     if getattr(cfg, "normalize", "advantages") == "returns":

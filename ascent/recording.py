@@ -33,6 +33,10 @@ class Recorder:
         self.bar = Progress(enabled=show_progress)
         self.tb = _tensorboard(run_dir) if cfg.tensorboard else None
 
+    def recent_mean(self) -> float | None:
+        """The mean of the last (up to) 100 returns; None before the first episode ends."""
+        return math.fsum(self.recent) / len(self.recent) if self.recent else None
+
     def _average(self) -> float | None:
         return math.fsum(self.recent) / 100 if len(self.recent) == 100 else None
 

@@ -24,7 +24,7 @@ from ascent.accel import Gradient
 from ascent.algos import ALGORITHMS
 from ascent.build import build_policy, check_observations, resolve_device, versions
 from ascent.checkpoint import Counters, atomic_write, read_counters, restore, save_checkpoint, save_model
-from ascent.config import Config, check_sizes, load_preset, make_config, to_toml
+from ascent.config import Config, budget_cap, capped, check_sizes, load_preset, make_config, to_toml
 from ascent.envs import make_env
 from ascent.errors import AscentError
 from ascent.logging import read_csv
@@ -46,6 +46,7 @@ class UpdateEvent:
     episodes: int
     train_seconds: float
     avg100: float | None  # mean of the last 100 episode returns (None before 100 episodes)
+    mean_return: float | None  # mean of the last (up to) 100 episode returns (None before any)
     metrics: dict[str, float]  # the update's row of updates.csv: losses, entropy, KL, ...
     run_dir: Path
 
@@ -183,7 +184,7 @@ def train(
             raise AscentError(f"--resume continues a run as it was configured; it takes --steps or --episodes "
                               f"(a new budget), not {', '.join(given)}; start a new run for other settings")
         cfg, run_dir, finished = _resumed_config(Path(resume), algo, steps, episodes)
-        if factory is None and cfg.env_id.startswith("factory:"):
+        if factory is None and (run_dir / "config.toml").read_text().startswith(FACTORY_NOTE):
             raise AscentError(f"{run_dir}'s env was made by a Python factory; resume it from Python with "
                               "ascent.train(resume=..., env=factory)")
         if finished and all((run_dir / f).exists() for f in ("model.safetensors", "run.json", "curves.png")):
@@ -204,7 +205,10 @@ def train(
         values.update({k: v for k, v in explicit.items() if v is not None})
         if steps is not None and episodes is None and algo == "reinforce":
             values.setdefault("total_episodes", 0)  # --steps alone means a step budget
-        cfg = make_config(algo, env_id, values, preset=None if config is not None else preset)
+        cfg = capped(make_config(algo, env_id, values, preset=None if config is not None else preset))
+        if (cfg.env_kwargs or factory is not None) and cfg.env_backend == "torch" and "env_backend" not in values:
+            # a preset's native env is a faster copy of Gymnasium's, without its parameters: use Gymnasium's
+            cfg = dataclasses.replace(cfg, env_backend="gymnasium")
         run_dir, finished = None, False  # created only once everything has been checked
 
     dev = resolve_device(cfg.device)
@@ -240,6 +244,9 @@ def train(
         env.close()
 
 
+FACTORY_NOTE = "# env made by the Python factory"
+
+
 def _env_source(env: Any, env_kwargs: dict[str, Any] | None) -> tuple[str | None, Any, str]:
     """(the env id to record, a factory or None, a note for config.toml) for what ``train`` was
     given as the env: an id, a ``gymnasium.envs.registration.EnvSpec`` or a factory."""
@@ -263,7 +270,7 @@ def _env_source(env: Any, env_kwargs: dict[str, Any] | None) -> tuple[str | None
             probe.close()
         where = f"{getattr(env, '__module__', '?')}.{name}"
         return (spec_id or f"factory:{name}"), factory, (
-            f"env made by the Python factory {where}, which this file cannot record: rerun or resume it\n"
+            f"{FACTORY_NOTE[2:]} {where}, which this file cannot record: rerun or resume it\n"
             f"from Python with the same factory (ascent.train(..., env=factory)); env_id names what it made")
     raise AscentError(f"env= takes an id, an EnvSpec or a factory, not {type(env).__name__}")
 
@@ -316,6 +323,10 @@ def _resumed_config(run_dir: Path, algo: str, steps: int | None, episodes: int |
     cfg = make_config(saved_algo, env_id, saved, preset=None)
     counters = read_counters(run_dir)
     budget = ""
+    cap = budget_cap()
+    if cap is not None:
+        steps = None if steps is None else min(steps, counters.steps + cap)
+        episodes = None if episodes is None else min(episodes, counters.episodes + max(1, cap // 50))
     if steps is not None:
         if steps <= counters.steps:
             raise AscentError(f"--steps {steps:,} does not extend {run_dir}, which has done {counters.steps:,} steps")
@@ -368,8 +379,10 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     if resuming:
         counters, message, saved_gradient = restore(run_dir, cfg, policy, optimizers, collector, env, dev)
         print(message, file=sys.stderr)
-        text = to_toml(cfg)
-        if (run_dir / "config.toml").read_text() != text:  # a new budget (see _resumed_config)
+        saved = (run_dir / "config.toml").read_text()
+        note = "\n".join(line[2:] for line in saved.splitlines() if line.startswith("# "))
+        text = to_toml(cfg, note)
+        if saved != text:  # a new budget (see _resumed_config)
             atomic_write(run_dir / "config.toml", text.encode())
     recorder = Recorder(run_dir, cfg, show_progress, log_every, resuming)
     gradient = Gradient(module.loss, policy, cfg, accelerate=True)
@@ -416,7 +429,7 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
                 stop_reason = _stop_reason(cfg, counters, recorder.avg100, target, stop_at_steps, stop.signal)
                 if on_update is not None and on_update(UpdateEvent(
                         counters.updates, counters.steps, counters.episodes, counters.train_seconds, recorder.avg100,
-                        metrics, run_dir)) is False and not stop_reason:
+                        recorder.recent_mean(), metrics, run_dir)) is False and not stop_reason:
                     stop_reason = "stopped by on_update"
                 if stop_reason.startswith("reached") and cfg.target_return is None:
                     stop_reason += (f" ({cfg.env_id}'s registered reward threshold; --target none, or "

@@ -18,7 +18,7 @@ import ascent.kernels as kernels
 from ascent import accel
 from ascent.accel import Gradient, parameter_order, registered, select
 from ascent.algos import ALGORITHMS, a2c, ppo
-from ascent.algos.common import Batch, adam
+from ascent.algos.common import Batch, adam, explained_variance
 from ascent.config import A2CConfig, PPOConfig, make_config
 from ascent.distributions import ActionSpec
 from ascent.policy import ActorCritic
@@ -149,9 +149,10 @@ def test_fused_estimate_and_gradient_equals_the_algorithm_estimate_and_autograd(
     opt.zero_grad()
     got = acc.estimate_and_gradient(policy, rollout, cfg, 0.0)
     assert got is not None
-    metrics, got_values, got_returns = got
-    assert torch.allclose(got_values, values.reshape(-1), atol=1e-5)
-    assert torch.allclose(got_returns, batch.returns, atol=1e-4)
+    metrics, explained = got
+    if T * N > 1:
+        want_explained = explained_variance(values.reshape(-1), batch.returns)
+        assert explained == pytest.approx(want_explained, rel=1e-4, abs=1e-5)
     _assert_close([p.grad for p in parameter_order(policy)], [p.grad for p in parameter_order(ref)])  # type: ignore[misc]
     for key, w in want_metrics.items():
         assert float(metrics[key]) == pytest.approx(float(w), rel=METRIC_RTOL, abs=1e-5), key

@@ -25,10 +25,10 @@ import torch
 from ascent.accel.layout import parameter_order
 from ascent.returns import gae as reference_gae
 
-__all__ = ["Accelerator", "Gradient", "gae", "LossFn", "register", "registered", "select", "parameter_order",
+__all__ = ["Accelerator", "Gradient", "gae", "read_metrics", "LossFn", "register", "registered", "select", "parameter_order",
            "unknown_fields", "SELF_CHECK_RTOL"]
 
-Metrics = dict[str, torch.Tensor]
+Metrics = dict[str, Any]  # detached tensors (autograd) or floats (a kernel), by name
 LossFn = Callable[..., "tuple[torch.Tensor, Metrics]"]
 """``loss(policy, batch, cfg, progress) -> (loss to minimise, detached metrics)``."""
 
@@ -46,6 +46,15 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, 
     args = (rewards, values, next_values, terminated, dones, gamma, lam)
     out = compiled_gae(*args)
     return reference_gae(*args) if out is None else out
+
+
+def read_metrics(metrics: Metrics) -> dict[str, float]:
+    """Metrics as floats, with one read for all the tensors among them (a sync on CUDA)."""
+    tensors = [k for k, v in metrics.items() if isinstance(v, torch.Tensor)]
+    out = {k: float(v) for k, v in metrics.items() if not isinstance(v, torch.Tensor)}
+    if tensors:
+        out.update(zip(tensors, torch.stack([metrics[k].detach().float() for k in tensors]).tolist()))  # type: ignore[union-attr]
+    return {k: out[k] for k in metrics}
 
 
 class Accelerator(Protocol):
@@ -162,18 +171,17 @@ class Gradient:
         metrics = acc.gradient(self.policy, batch, self.cfg, progress)
         return self.autograd(batch, progress) if metrics is None else metrics
 
-    def from_rollout(self, rollout: Any, progress: float,
-                     reference: Callable[[], tuple[Metrics, torch.Tensor, torch.Tensor]]
-                     ) -> tuple[Metrics, torch.Tensor, torch.Tensor]:
+    def from_rollout(self, rollout: Any, progress: float, reference: Callable[[], tuple[Metrics, float]]
+                     ) -> tuple[Metrics, float]:
         """An algorithm's estimate and gradient from a whole rollout in one accelerated call, where
         the accelerator has one (``estimate_and_gradient``), self-checked like ``__call__``;
-        ``reference()`` is the algorithm's own estimate then ``autograd``. Returns (metrics, V(s),
-        value targets), flat."""
+        ``reference()`` is the algorithm's own estimate then ``autograd``. Returns (metrics, the
+        explained variance of the value targets by V(s))."""
         fused = getattr(self.accelerator, "estimate_and_gradient", None)
         if fused is None:
             return reference()
 
-        def fast() -> tuple[Metrics, torch.Tensor, torch.Tensor] | None:
+        def fast() -> tuple[Metrics, float] | None:
             return fused(self.policy, rollout, self.cfg, progress)
 
         if not self.checked:

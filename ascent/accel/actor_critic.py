@@ -89,23 +89,26 @@ class CompiledA2CStep(CompiledActorCriticStep):
     """The same kernel for A2C, which also fuses the estimate into the step."""
 
     def estimate_and_gradient(self, policy: Any, rollout: Rollout, cfg: Any, progress: float
-                              ) -> tuple[Metrics, torch.Tensor, torch.Tensor] | None:
+                              ) -> tuple[Metrics, float] | None:
         """A2C's GAE estimate and loss gradient from one forward pass (None: not this rollout)."""
         kernel = self._kernel(policy)
         if kernel is None or not rollout.complete:
             return None
         obs, dones = value_observations(rollout)  # the rows in the order the kernel reads them
-        m, values, _, returns = kernel.estimate_and_step(
+        m, _, _, _ = kernel.estimate_and_step(
             obs, rollout.actions, rollout.rewards, rollout.terminated, dones, gamma=cfg.gamma, lam=cfg.gae_lambda,
             vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef, normalize_advantages=cfg.normalize_advantages)
-        return _metrics(m, False), values, returns
+        explained = float(m[5]) if rollout.rewards.numel() > 1 else float("nan")
+        return _metrics(m, False), explained
 
 
 def _metrics(m: torch.Tensor, ppo: bool) -> Metrics:
-    """The kernel's [pg, vf, entropy, approx KL, clip fraction, ...] under loss()'s names."""
-    out = {"loss/policy": m[0], "loss/value": m[1], "policy/entropy": m[2]}
+    """The kernel's [pg, vf, entropy, approx KL, clip fraction, ...] under loss()'s names, as floats
+    (the kernel's CPU result: one read, no tensor op per value)."""
+    v = m.tolist()
+    out = {"loss/policy": v[0], "loss/value": v[1], "policy/entropy": v[2]}
     if ppo:
-        out["policy/approx_kl"], out["policy/clip_fraction"] = m[3], m[4]
+        out["policy/approx_kl"], out["policy/clip_fraction"] = v[3], v[4]
     return out
 
 

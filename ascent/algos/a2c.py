@@ -6,9 +6,11 @@ n-step return minus V(s), bootstrapped from the critic at the rollout's end and 
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
-from ascent.accel import Gradient, parameter_order
+from ascent.accel import Gradient, parameter_order, read_metrics
 from ascent.algos.common import Batch, adam, clip_and_step, explained_variance, gae_batch, normalize, rmsprop
 from ascent.config import A2CConfig
 from ascent.losses import policy_gradient_loss, value_loss
@@ -51,14 +53,14 @@ def update_from_rollout(
     """``estimate`` then one step on ``loss``; an accelerator may do both in one call."""
     gradient = gradient or Gradient(loss, policy, cfg)
 
-    def reference() -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    def reference() -> tuple[dict[str, Any], float]:
         batch = estimate(add_values(policy, rollout), cfg)
-        return gradient.autograd(batch, progress), batch.values, batch.returns
+        return gradient.autograd(batch, progress), explained_variance(batch.values, batch.returns)
 
     opt = optimizers["all"]
     opt.zero_grad(set_to_none=True)
-    metrics, values, returns = gradient.from_rollout(rollout, progress, reference)
-    return _step(opt, cfg, metrics, values, returns)
+    metrics, explained = gradient.from_rollout(rollout, progress, reference)
+    return _step(opt, cfg, metrics, explained)
 
 
 def update(
@@ -69,13 +71,12 @@ def update(
     gradient = gradient or Gradient(loss, policy, cfg)
     opt = optimizers["all"]
     opt.zero_grad(set_to_none=True)
-    return _step(opt, cfg, gradient(batch, progress), batch.values, batch.returns)
+    return _step(opt, cfg, gradient(batch, progress), explained_variance(batch.values, batch.returns))
 
 
-def _step(opt: torch.optim.Optimizer, cfg: A2CConfig, metrics: dict[str, torch.Tensor], values: torch.Tensor,
-          returns: torch.Tensor) -> dict[str, float]:
+def _step(opt: torch.optim.Optimizer, cfg: A2CConfig, metrics: dict[str, Any], explained: float) -> dict[str, float]:
     grad_norm = float(clip_and_step(opt, cfg.max_grad_norm))
-    out = dict(zip(metrics, torch.stack(list(metrics.values())).tolist()))  # one read
-    out["value/explained_variance"] = explained_variance(values, returns)
+    out = read_metrics(metrics)  # one read
+    out["value/explained_variance"] = explained
     out["grad/norm"] = grad_norm
     return out

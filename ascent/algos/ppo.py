@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.accel import Gradient, parameter_order
+from ascent.accel import Gradient, parameter_order, read_metrics
 from ascent.algos.common import Batch, adam, clip_and_step, explained_variance, gae_batch, minibatches, normalize
 from ascent.config import PPOConfig
 from ascent.losses import approx_kl, clipped_surrogate_loss, value_loss
@@ -61,7 +61,7 @@ def update(
         group["lr"] = lr
     # metrics accumulate as tensors, read once at the end: a .item() per minibatch is a
     # synchronisation on CUDA and a Python round trip everywhere
-    sums: dict[str, torch.Tensor] = {}
+    sums: dict[str, torch.Tensor | float] = {}
     grad_sum = 0.0
     steps, stopped = 0, False
     whole = cfg.minibatch_size >= len(batch)  # one minibatch: the whole batch, no shuffled copy
@@ -75,12 +75,12 @@ def update(
                 break
             grad_sum += clip_and_step(opt, cfg.max_grad_norm)  # type: ignore[assignment]
             steps += 1
-            for key, value in metrics.items():
-                sums[key] = sums[key] + value if key in sums else value.clone()
+            for key, value in metrics.items():  # tensors from autograd (no sync), floats from a kernel
+                sums[key] = sums[key] + value if key in sums else value
         if stopped:
             break
     k = max(steps, 1)
-    means = dict(zip(sums, (torch.stack(list(sums.values())) / k).tolist())) if sums else {}
+    means = {key: value / k for key, value in read_metrics(sums).items()}
     return {
         **means,
         "value/explained_variance": explained_variance(batch.values, batch.returns),

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ascent.accel import Gradient
+from ascent.accel import Gradient, read_metrics
 from ascent.algos.common import Batch, adam, clip_and_step, make_batch, normalize
 from ascent.config import ReinforceConfig
 from ascent.losses import policy_gradient_loss, value_loss
@@ -70,6 +70,6 @@ def update(
     opt.zero_grad(set_to_none=True)
     metrics = gradient(batch, progress)
     grad_norm = float(clip_and_step(opt, cfg.max_grad_norm))
-    out = dict(zip(metrics, torch.stack(list(metrics.values())).tolist()))
+    out = read_metrics(metrics)
     out["grad/norm"] = grad_norm
     return out

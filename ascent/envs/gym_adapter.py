@@ -272,18 +272,26 @@ class GymnasiumVecEnv:
         observations, rewards, ends, limits = [], [], [], []
         final = []
         step = self._steps + 1
-        first = self._steps == 0
-        for i, (env, action) in enumerate(zip(self.vec.envs, self._env_actions(actions))):  # type: ignore[attr-defined]
-            o, r, te, tr, _ = self._call(env.step, action, step, i)
-            if first:
-                self._check_step(o, r, te, tr, step, i)
-            rewards.append(r)
-            ends.append(te)
-            limits.append(tr)
-            if te or tr:
-                final.append((i, o))
-                o, _ = self._call(env.reset, None, step, i)
-            observations.append(o)
+        i, what = 0, "step"
+        try:  # one handler around the loop: the user's env raising becomes one line naming it
+            for i, (env, action) in enumerate(zip(self.vec.envs, self._env_actions(actions))):  # type: ignore[attr-defined]
+                what = "step"
+                o, r, te, tr, _ = env.step(action)
+                if step == 1:
+                    self._check_step(o, r, te, tr, step, i)
+                rewards.append(r)
+                ends.append(te)
+                limits.append(tr)
+                if te or tr:
+                    final.append((i, o))
+                    what = "reset"
+                    o, _ = env.reset()
+                observations.append(o)
+        except AscentError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+            raise AscentError(f"env {self.env_id} raised {type(e).__name__} in {what}() at step {step} "
+                              f"(env index {i}): {e}") from None
         # through the sub-envs' own shape, cast to float32 as ``np.asarray(obs, np.float32)`` would
         try:
             obs.reshape(self._obs_shape)[:] = observations

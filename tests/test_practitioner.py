@@ -1,0 +1,142 @@
+"""The practitioner's path: envs given every way users hold one, stopping rules, the names SB3 users
+bring, callbacks, plots and reports that say what they show, and tuning."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+import tomllib
+from conftest import ascent_bin
+
+import ascent
+from ascent.errors import AscentError
+
+FAST = {"num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 2}
+
+
+def _cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([ascent_bin(), *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_env_as_factory_spec_and_kwargs_are_recorded(tmp_path: Path) -> None:
+    run = ascent.train("ppo", env=lambda: gym.make("CartPole-v1", sutton_barto_reward=True), steps=512,
+                       out=tmp_path / "factory", overrides=FAST, progress=False, preset=None)
+    text = (run.run_dir / "config.toml").read_text()
+    assert text.startswith("# env made by the Python factory") and 'env_id = "CartPole-v1"' in text
+    p = _cli("train", "--resume", str(run.run_dir), "--steps", "1024")
+    assert p.returncode == 2 and "made by a Python factory" in p.stderr
+    factory = lambda: gym.make("CartPole-v1", sutton_barto_reward=True)  # noqa: E731
+    assert ascent.train("ppo", resume=run.run_dir, env=factory, steps=1024, progress=False).steps == 1024
+    spec = ascent.train("ppo", env=gym.spec("CartPole-v1"), steps=512, out=tmp_path / "spec", overrides=FAST,
+                        progress=False, preset=None)
+    assert tomllib.loads((spec.run_dir / "config.toml").read_text())["env_id"] == "CartPole-v1"
+    kw = ascent.train("ppo", "CartPole-v1", env_kwargs={"sutton_barto_reward": True}, steps=512,
+                      out=tmp_path / "kw", overrides=FAST, progress=False, preset=None)
+    saved = tomllib.loads((kw.run_dir / "config.toml").read_text())
+    assert saved["env_kwargs"] == {"sutton_barto_reward": True}
+    # the rerun from config.toml is exact: same episodes, with the kwargs applied (Sutton-Barto
+    # rewards are 0 per step and -1 at the fall, so returns are <= 0)
+    again = ascent.train("ppo", "CartPole-v1", config=kw.run_dir / "config.toml", out=tmp_path / "again",
+                         progress=False)
+    rows = lambda d: [r[:4] for r in csv.reader(open(d / "episodes.csv"))]  # noqa: E731
+    assert rows(kw.run_dir) == rows(again.run_dir)
+    assert all(float(r[2]) <= 0 for r in rows(kw.run_dir)[1:])
+
+
+def test_a_bad_env_object_is_one_line(tmp_path: Path) -> None:
+    with pytest.raises(AscentError, match="not an env instance"):
+        ascent.train("ppo", env=gym.make("CartPole-v1"), out=tmp_path / "x", progress=False)
+    with pytest.raises(AscentError, match="returned int, not a gymnasium.Env"):
+        ascent.train("ppo", env=lambda: 3, out=tmp_path / "y", progress=False)
+    with pytest.raises(AscentError, match="making env CartPole-v1 raised TypeError"):
+        ascent.train("ppo", "CartPole-v1", env_kwargs={"no_such_argument": 1}, out=tmp_path / "z", progress=False)
+    assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
+
+
+def test_target_none_trains_to_the_budget_and_a_threshold_stop_says_so(tmp_path: Path) -> None:
+    stopped = ascent.train("ppo", "CartPole-v1", out=tmp_path / "auto", progress=False)
+    assert stopped.solved and "registered reward threshold" in stopped.stop_reason
+    assert "--target none" in stopped.stop_reason
+    full = ascent.train("ppo", "CartPole-v1", target=None, steps=stopped.steps + 8192, out=tmp_path / "none",
+                        progress=False)
+    assert full.stop_reason.startswith("step budget") and full.steps >= stopped.steps + 8192
+    p = _cli("train", "ppo", "CartPole-v1", "--target", "none", "--steps", "2048", "--out", str(tmp_path / "cli"),
+             "--quiet")
+    assert p.returncode == 0 and "step budget" in p.stdout, p.stderr
+    p = _cli("train", "ppo", "CartPole-v1", "--target", "lots", "--out", str(tmp_path / "bad"))
+    assert p.returncode == 2 and "target='lots'" in p.stderr
+
+
+@pytest.mark.parametrize("sb3, ours", [("learning_rate", "lr"), ("n_steps", "num_steps"),
+                                       ("batch_size", "minibatch_size"), ("n_epochs", "epochs"),
+                                       ("n_envs", "num_envs")])
+def test_sb3_names_are_mapped_in_the_error(sb3: str, ours: str) -> None:
+    with pytest.raises(AscentError, match=f"ascent calls it {ours}"):
+        ascent.make_config("ppo", "CartPole-v1", {sb3: "1"})
+
+
+def test_on_update_sees_every_update_and_can_stop_the_run(tmp_path: Path) -> None:
+    seen: list[ascent.UpdateEvent] = []
+
+    def stop_after_three(event: ascent.UpdateEvent) -> bool:
+        seen.append(event)
+        return event.update < 3
+
+    run = ascent.train("ppo", "CartPole-v1", steps=100_000, out=tmp_path / "cb", overrides=FAST, progress=False,
+                       preset=None, on_update=stop_after_three)
+    assert [e.update for e in seen] == [1, 2, 3] and run.updates == 3
+    assert run.stop_reason == "stopped by on_update"
+    assert {"loss/policy", "loss/value", "policy/entropy"} <= set(seen[-1].metrics)
+    assert seen[-1].steps == 3 * 256 and seen[-1].run_dir == run.run_dir
+    resumed = ascent.train("ppo", resume=run.run_dir, steps=1024, progress=False)  # resumable
+    assert resumed.updates == 4
+
+
+def test_version_and_config_explain_every_field() -> None:
+    p = _cli("--version")
+    assert p.returncode == 0 and p.stdout.strip() == f"ascent {ascent.__version__}"
+    from ascent.config import describe
+
+    for algo in ("reinforce", "a2c", "ppo", "trpo"):
+        text = describe(algo)
+        for line in text.splitlines()[1:]:
+            assert len(line.split(None, 2)) == 3, f"{algo}: no meaning for {line.split()[0]}"
+
+
+def test_plot_writes_beside_the_first_run_and_report_refuses_mixed_envs(tmp_path: Path) -> None:
+    a = ascent.train("ppo", "CartPole-v1", steps=1024, out=tmp_path / "a", overrides=FAST, progress=False,
+                     preset=None)
+    b = ascent.train("ppo", "Acrobot-v1", steps=1024, out=tmp_path / "b", overrides=FAST, progress=False,
+                     preset=None)
+    p = _cli("plot", str(a.run_dir), str(b.run_dir), "--x", "steps", cwd=tmp_path)
+    assert p.returncode == 0 and p.stdout.strip() == str(tmp_path / "a-compare.png")
+    assert (tmp_path / "a-compare.png").stat().st_size > 0 and not (tmp_path / "curves.png").exists()
+    p = _cli("report", str(a.run_dir), str(b.run_dir), "-o", str(tmp_path / "rep"))
+    assert p.returncode == 2 and "different envs" in p.stderr and "--group-by env" in p.stderr
+    p = _cli("report", str(a.run_dir), str(b.run_dir), "--group-by", "env", "-o", str(tmp_path / "rep"))
+    assert p.returncode == 0, p.stderr
+    assert "no interval: 1 run" in p.stdout and "P(row > column)" not in p.stdout.split("|")[0]
+
+
+def test_tune_finds_a_config_at_least_as_good_as_the_defaults(tmp_path: Path) -> None:
+    pytest.importorskip("optuna")
+    from ascent.tune import tune
+
+    space = tmp_path / "space.toml"
+    space.write_text("[lr]\nlow = 1e-4\nhigh = 3e-2\nlog = true\n[epochs]\nlow = 1\nhigh = 8\n")
+    result = tune("ppo", "CartPole-v1", 4, tmp_path / "t", space=space, steps=2048)
+    trials = result["trials"]
+    assert len(trials) == 4 and len({(t["lr"], t["epochs"]) for t in trials}) == 4  # four different configs
+    assert trials[0]["lr"] == ascent.make_config("ppo", "CartPole-v1").lr  # trial 0 is the defaults
+    assert result["best_score"] >= result["default_score"]
+    best = tomllib.loads((tmp_path / "t" / "best.toml").read_text())
+    assert {"lr", "epochs"} <= set(best) and "env_id" not in best
+    for name in ("trials.csv", "report.md", "trials.png"):
+        assert (tmp_path / "t" / name).exists()
+    run = ascent.train("ppo", "CartPole-v1", preset=tmp_path / "t" / "best.toml", steps=512,
+                       out=tmp_path / "rerun", progress=False)
+    assert run.config.lr == pytest.approx(best["lr"])
