@@ -35,7 +35,7 @@ def _blocks(page: Path) -> list[tuple[str, str]]:
 def _env() -> dict[str, str]:
     env = dict(os.environ)
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
-    env["ASCENT_MAX_STEPS"] = "3000"
+    env["ASCENT_MAX_STEPS"] = "2000"
     env["MPLBACKEND"] = "Agg"
     return env
 

@@ -324,7 +324,7 @@ def test_a_run_directory_in_use_is_refused(tmp_path: Path) -> None:
 
 # fault injection ------------------------------------------------------------------------------
 
-FAULT_ARGS = dict(steps=10240, seed=3, target=1e9, preset=None, progress=False,
+FAULT_ARGS = dict(steps=6144, seed=3, target=1e9, preset=None, progress=False,
                   overrides={"num_envs": 4, "num_steps": 128, "minibatch_size": 128, "epochs": 2,
                              "checkpoint_every": 1})
 

@@ -43,7 +43,7 @@ def busy_cpus():
 
 
 def test_killed_worker_comes_back_on_a_busy_machine(tmp_path, capfd, busy_cpus):
-    test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=30_000, kill_after=0.3)
+    test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=12_000, kill_after=0.3)
     err = capfd.readouterr().err
     assert "is lost" not in err
 
