@@ -75,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--workers", type=int, help="Ray rollout workers (with --backend ray)")
     t.add_argument("--ray-address", help="join this Ray cluster ('auto' or host:port); default: start one here")
     t.add_argument("--seeds", type=int, metavar="K",
-                   help="train K independent seeds batched in one process (reinforce, a2c, ppo); OUT/seed_k per seed")
+                   help="train K seeds, one ordinary run each in OUT/seed_k, in parallel processes (with --resume OUT: "
+                   "continue them all)")
 
     e = sub.add_parser("eval", help="evaluate a trained run")
     e.add_argument("run_dir")
@@ -158,11 +159,16 @@ def _train(args: argparse.Namespace) -> int:
 
         if args.seeds < 1:
             raise AscentError(f"--seeds {args.seeds} must be at least 1")
-        if args.out is None:
-            raise AscentError("--seeds needs --out DIR (one sub-directory per seed is written there)")
-        multi = train_seeds(args.algo, args.env_id, args.seeds, steps=args.steps, out=args.out,
-                            overrides=_parse_sets(args.set), preset=preset, device=args.device,
-                            progress=not args.quiet)
+        if args.resume is not None:
+            multi = train_seeds(args.algo or "", None, args.seeds, steps=args.steps, episodes=args.episodes,
+                                out=args.resume, progress=not args.quiet, resume=True)
+        else:
+            if args.out is None:
+                raise AscentError("--seeds needs --out DIR (one run directory per seed is written there)")
+            multi = train_seeds(args.algo, args.env_id, args.seeds, steps=args.steps, episodes=args.episodes,
+                                target="auto" if args.target is None else args.target, out=args.out,
+                                overrides=_parse_sets(args.set), preset=preset, device=args.device,
+                                progress=not args.quiet)
         print(multi)
         return 0
     sets = _parse_sets(args.set)

@@ -161,8 +161,9 @@ def train(
     ``env_kwargs`` go to ``gym.make`` and are recorded in config.toml.
     ``target`` is the 100-episode average to stop at: "auto" (the env's registered threshold, if it
     has one), None (train to the budget) or a number.
-    ``seeds=K`` (or a list of seeds) trains K independent agents batched in one process
-    (``ascent.multiseed.train_seeds``; reinforce, a2c, ppo) and returns a ``MultiSeedResult``.
+    ``seeds=K`` (or a list of seeds) trains one ordinary run per seed under ``out/seed_k``, in
+    parallel worker processes (``ascent.multiseed.train_seeds``), and returns a ``MultiSeedResult``;
+    with ``resume=OUT`` it continues every seed.
     """
     env_id, factory, note = _env_source(env_id if env is None else env, env_kwargs)
     if env_kwargs:
@@ -170,11 +171,15 @@ def train(
     if seeds is not None:
         from ascent.multiseed import train_seeds
 
-        if env_id is None or out is None:
-            raise AscentError("seeds=K needs an env id and out=DIR (one sub-directory per seed)")
-        return train_seeds(algo, env_id, seeds, steps=steps, out=out, overrides=overrides,
-                           preset=preset if isinstance(preset, str) or preset is None else str(preset),
-                           device=device, progress=progress)
+        if factory is not None:
+            raise AscentError("seeds=K takes an env id; register a factory's env with gymnasium.register first")
+        if out is None:
+            raise AscentError("seeds=K needs out=DIR (one run directory per seed is written there)")
+        if resume is not None:
+            return train_seeds(algo, None, seeds, steps=steps, episodes=episodes, out=resume, progress=progress,
+                               resume=True)
+        return train_seeds(algo, env_id, seeds, steps=steps, episodes=episodes, target=target, out=out,
+                           overrides=overrides, preset=preset, device=device, progress=progress)
     if resume is not None:
         others = {"seed": seed, "target": None if target == "auto" else target, "overrides": overrides or None,
                   "env_kwargs": env_kwargs, "config": config, "device": device,

@@ -44,9 +44,10 @@ class CompiledActorCriticStep:
         self.algo = algo
         self.name = f"compiled {algo} step (ascent.kernels)"
         self.fields = known
-        # per policy: the views and the kernel built over them, rebuilt when a tensor moves
-        self._kernels: weakref.WeakKeyDictionary[Any, tuple[StackedViews, ActorCriticStepKernel]] = (
-            weakref.WeakKeyDictionary())
+        # per policy: its networks' parameters, the views and the kernel built over them (rebuilt
+        # when a tensor moves: the key is checked at every call, the parameter list is not rebuilt)
+        self._kernels: weakref.WeakKeyDictionary[
+            Any, tuple[list[torch.nn.Parameter], StackedViews, ActorCriticStepKernel]] = weakref.WeakKeyDictionary()
 
     def supports(self, policy: Any, cfg: Any) -> str | None:
         if not isinstance(policy.head, CategoricalHead):
@@ -62,15 +63,14 @@ class CompiledActorCriticStep:
         if policy.critic is None:
             return None
         cached = self._kernels.get(policy)
-        if cached is not None and cached[0].key == storage_key([*policy.actor.parameters(),
-                                                                 *policy.critic.parameters()]):
-            return cached[1]
+        if cached is not None and cached[1].key == storage_key(cached[0]):
+            return cached[2]
         views = stacked_views(policy.actor, policy.critic)
         if views is None or views.weights[0].dtype != torch.float32 or views.weights[0].device.type != "cpu":
             return None
         kernel = ActorCriticStepKernel(views.weights, views.biases, views.grad_weights, views.grad_biases,
                                        views.actor_out, views.critic_out, views.activation)
-        self._kernels[policy] = (views, kernel)
+        self._kernels[policy] = ([*policy.actor.parameters(), *policy.critic.parameters()], views, kernel)
         return kernel
 
     def gradient(self, policy: Any, batch: Any, cfg: Any, progress: float) -> Metrics | None:
