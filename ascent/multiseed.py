@@ -98,6 +98,16 @@ def train_seeds(
                  "out": run_dir / f"seed_{s}", "overrides": overrides, "preset": preset, "device": device,
                  "progress": False} for s in seed_list]
     width = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    # each worker trains many runs: matplotlib imported here once, inherited by the forked workers,
+    # draws each run's curves.png in place (a helper process per run would cost more CPU than it saves)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+    from ascent import plots
+
+    plots.BACKGROUND = False
     start = time.perf_counter()
     results: list[dict[str, Any]] = []
     if width == 1:

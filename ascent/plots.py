@@ -133,6 +133,11 @@ def save_curves(run_dir: str | Path, out: str | Path | None = None, x: str = "ep
     return path
 
 
+BACKGROUND = True
+"""Whether ``CurvesDrawer`` draws in a helper process; a process that trains many runs one after
+another (``ascent.multiseed``'s workers) imports matplotlib once and draws in place instead."""
+
+
 class CurvesDrawer:
     """Draws a run's curves.png in a helper process started with the run.
 
@@ -143,12 +148,15 @@ class CurvesDrawer:
     """
 
     def __init__(self) -> None:
+        self._proc: subprocess.Popen[bytes] | None = None
+        if not BACKGROUND:
+            return
         # The helper loads this module without running ascent/__init__.py (which imports torch, ~1 s):
         # an empty package object stands in for ``ascent``, and its submodules load from this folder.
         code = ("import sys, types; pkg = types.ModuleType('ascent'); pkg.__path__ = [sys.argv[1]]; "
                 "sys.modules['ascent'] = pkg; from ascent.plots import _serve; _serve()")
         try:
-            self._proc: subprocess.Popen[bytes] | None = subprocess.Popen(
+            self._proc = subprocess.Popen(
                 [sys.executable, "-c", code, str(Path(__file__).resolve().parent)], stdin=subprocess.PIPE,
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "MPLBACKEND": "Agg"})
         except OSError:
