@@ -17,6 +17,7 @@ nav:
       - Continuous control with a Gaussian policy: tutorials/continuous-control.md
       - Compare algorithms over seeds: tutorials/compare-seeds.md
       - Scale out on Ray: tutorials/ray.md
+      - Watch and steer a run (callbacks): tutorials/callbacks.md
   - Measuring:
       - Gradient diagnostics: diagnostics.md
       - Ray scaling model: scaling.md
