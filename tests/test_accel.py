@@ -64,10 +64,11 @@ def _batch(policy: ActorCritic, n_actions: int, g: torch.Generator) -> Batch:
     return Batch(obs, actions, old_log_probs, torch.randn(B, generator=g), torch.randn(B, generator=g), old_values)
 
 
-def _autograd(policy: ActorCritic, algo: str, batch: Batch, cfg: Any, progress: float
+def _autograd(loss_fn: Any, policy: ActorCritic, batch: Batch, cfg: Any, progress: float = 0.0
               ) -> tuple[list[torch.Tensor], dict[str, float]]:
+    """The reference: gradients (in ``parameter_order``) and metrics of autograd of ``loss_fn``."""
     ref = copy.deepcopy(policy)
-    loss, metrics = ALGORITHMS[algo].loss(ref, batch, cfg, progress)
+    loss, metrics = loss_fn(ref, batch, cfg, progress)
     loss.backward()
     return [p.grad for p in parameter_order(ref)], {k: float(v) for k, v in metrics.items()}  # type: ignore[misc]
 
@@ -99,7 +100,7 @@ def test_every_accelerator_equals_autograd_of_its_loss(acc: Any, case: int) -> N
     cfg = _randomised_config(rng, acc.algo)
     progress = rng.random()
     batch = _batch(policy, n_actions, torch.Generator().manual_seed(case))
-    want, want_metrics = _autograd(policy, acc.algo, batch, cfg, progress)
+    want, want_metrics = _autograd(ALGORITHMS[acc.algo].loss, policy, batch, cfg, progress)
     opt = adam(parameter_order(policy), lr=1e-3)
     if acc.supports(policy, cfg) is not None:
         pytest.skip(f"{acc.name}: {acc.supports(policy, cfg)}")
@@ -213,18 +214,23 @@ def _kl_penalised_loss(policy: ActorCritic, mb: Batch, cfg: Any, progress: float
     return total + 0.5 * (log_probs - mb.log_probs).square().mean(), metrics
 
 
-def test_self_check_drops_an_accelerator_that_no_longer_matches_the_loss() -> None:
-    if kernels.load() is None:
-        pytest.skip("no C compiler here")
+def _self_checked(loss_fn: Any, seed: int) -> tuple[ActorCritic, PPOConfig, Any, Gradient, list[str], Batch]:
+    """A randomised Categorical policy in a flat optimiser, and a self-checked Gradient of ``loss_fn``."""
     torch.manual_seed(0)
-    policy = _randomised_policy(random.Random(0), 4, 3)
+    policy = _randomised_policy(random.Random(seed), 4, 3)
     cfg = PPOConfig()
     opt = adam(parameter_order(policy), lr=1e-3)
     notices: list[str] = []
-    gradient = Gradient(_kl_penalised_loss, policy, cfg, accelerate=True, notice=notices.append)
+    gradient = Gradient(loss_fn, policy, cfg, accelerate=True, notice=notices.append)
+    return policy, cfg, opt, gradient, notices, _batch(policy, 3, torch.Generator().manual_seed(seed))
+
+
+def test_self_check_drops_an_accelerator_that_no_longer_matches_the_loss() -> None:
+    if kernels.load() is None:
+        pytest.skip("no C compiler here")
+    policy, cfg, opt, gradient, notices, batch = _self_checked(_kl_penalised_loss, 0)
     assert gradient.accelerator is not None  # nothing in the config tells it apart
-    batch = _batch(policy, 3, torch.Generator().manual_seed(0))
-    want, _ = _autograd_of(_kl_penalised_loss, policy, batch, cfg)
+    want, _ = _autograd(_kl_penalised_loss, policy, batch, cfg)
     opt.zero_grad()
     gradient(batch, 0.0)
     assert gradient.accelerator is None and gradient.path == "autograd"
@@ -236,27 +242,14 @@ def test_self_check_drops_an_accelerator_that_no_longer_matches_the_loss() -> No
 def test_self_check_keeps_an_accelerator_that_matches() -> None:
     if kernels.load() is None:
         pytest.skip("no C compiler here")
-    torch.manual_seed(0)
-    policy = _randomised_policy(random.Random(1), 4, 3)
-    cfg = PPOConfig()
-    opt = adam(parameter_order(policy), lr=1e-3)
-    notices: list[str] = []
-    gradient = Gradient(ppo.loss, policy, cfg, accelerate=True, notice=notices.append)
-    batch = _batch(policy, 3, torch.Generator().manual_seed(1))
-    want, _ = _autograd_of(ppo.loss, policy, batch, cfg)
+    policy, cfg, opt, gradient, notices, batch = _self_checked(ppo.loss, 1)
+    want, _ = _autograd(ppo.loss, policy, batch, cfg)
     for _ in range(2):  # the checked call, then the accelerator alone
         opt.zero_grad()
         gradient(batch, 0.0)
         _assert_close([p.grad for p in parameter_order(policy)], want)
     assert gradient.accelerator is not None and not notices
     assert gradient.record()["self_check"].startswith("passed")
-
-
-def _autograd_of(loss_fn: Any, policy: ActorCritic, batch: Batch, cfg: Any) -> tuple[list[torch.Tensor], Any]:
-    ref = copy.deepcopy(policy)
-    loss, metrics = loss_fn(ref, batch, cfg, 0.0)
-    loss.backward()
-    return [p.grad for p in parameter_order(ref)], metrics  # type: ignore[misc]
 
 
 @pytest.mark.parametrize("algo", ["ppo", "a2c", "reinforce", "trpo"])

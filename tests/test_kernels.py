@@ -13,19 +13,6 @@ import ascent.kernels as kernels
 from ascent.distributions import ActionSpec, sample_categorical
 from ascent.policy import ActorCritic
 
-B = 96
-
-
-def _data(policy: ActorCritic, n_actions: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(B, policy.obs_dim, generator=g)
-    actions = torch.randint(0, n_actions, (B,), generator=g)
-    with torch.no_grad():
-        log_probs, _, values = policy.evaluate_actions(obs, actions)
-    assert values is not None
-    old_log_probs = log_probs + 0.3 * torch.randn(B, generator=g)  # ratios leave the clip range
-    old_values = values + 0.2 * torch.randn(B, generator=g)
-    return obs, actions, old_log_probs, torch.randn(B, generator=g), torch.randn(B, generator=g), old_values
 
 
 def _randomise(policy: ActorCritic) -> None:
