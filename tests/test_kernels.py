@@ -14,7 +14,6 @@ from ascent.distributions import ActionSpec, sample_categorical
 from ascent.policy import ActorCritic
 
 
-
 def _randomise(policy: ActorCritic) -> None:
     """Every weight and bias away from its initial value (zero biases, a tiny actor output layer)."""
     with torch.no_grad():
