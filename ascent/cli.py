@@ -69,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     t.add_argument("--quiet", action="store_true", help="no progress line")
     t.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (RUN_DIR/tb)")
+    t.add_argument("--wandb", action="store_true",
+                   help="also log to Weights & Biases (RUN_DIR/wandb; WANDB_MODE=offline keeps it on disk)")
     t.add_argument("--diagnose-every", type=int, metavar="N",
                    help="record gradient diagnostics every N updates (diagnostics.csv/.png in the run directory)")
     t.add_argument("--backend", choices=["local", "ray"], help="where rollouts are collected (default local)")
@@ -174,7 +176,8 @@ def _train(args: argparse.Namespace) -> int:
     sets = _parse_sets(args.set)
     env_kwargs = {k: _toml_or_str(v) for k, v in _parse_sets(args.env_kwargs).items()} or None
     for key, value in (("backend", args.backend), ("workers", args.workers), ("ray_address", args.ray_address),
-                       ("diagnose_every", args.diagnose_every), ("tensorboard", "true" if args.tensorboard else None)):
+                       ("diagnose_every", args.diagnose_every), ("tensorboard", "true" if args.tensorboard else None),
+                       ("wandb", "true" if args.wandb else None)):
         if value is not None:
             sets[key] = str(value) if key != "ray_address" else value
     result = ascent.train(

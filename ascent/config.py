@@ -81,6 +81,8 @@ class Config:
     ray_restart_timeout: float = field(
         default=120.0, metadata=_doc("seconds a dead Ray worker may take to come back before the run stops"))
     tensorboard: bool = field(default=False, metadata=_doc("also write TensorBoard event files to RUN_DIR/tb"))
+    wandb: bool = field(default=False, metadata=_doc("also log to Weights & Biases (WANDB_MODE=offline: on disk)"))
+    wandb_project: str = field(default="", metadata=_doc("the W&B project ('' : ascent)"))
     diagnose_every: int = field(default=0, metadata=_doc("gradient diagnostics every N updates (0: off)"))
     diagnose_batches: int = field(default=10, metadata=_doc("batches per diagnosis"))
     diagnose_episodes: int = field(default=8, metadata=_doc("complete episodes per diagnosis batch"))

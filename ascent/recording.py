@@ -32,6 +32,7 @@ class Recorder:
         self.updates = CsvLog(run_dir / "updates.csv")
         self.bar = Progress(enabled=show_progress)
         self.tb = _tensorboard(run_dir) if cfg.tensorboard else None
+        self.wandb = _wandb(run_dir, cfg, resuming) if cfg.wandb else None
 
     def recent_mean(self) -> float | None:
         """The mean of the last (up to) 100 returns; None before the first episode ends."""
@@ -67,6 +68,13 @@ class Recorder:
                 self.tb.add_scalar("episode/length", row["length"], row["step"])
             for key, value in {**metrics, "train/steps_per_second": sps}.items():
                 self.tb.add_scalar(key, value, counters.steps)
+        if self.wandb is not None:
+            row = {**metrics, "train/steps_per_second": sps, "rollout/episodes": counters.episodes}
+            if self.avg100 is not None:
+                row["rollout/avg100"] = self.avg100
+            if rows:
+                row["episode/return"] = sum(r["return"] for r in rows) / len(rows)
+            self.wandb.log(row, step=counters.steps)
 
     def sync(self) -> None:
         """Flush both CSVs to disk (before a checkpoint names their row counts)."""
@@ -81,6 +89,8 @@ class Recorder:
         self.bar.close()
         if self.tb is not None:
             self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
         self.sync()
         self.episodes.close()
         self.updates.close()
@@ -92,3 +102,20 @@ def _tensorboard(run_dir: Path) -> Any:
     except ImportError:
         raise AscentError("--tensorboard needs TensorBoard: pip install 'ascent[tensorboard]'") from None
     return SummaryWriter(str(run_dir / "tb"))
+
+
+def _wandb(run_dir: Path, cfg: Any, resuming: bool) -> Any:
+    """A Weights & Biases run in ``RUN_DIR/wandb`` with the config; its id is the run directory's,
+    so a resumed run continues the same W&B run. WANDB_MODE=offline keeps it on disk."""
+    try:
+        import wandb
+    except ImportError:
+        raise AscentError("--wandb needs Weights & Biases: pip install 'ascent[wandb]'") from None
+    import hashlib
+
+    from ascent.config import to_dict
+
+    run_id = hashlib.sha256(str(run_dir.resolve()).encode()).hexdigest()[:16]
+    return wandb.init(project=cfg.wandb_project or "ascent", dir=str(run_dir), id=run_id,
+                      name=run_dir.name, config=to_dict(cfg), resume="allow" if resuming else None,
+                      reinit=True)

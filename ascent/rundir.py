@@ -18,7 +18,7 @@ RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "model.safetensors", 
              "checkpoint.safetensors", "checkpoint.json", "run.json", "curves.png", "diagnostics.csv",
              "diagnostics.png", ".lock")
 """Every file a run writes into its directory (and its temporary files, ``.NAME.tmp``)."""
-RUN_DIRS = ("tb",)
+RUN_DIRS = ("tb", "wandb")
 LOCK = ".lock"
 
 

@@ -140,3 +140,15 @@ def test_tune_finds_a_config_at_least_as_good_as_the_defaults(tmp_path: Path) ->
     run = ascent.train("ppo", "CartPole-v1", preset=tmp_path / "t" / "best.toml", steps=512,
                        out=tmp_path / "rerun", progress=False)
     assert run.config.lr == pytest.approx(best["lr"])
+
+
+def test_wandb_logs_offline_into_the_run_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    run = ascent.train("ppo", "CartPole-v1", steps=1024, out=tmp_path / "wb", overrides={**FAST, "wandb": True},
+                       progress=False, preset=None)
+    runs = list((run.run_dir / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and any(p.suffix == ".wandb" for p in runs[0].iterdir())
+    p = _cli("train", "ppo", "CartPole-v1", "--steps", "512", "--out", str(run.run_dir), "--force", "--quiet")
+    assert p.returncode == 0, p.stderr  # W&B's folder is ascent's own: --force may clear it
