@@ -81,9 +81,11 @@ def train_seeds(
         if not (run_dir / "seeds.json").exists():
             raise AscentError(f"cannot resume {run_dir}: no seeds.json there; is it a multi-seed run?")
         saved = json.loads((run_dir / "seeds.json").read_text())
-        seed_list = saved["seeds"]
+        seed_list = [s for s in saved["seeds"] if (run_dir / f"seed_{s}" / "checkpoint.safetensors").exists()]
+        if not seed_list:
+            raise AscentError(f"cannot resume {run_dir}: none of its seeds has a checkpoint yet")
         jobs = [{"algo": saved["algo"], "resume": run_dir / f"seed_{s}", "steps": steps, "episodes": episodes,
-                 "progress": False} for s in seed_list if (run_dir / f"seed_{s}" / "checkpoint.safetensors").exists()]
+                 "progress": False} for s in seed_list]
     else:
         if env_id is None:
             raise AscentError("seeds=K needs an env id")
