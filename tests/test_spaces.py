@@ -193,7 +193,7 @@ def test_onnx_export_of_factorised_and_image_policies(trained, env_id, tmp_path)
     assert all(space.contains(np.asarray(a).astype(space.dtype)) for a in want[:20])
 
 
-def test_multi_seed_batching_refuses_new_kinds_in_one_line(tmp_path):
-    with pytest.raises(AscentError) as e:
-        ascent.train("ppo", "ascent/DigitMatch-v0", seeds=2, out=tmp_path / "m", steps=256, progress=False)
-    assert "multi_discrete actions" in str(e.value) and "\n" not in str(e.value)
+def test_many_seeds_train_every_kind_of_space(tmp_path):
+    # each seed is an ordinary run, so the spaces a single run takes work with many seeds too
+    result = ascent.train("ppo", "ascent/DigitMatch-v0", seeds=2, out=tmp_path / "m", steps=256, progress=False)
+    assert all((d / "model.safetensors").exists() for d in result.seed_dirs)
