@@ -167,7 +167,8 @@ def test_read_only_directory_is_one_line_everywhere(small_tmpfs: Path, finished_
     import shutil
 
     shutil.copytree(finished_run, small_tmpfs / "run")
-    assert subprocess.run(["mount", "-o", "remount,ro", str(small_tmpfs)]).returncode == 0
+    if subprocess.run(["mount", "-o", "remount,ro", str(small_tmpfs)], capture_output=True).returncode:
+        pytest.skip("this machine does not let the tests remount a tmpfs read-only")
     one_line_error(cli("train", "ppo", "CartPole-v1", "--out", str(small_tmpfs / "new")), "Read-only")
     one_line_error(cli("train", "--resume", str(small_tmpfs / "run"), "--steps", "20000"), "Read-only")
     one_line_error(cli("plot", str(small_tmpfs / "run")), "Read-only")
