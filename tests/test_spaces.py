@@ -18,7 +18,6 @@ from ascent.distributions import (
 )
 from ascent.envs import make_env
 from ascent.envs.gym_adapter import observation_layout
-from ascent.errors import AscentError
 from ascent.networks import ImageEncoder
 from ascent.policy import ActorCritic
 
