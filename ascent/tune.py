@@ -4,8 +4,9 @@ Each trial samples a config from the search space (TPE), trains it over K seeds 
 the mean deterministic evaluation of the trained agents (10 episodes each). While a trial trains,
 its 100-episode training average is reported at 20 points of the budget, and Optuna's median
 pruner stops a trial whose curve falls below the median of the earlier trials at the same point.
-The first trial is always the defaults (the preset, if any), so the best config found is never
-worse than what you started from on this objective.
+Trial 0 is always the defaults (the preset, if any), scored the same way, so the best config found
+is never worse than what you started from on this objective; the sampler's first trial starts
+from them too, where they lie inside the search space.
 
 The search space is a TOML file of one table per config field::
 
@@ -166,13 +167,19 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
     study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=seed),
                                 pruner=optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=2))
     defaults = {k: getattr(base, k) for k in grid}
-    study.enqueue_trial(defaults)
+    # the first sampled trial starts from the defaults where they lie in the space (a default
+    # outside it, like ent_coef = 0 on a log scale, is left to the sampler)
+    study.enqueue_trial({k: v for k, v in defaults.items() if _in_space(v, grid[k])})
     out.mkdir(parents=True)
     rows: list[dict[str, Any]] = []
 
     def record(number: int, values: dict[str, Any], score: float, state: str) -> None:
         rows.append({"trial": number, "score": score, "state": state, **values})
         print(f"trial {number}: {state}, score {score:.2f}", file=sys.stderr)
+
+    # trial 0 is the defaults themselves, scored the same way, outside the sampler's space
+    record(0, defaults, _score(algo, env_id, {}, seeds, steps, out / "trials" / "trial_0"), "complete")
+    trials -= 1
 
     if backend == "ray":
         from ascent.distributed.ray_collector import import_ray
@@ -186,11 +193,11 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
         while done < trials:  # batches of asked trials, no pruning across processes
             batch = [study.ask() for _ in range(min(width, trials - done))]
             sampled = [_checked(algo, env_id, _suggest(t, grid)) for t in batch]
-            scores = ray.get([task.remote(algo, env_id, v, seeds, steps, str(out / "trials" / f"trial_{t.number}"))
-                              for t, v in zip(batch, sampled)])
+            scores = ray.get([task.remote(algo, env_id, v, seeds, steps,
+                                          str(out / "trials" / f"trial_{t.number + 1}")) for t, v in zip(batch, sampled)])
             for t, v, s in zip(batch, sampled, scores):
                 study.tell(t, s)
-                record(t.number, v, s, "complete")
+                record(t.number + 1, v, s, "complete")
             done += len(batch)
     else:
         for _ in range(trials):
@@ -201,13 +208,14 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
                 trial.report(value, step)
                 return not trial.should_prune()
 
-            score = _score(algo, env_id, values, seeds, steps, out / "trials" / f"trial_{trial.number}", report)
+            number = trial.number + 1
+            score = _score(algo, env_id, values, seeds, steps, out / "trials" / f"trial_{number}", report)
             if score == -math.inf:
                 study.tell(trial, state=optuna.trial.TrialState.PRUNED)
-                record(trial.number, values, score, "pruned")
+                record(number, values, score, "pruned")
             else:
                 study.tell(trial, score)
-                record(trial.number, values, score, "complete")
+                record(number, values, score, "complete")
     complete = [r for r in rows if r["state"] == "complete"]
     if not complete:
         raise AscentError("every trial was pruned; give more --steps or fewer --trials")
@@ -216,6 +224,12 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
     default_score = next(r["score"] for r in rows if r["trial"] == 0)
     _write(out, algo, env_id, best_values, best["score"], default_score, rows, list(grid), steps, seeds)
     return {"best": best_values, "best_score": best["score"], "default_score": default_score, "trials": rows}
+
+
+def _in_space(value: Any, spec: dict[str, Any]) -> bool:
+    if "choices" in spec:
+        return value in spec["choices"]
+    return spec["low"] <= value <= spec["high"] and (value > 0 or not spec.get("log"))
 
 
 def _checked(algo: str, env_id: str, values: dict[str, Any]) -> dict[str, Any]:
