@@ -6,9 +6,12 @@ User mistakes print one line (``error: ...``) and exit with status 2, never a tr
 from __future__ import annotations
 
 import argparse
+import atexit
 import io
 import json
+import os
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -177,6 +180,7 @@ def _train(args: argparse.Namespace) -> int:
                                 overrides=_parse_sets(args.set), preset=preset, device=args.device,
                                 progress=not args.quiet)
         print(multi)
+        print(f"curves of every seed: {multi.run_dir / 'curves.png'} (one seed's: ascent plot {multi.seed_dirs[0]})")
         return 0
     sets = _parse_sets(args.set)
     env_kwargs = {k: _toml_or_str(v) for k, v in _parse_sets(args.env_kwargs).items()} or None
@@ -368,5 +372,22 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def run() -> None:
+    """The ``ascent`` command: ``main()``, then an exit that skips the interpreter's teardown.
+
+    Unwinding torch's module graph at exit costs ~0.3 s here, a fifth of a short run's fixed cost.
+    By the time ``main`` returns every file the command wrote is closed, so the process runs its
+    atexit handlers, flushes its streams and ends. A live non-daemon thread (a user's callback may
+    start one) gets the ordinary exit, which waits for it.
+    """
+    code = main()
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

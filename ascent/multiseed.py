@@ -5,7 +5,9 @@ collector, the same ``loss()`` and accelerator, the same checkpoints and resume,
 algorithm (TRPO included) and every option (``target_kl``, ``normalize_obs``, image observations)
 works with many seeds, and ``seeds=[s]`` reproduces the single run with seed ``s`` bit for bit.
 The runs share the machine through a pool of worker processes, one per core by default, forked
-from this one after torch is imported, so no run pays the import again. Resume a multi-seed run
+from this one after torch is imported, so no run pays the import again. The seeds' curves are drawn
+once, all in one figure, ``OUT/curves.png`` (against env steps); ``ascent plot OUT/seed_k`` draws
+any one seed's own. Resume a multi-seed run
 as a whole (``train_seeds(..., resume=OUT)``: every unfinished seed continues from its own
 checkpoint) or one seed at a time (``ascent train --resume OUT/seed_k``).
 """
@@ -22,6 +24,7 @@ from typing import Any
 
 from ascent.config import make_config
 from ascent.errors import AscentError
+from ascent.plots import save_curves
 
 __all__ = ["train_seeds", "MultiSeedResult"]
 
@@ -85,7 +88,7 @@ def train_seeds(
         if not seed_list:
             raise AscentError(f"cannot resume {run_dir}: none of its seeds has a checkpoint yet")
         jobs = [{"algo": saved["algo"], "resume": run_dir / f"seed_{s}", "steps": steps, "episodes": episodes,
-                 "progress": False} for s in seed_list]
+                 "progress": False, "curves": False} for s in seed_list]
     else:
         if env_id is None:
             raise AscentError("seeds=K needs an env id")
@@ -98,18 +101,8 @@ def train_seeds(
         (run_dir / "seeds.json").write_text(json.dumps({"algo": algo, "env_id": env_id, "seeds": seed_list}))
         jobs = [{"algo": algo, "env_id": env_id, "seed": s, "steps": steps, "episodes": episodes, "target": target,
                  "out": run_dir / f"seed_{s}", "overrides": overrides, "preset": preset, "device": device,
-                 "progress": False} for s in seed_list]
+                 "progress": False, "curves": False} for s in seed_list]
     width = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-    # each worker trains many runs: matplotlib imported here once, inherited by the forked workers,
-    # draws each run's curves.png in place (a helper process per run would cost more CPU than it saves)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot  # noqa: F401
-
-    from ascent import plots
-
-    plots.BACKGROUND = False
     start = time.perf_counter()
     results: list[dict[str, Any]] = []
     if width == 1:
@@ -125,6 +118,13 @@ def train_seeds(
     errors = [r["error"] for r in results if "error" in r]
     if errors:
         raise AscentError(f"{len(errors)} of {len(jobs)} seeds failed; the first: {errors[0]}")
+    all_seeds = [run_dir / f"seed_{s}" for s in json.loads((run_dir / "seeds.json").read_text())["seeds"]]
+    # one figure of every seed, drawn here once the cores are free, instead of one per seed: a
+    # figure costs about a quarter of a short CartPole run's training, which K seeds would pay K times
+    try:
+        save_curves([d for d in all_seeds if (d / "episodes.csv").exists()], run_dir / "curves.png", x="steps")
+    except Exception as e:  # noqa: BLE001 - a plot must never cost the runs
+        print(f"warning: could not draw {run_dir / 'curves.png'}: {e}", file=sys.stderr)
     seconds = time.perf_counter() - start
     return MultiSeedResult(run_dir, seed_list, [r["avg100"] for r in results], seconds,
                            [r["steps"] for r in results])

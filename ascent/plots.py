@@ -123,11 +123,14 @@ def _interactive() -> bool:
         return False
 
 
-def save_curves(run_dir: str | Path, out: str | Path | None = None, x: str = "episodes") -> Path:
+def save_curves(run_dir: str | Path | Sequence[str | Path], out: str | Path | None = None,
+                x: str = "episodes") -> Path:
+    """One run's curves (or several runs' in one figure) into ``out``, RUN_DIR/curves.png by default."""
+    runs = [run_dir] if isinstance(run_dir, (str, Path)) else list(run_dir)
+    fig = plot_runs(runs, x=x)  # (it picks the backend before pyplot loads)
     import matplotlib.pyplot as plt
 
-    fig = plot_runs([run_dir], x=x)
-    path = Path(out) if out else Path(run_dir) / "curves.png"
+    path = Path(out) if out else Path(runs[0]) / "curves.png"
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
@@ -141,7 +144,7 @@ another (``ascent.multiseed``'s workers) imports matplotlib once and draws in pl
 
 
 class CurvesDrawer:
-    """Draws a run's curves.png in a helper process started with the run.
+    """Draws a run's curves.png (or one figure of many runs) in a helper process started with the run.
 
     Importing matplotlib and laying out a first figure take longer than a short training run
     (~0.7 s here); the helper does that on the other core while the run trains, then waits for the
@@ -149,9 +152,10 @@ class CurvesDrawer:
     ``train`` returns. Where the helper cannot start or fails, ``draw`` draws in this process.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, enabled: bool = True) -> None:
         self._proc: subprocess.Popen[bytes] | None = None
-        if not BACKGROUND:
+        self.enabled = enabled
+        if not BACKGROUND or not enabled:
             return
         # The helper loads this module without running ascent/__init__.py (which imports torch, ~1 s):
         # an empty package object stands in for ``ascent``, and its submodules load from this folder.
@@ -164,17 +168,21 @@ class CurvesDrawer:
         except OSError:
             self._proc = None
 
-    def draw(self, run_dir: Path) -> Path:
+    def draw(self, runs: Sequence[Path], out: Path, x: str = "episodes") -> Path | None:
+        """The figure of ``runs`` into ``out``; None when this drawer is disabled."""
         proc, self._proc = self._proc, None
-        out = Path(run_dir) / "curves.png"
+        if not self.enabled:
+            return None
         if proc is not None:
+            request = json.dumps({"runs": [str(Path(r).resolve()) for r in runs], "out": str(Path(out).resolve()),
+                                  "x": x})
             try:
-                _, err = proc.communicate(f"{Path(run_dir).resolve()}\n".encode(), timeout=120)
+                proc.communicate(f"{request}\n".encode(), timeout=120)
                 if proc.returncode == 0 and out.exists():
                     return out
             except (OSError, subprocess.SubprocessError):
                 proc.kill()
-        return save_curves(run_dir)
+        return save_curves(runs, out, x=x)
 
     def close(self) -> None:
         """Stop the helper without drawing (the run failed)."""
@@ -205,4 +213,5 @@ def _serve() -> None:
     plt.close(fig)
     line = sys.stdin.readline().strip()
     if line:
-        save_curves(line)
+        request = json.loads(line)
+        save_curves(request["runs"], request["out"], x=request["x"])

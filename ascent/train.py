@@ -148,6 +148,7 @@ def train(
     env: Any = None,
     env_kwargs: dict[str, Any] | None = None,
     on_update: Callable[[UpdateEvent], bool | None] | None = None,
+    curves: bool = True,
 ) -> Any:
     """Train ``algo`` on ``env_id`` and return the run's result; every file lands in the run directory.
 
@@ -157,7 +158,9 @@ def train(
     without touching schedules tied to ``total_steps``: for training in chunks.
     ``on_update(event)`` is called after every update with an ``UpdateEvent``; returning False
     stops the run there (checkpointed and resumable), for early stopping, custom logging or a live
-    plot. ``env`` may be an id, an ``EnvSpec`` or a factory (``lambda: gym.make(...)``);
+    plot. ``curves=False`` skips drawing curves.png when the run ends (``ascent plot RUN`` draws it
+    later), for callers that train many runs and draw one figure of them all, as ``seeds=K`` does.
+    ``env`` may be an id, an ``EnvSpec`` or a factory (``lambda: gym.make(...)``);
     ``env_kwargs`` go to ``gym.make`` and are recorded in config.toml.
     ``target`` is the 100-episode average to stop at: "auto" (the env's registered threshold, if it
     has one), None (train to the budget) or a number.
@@ -192,7 +195,8 @@ def train(
         if factory is None and (run_dir / "config.toml").read_text().startswith(FACTORY_NOTE):
             raise AscentError(f"{run_dir}'s env was made by a Python factory; resume it from Python with "
                               "ascent.train(resume=..., env=factory)")
-        if finished and all((run_dir / f).exists() for f in ("model.safetensors", "run.json", "curves.png")):
+        # (the final checkpoint is written after every other file: a run killed before it is not finished)
+        if finished and all((run_dir / f).exists() for f in ("model.safetensors", "run.json")):
             done = _finished_result(run_dir, cfg)
             print(f"{run_dir} is finished ({done.stop_reason}); nothing changed; extend it with: "
                   f"ascent train --resume {run_dir} --steps N", file=sys.stderr)
@@ -235,7 +239,7 @@ def train(
             try:
                 atomic_write(run_dir / "config.toml", to_toml(cfg, note).encode())
                 return _loop(cfg, module, env, dev, run_dir, False, progress, log_every, stop_at_steps,
-                             on_start=lambda: started.append(True), on_update=on_update)
+                             on_start=lambda: started.append(True), on_update=on_update, curves=curves)
             except BaseException:
                 if not started:  # a run that fails before its first update leaves no run directory behind
                     rundir.remove_failed_start(run_dir, created)
@@ -244,7 +248,7 @@ def train(
                 lock.release()
         with rundir.RunLock(run_dir):
             return _loop(cfg, module, env, dev, run_dir, True, progress, log_every, stop_at_steps, finished=finished,
-                         on_update=on_update)
+                         on_update=on_update, curves=curves)
     finally:
         env.close()
 
@@ -348,7 +352,7 @@ def _seed_everything(seed: int) -> None:
 def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
           show_progress: bool, log_every: int, stop_at_steps: int | None = None,
           on_start: Callable[[], None] = lambda: None, finished: bool = False,
-          on_update: Callable[[UpdateEvent], bool | None] | None = None) -> RunResult:
+          on_update: Callable[[UpdateEvent], bool | None] | None = None, curves: bool = True) -> RunResult:
     _seed_everything(cfg.seed)
     policy = build_policy(cfg, env.obs_dim, env.action, env.image).to(dev)
     optimizers = module.make_optimizers(policy, cfg)
@@ -360,7 +364,7 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
         collector = Collector(env, policy, seed=cfg.seed, gamma=cfg.gamma, scale_rewards=cfg.scale_rewards, device=dev)
     try:
         return _loop_body(cfg, module, env, dev, run_dir, resuming, show_progress, log_every, stop_at_steps,
-                          policy, optimizers, collector, on_start, finished, on_update)
+                          policy, optimizers, collector, on_start, finished, on_update, curves)
     finally:
         if cfg.backend == "ray":
             collector.close()
@@ -369,7 +373,7 @@ def _loop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, 
 def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path, resuming: bool,
                show_progress: bool, log_every: int, stop_at_steps: int | None, policy: ActorCritic,
                optimizers: dict[str, Any], collector: Any, on_start: Callable[[], None],
-               finished: bool, on_update: Callable[[UpdateEvent], bool | None] | None) -> RunResult:
+               finished: bool, on_update: Callable[[UpdateEvent], bool | None] | None, curves: bool) -> RunResult:
     counters, saved_gradient = Counters(), None
     if resuming:
         counters, message, saved_gradient = restore(run_dir, cfg, policy, optimizers, collector, env, dev)
@@ -391,7 +395,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
         if show_progress:
             print(gradient.describe(), file=sys.stderr)
     start = time.perf_counter() - counters.train_seconds
-    drawer = CurvesDrawer()
+    drawer = CurvesDrawer(enabled=curves)
     try:
         return _train_until_stop(cfg, module, env, dev, run_dir, stop_at_steps, policy, optimizers, collector,
                                  counters, recorder, gradient, meta, start, drawer, on_start, finished, on_update)
@@ -499,7 +503,7 @@ def _diagnose(cfg: Config, policy: ActorCritic, run_dir: Path, counters: Counter
 
 def _draw_curves(run_dir: Path, drawer: CurvesDrawer) -> None:
     try:
-        drawer.draw(run_dir)
+        drawer.draw([run_dir], run_dir / "curves.png")
     except Exception as e:  # noqa: BLE001 - a plot must never cost the run
         print(f"warning: could not draw curves.png: {e}", file=sys.stderr)
     if (run_dir / "diagnostics.csv").exists():

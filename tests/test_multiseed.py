@@ -75,6 +75,12 @@ def test_cli_seeds_then_report(tmp_path, cli_env):
                         "--quiet"], capture_output=True, text=True, env=cli_env)
     assert p.returncode == 0, p.stderr
     assert sorted(d.name for d in out.iterdir() if d.is_dir()) == ["seed_0", "seed_1", "seed_2"]
+    # one figure of every seed, none per seed (drawing K of them costs a quarter of K short runs)
+    assert (out / "curves.png").stat().st_size > 10_000 and not (out / "seed_0" / "curves.png").exists()
+    assert f"curves of every seed: {out / 'curves.png'}" in p.stdout
+    p = subprocess.run([ascent_bin(), "train", "--resume", str(out / "seed_1")], capture_output=True, text=True,
+                       env=cli_env)  # a finished seed without its own figure is still finished
+    assert p.returncode == 0 and "is finished" in p.stderr and not (out / "seed_1" / "curves.png").exists(), p.stderr
     p = subprocess.run([ascent_bin(), "report", str(out)], capture_output=True, text=True, env=cli_env)
     assert p.returncode == 0, p.stderr
     assert "IQM final return" in p.stdout and "| multi | CartPole-v1 | 3 |" in p.stdout
