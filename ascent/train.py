@@ -384,7 +384,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
         if saved != text:  # a new budget (see _resumed_config)
             atomic_write(run_dir / "config.toml", text.encode())
     recorder = Recorder(run_dir, cfg, show_progress, log_every, resuming)
-    gradient = Gradient(module.loss, policy, cfg, accelerate=True)
+    gradient = Gradient(getattr(module, "minibatch_loss", module.loss), policy, cfg, accelerate=True)
     if saved_gradient is not None:
         gradient.resume(saved_gradient)  # a run that fell back to autograd stays there
     target = cfg.target_return if cfg.target_return is not None else env.reward_threshold

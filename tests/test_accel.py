@@ -19,7 +19,7 @@ from ascent import accel
 from ascent.accel import Gradient, parameter_order, registered, select
 from ascent.algos import ALGORITHMS, a2c, ppo
 from ascent.algos.common import Batch, adam, explained_variance
-from ascent.config import A2CConfig, PPOConfig, make_config
+from ascent.config import A2CConfig, PPOConfig, TRPOConfig, make_config
 from ascent.distributions import ActionSpec
 from ascent.policy import ActorCritic
 from ascent.returns import gae as reference_gae
@@ -53,6 +53,8 @@ def _randomised_policy(rng: random.Random, obs_dim: int, n_actions: int, kind: s
 def _randomised_config(rng: random.Random, algo: str) -> Any:
     common = {"vf_coef": rng.choice([0.0, 0.25, 0.5, 1.0]), "ent_coef": rng.choice([0.0, 0.01, 0.05]),
               "normalize_advantages": rng.random() < 0.5}
+    if algo == "trpo":
+        return TRPOConfig(normalize_advantages=rng.random() < 0.5, minibatch_size=B)
     if algo == "ppo":
         return PPOConfig(clip_range=rng.uniform(0.05, 0.3), clip_range_vf=rng.choice([0.0, 0.1, 0.5]),
                          anneal_clip=rng.random() < 0.3, **common)
@@ -82,7 +84,9 @@ def _autograd(loss_fn: Any, policy: ActorCritic, batch: Batch, cfg: Any, progres
     ref = copy.deepcopy(policy)
     loss, metrics = loss_fn(ref, batch, cfg, progress)
     loss.backward()
-    return [p.grad for p in parameter_order(ref)], {k: float(v) for k, v in metrics.items()}  # type: ignore[misc]
+    # (a parameter the loss does not reach has no gradient: a zero one, as a flat buffer holds it)
+    grads = [torch.zeros_like(p) if p.grad is None else p.grad for p in parameter_order(ref)]
+    return grads, {k: float(v) for k, v in metrics.items()}
 
 
 def _assert_close(got: list[torch.Tensor | None], want: list[torch.Tensor]) -> None:
@@ -94,10 +98,16 @@ def _assert_close(got: list[torch.Tensor | None], want: list[torch.Tensor]) -> N
 ACCELERATED = [acc for acc in registered()]
 
 
+def _minibatch_loss(algo: str) -> Any:
+    """What the loop differentiates per minibatch: ``loss``, or TRPO's ``critic_loss``."""
+    module = ALGORITHMS[algo]
+    return getattr(module, "minibatch_loss", module.loss)
+
+
 def test_the_compiled_steps_are_registered() -> None:
     if kernels.load() is None:
         pytest.skip("no C compiler here: nothing is registered that can run")
-    assert {acc.algo for acc in ACCELERATED} >= {"ppo", "a2c"}
+    assert {acc.algo for acc in ACCELERATED} >= {"ppo", "a2c", "trpo"}
 
 
 @pytest.mark.parametrize("acc", ACCELERATED, ids=lambda a: a.name)
@@ -114,7 +124,7 @@ def test_every_accelerator_equals_autograd_of_its_loss(acc: Any, case: int) -> N
     cfg = _randomised_config(rng, acc.algo)
     progress = rng.random()
     batch = _batch(policy, n_actions, torch.Generator().manual_seed(case))
-    want, want_metrics = _autograd(ALGORITHMS[acc.algo].loss, policy, batch, cfg, progress)
+    want, want_metrics = _autograd(_minibatch_loss(acc.algo), policy, batch, cfg, progress)
     opt = adam(parameter_order(policy), lr=1e-3)
     if acc.supports(policy, cfg) is not None:
         pytest.skip(f"{acc.name}: {acc.supports(policy, cfg)}")
@@ -275,10 +285,10 @@ def test_the_run_records_and_announces_its_gradient_path(algo: str, tmp_path: An
                    if algo in ("ppo", "trpo") else None, progress=True, preset=None, episodes=5 if algo == "reinforce"
                    else None)
     record = json.loads((result.run_dir / "run.json").read_text())["gradient"]
-    assert record["loss"] == f"ascent.algos.{algo}.loss"
+    assert record["loss"] == f"ascent.algos.{algo}.{'critic_loss' if algo == 'trpo' else 'loss'}"
     err = capsys.readouterr().err
     assert "gradient: " in err
-    if algo in ("ppo", "a2c") and kernels.load() is not None:
+    if algo in ("ppo", "a2c", "trpo") and kernels.load() is not None:
         assert record["path"].startswith("compiled") and record["self_check"].startswith("passed")
     else:
         assert record["path"] == "autograd" and "accelerator" in record

@@ -1,7 +1,7 @@
 """Accelerators: faster ways to compute a gradient that an algorithm's ``loss()`` already defines.
 
 An algorithm's objective is written once, in autograd, in ``ascent.algos.<name>.loss``. An
-accelerator is a cache of that computation (today: the compiled actor-critic step in
+accelerator is a cache of that computation (today: the compiled actor-critic step and value step in
 ``ascent.kernels``). Each registers for one algorithm and declares, through ``supports``, the
 policies it covers and an explicit allow-list of the config fields it knows: a field it does not
 know, a head or a network it does not cover, and the run takes autograd of ``loss()`` by itself.
@@ -88,7 +88,7 @@ def registered() -> list[Accelerator]:
 
 
 def _load_builtin() -> None:
-    from ascent.accel import actor_critic  # noqa: F401 - registers the compiled step
+    from ascent.accel import actor_critic, critic  # noqa: F401 - registers the compiled steps
 
 
 def unknown_fields(cfg: Any, known: frozenset[str]) -> list[str]:

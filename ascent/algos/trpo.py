@@ -3,7 +3,9 @@
 The step direction is F^-1 g (F the Fisher matrix, as the Hessian of the KL; g the surrogate's
 gradient), found by conjugate gradient on Fisher-vector products; its length makes the
 quadratic KL model equal max_kl; a backtracking line search accepts the first shrunken step
-that improves the surrogate and keeps the true KL within the bound. The critic is fitted apart.
+that improves the surrogate and keeps the true KL within the bound. The critic is fitted apart,
+by ``critic_loss`` on minibatches: that is the minibatch gradient the loop's ``Gradient`` (and so
+an accelerator) computes for TRPO.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import torch
 from torch.distributions import Distribution, kl_divergence
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
+from ascent.accel import Gradient, Metrics
 from ascent.algos.common import Batch, adam, explained_variance, gae_batch, minibatches
 from ascent.config import TRPOConfig
 from ascent.losses import value_loss
@@ -74,6 +77,17 @@ def loss(policy: ActorCritic, batch: Batch, old_dist: Distribution) -> tuple[tor
     return -(ratio * batch.advantages).mean(), kl_divergence(old_dist, dist).mean()
 
 
+def critic_loss(policy: ActorCritic, batch: Batch, cfg: TRPOConfig, progress: float = 0.0
+                ) -> tuple[torch.Tensor, Metrics]:
+    """The critic's regression: mean squared error of V(s) to the returns."""
+    vf = value_loss(policy.value(batch.obs), batch.returns)
+    return vf, {"loss/value": vf.detach()}
+
+
+minibatch_loss = critic_loss
+"""What ``ascent.accel.Gradient`` differentiates per minibatch for TRPO (its actor step is a solve)."""
+
+
 def update(
     policy: ActorCritic, optimizers: dict[str, torch.optim.Optimizer], batch: Batch, cfg: TRPOConfig, progress: float,
     gradient: object | None = None,
@@ -108,15 +122,14 @@ def update(
             kl_after, improvement = 0.0, 0.0
 
     critic_opt = optimizers["critic"]
-    vf_sum: torch.Tensor | float = 0.0  # summed as a tensor, read once: no sync per minibatch
+    gradient = gradient if isinstance(gradient, Gradient) else Gradient(critic_loss, policy, cfg)
+    vf_sum: torch.Tensor | float = 0.0  # summed as a tensor where autograd gives one, read once
     n = 0
     for _ in range(cfg.critic_epochs):
         for idx in minibatches(len(batch), cfg.minibatch_size, batch.obs.device):
-            vf = value_loss(policy.value(batch.obs[idx]), batch.returns[idx])
-            critic_opt.zero_grad(set_to_none=True)
-            vf.backward()
+            critic_opt.zero_grad(set_to_none=False)  # (an accelerator adds into existing gradients)
+            vf_sum = vf_sum + gradient(batch[idx], progress)["loss/value"]
             critic_opt.step()
-            vf_sum = vf_sum + vf.detach()
             n += 1
     with torch.no_grad():
         entropy = float(policy.dist(batch.obs).entropy().mean())

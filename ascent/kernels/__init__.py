@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "GaussianSampleKernel", "MLPForwardKernel", "gae",
+__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "GaussianSampleKernel", "MLPForwardKernel", "ValueStepKernel", "gae",
            "cartpole_step", "library"]
 
 _SOURCE = Path(__file__).with_name("actor_critic_step.c")
@@ -198,6 +198,8 @@ def load() -> tuple[ctypes.CDLL, int | None] | None:
         lib.ascent_gaussian_sample.restype = ctypes.c_int
         lib.ascent_mlp_forward.argtypes = [ctypes.POINTER(_SampleArgs), _P]
         lib.ascent_mlp_forward.restype = ctypes.c_int
+        lib.ascent_value_step.argtypes = [ctypes.POINTER(_SampleArgs), _P, _P, _P, _P]
+        lib.ascent_value_step.restype = ctypes.c_int
         lib.ascent_gae.argtypes = [ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, _P, ctypes.c_double, ctypes.c_double, _P]
         lib.ascent_gae.restype = None
         lib.ascent_cartpole_step.argtypes = [ctypes.c_int, _P, _P, _P, ctypes.c_int64, _P, _P, _P]
@@ -553,6 +555,36 @@ class MLPForwardKernel(_MLPKernel):
         if self._fn(self._ref, out.data_ptr()) != 0:
             raise MemoryError("the MLP kernel could not allocate its scratch memory")
         return out
+
+
+class ValueStepKernel(_MLPKernel):
+    """``__call__(obs, targets)`` adds into a critic MLP's ``.grad`` the gradient of
+    mean((V(s) - target)^2) (``ascent.losses.value_loss`` without clipping) and returns that loss,
+    or None when ``bind()`` finds the parameters or their gradients off float32 CPU storage."""
+
+    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module]) -> None:
+        super().__init__(linears, activation, "ascent_value_step")
+        if self.out_features != 1:
+            raise ValueError(f"a critic has one output, not {self.out_features}")
+        n = len(linears)
+        self._grads = (_P * (2 * n))()
+        self._grad_weights, self._grad_biases = ctypes.addressof(self._grads), ctypes.addressof(self._grads) + n * ctypes.sizeof(_P)
+
+    def __call__(self, obs: torch.Tensor, targets: torch.Tensor) -> float | None:
+        if not self.bind():
+            return None
+        params = self.params
+        for i, p in enumerate(params):
+            g = p.grad  # type: ignore[union-attr]
+            if g is None or g.dtype is not torch.float32 or g.is_cuda or not g.is_contiguous():
+                return None
+            self._grads[i] = g.data_ptr()
+        obs = self._input(obs)
+        targets = _as(targets.detach(), torch.float32, obs.shape[0])
+        loss = ctypes.c_float()
+        if self._fn(self._ref, targets.data_ptr(), self._grad_weights, self._grad_biases, ctypes.byref(loss)) != 0:
+            raise MemoryError("the value kernel could not allocate its scratch memory")
+        return loss.value
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,

@@ -423,6 +423,61 @@ int ascent_mlp_forward(const sample_args *a, float *out) {
     return 0;
 }
 
+/* A critic fitted on its own (TRPO's): the gradient of mean((V(s) - target)^2) over the batch,
+ * added into grad_weights / grad_biases (each layer's, as weights), V(s) the MLP's one output;
+ * the loss into *loss. Every layer's output is kept for the backward pass. 0: done; 1: out of
+ * memory. */
+int ascent_value_step(const sample_args *a, const float *targets, float *const *grad_weights,
+                      float *const *grad_biases, float *loss) {
+    const int B = a->batch, L = a->num_linear;
+    size_t total = 0;
+    int wmax = a->sizes[0];
+    for (int l = 1; l <= L; l++) {
+        total += (size_t)B * a->sizes[l];
+        wmax = a->sizes[l] > wmax ? a->sizes[l] : wmax;
+    }
+    float *mem = malloc(sizeof(float) * (total + (size_t)2 * B * wmax));
+    if (!mem) return 1;
+    float *outs[64];
+    if (L > 64) { free(mem); return 1; }
+    float *at = mem;
+    const float *in = a->obs;
+    for (int l = 0; l < L; l++) {
+        outs[l] = at;
+        linear(a->sgemm, B, a->sizes[l], a->sizes[l + 1], in, a->weights[l], a->biases[l],
+               l == L - 1 ? ACT_NONE : a->activation, outs[l]);
+        in = outs[l];
+        at += (size_t)B * a->sizes[l + 1];
+    }
+    float *dz = at, *dx = at + (size_t)B * wmax;
+    const float *v = outs[L - 1];
+    double sum = 0.0;
+    for (int i = 0; i < B; i++) {
+        const float e = v[i] - targets[i];
+        sum += (double)e * e;
+        dz[i] = 2.0f * e / (float)B;
+    }
+    *loss = (float)(sum / B);
+    for (int l = L - 1; l >= 0; l--) {
+        const int n_in = a->sizes[l], n_out = a->sizes[l + 1];
+        const float *x = l == 0 ? a->obs : outs[l - 1];
+        /* dW += dz^T x, db += the column sums of dz */
+        gemm(a->sgemm, 1, 0, n_out, n_in, B, 1.0f, dz, n_out, x, n_in, 1.0f, grad_weights[l], n_in);
+        float *gb = grad_biases[l];
+        for (int i = 0; i < B; i++)
+            for (int j = 0; j < n_out; j++) gb[j] += dz[(size_t)i * n_out + j];
+        if (l == 0) break;
+        /* back through the layer below's activation: dx = dz W, then times act'(its output) */
+        gemm(a->sgemm, 0, 0, B, n_in, n_out, 1.0f, dz, n_out, a->weights[l], n_in, 0.0f, dx, n_in);
+        const float *h = outs[l - 1];
+        for (size_t k = 0; k < (size_t)B * n_in; k++)
+            dx[k] *= a->activation == ACT_TANH ? 1.0f - h[k] * h[k] : (h[k] > 0.0f ? 1.0f : 0.0f);
+        float *t = dz; dz = dx; dx = t;
+    }
+    free(mem);
+    return 0;
+}
+
 int ascent_categorical_sample(const sample_args *a) {
     const int B = a->batch, A = a->sizes[a->num_linear];
     float *mem = malloc(sizeof(float) * mlp_scratch(a));
