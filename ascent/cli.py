@@ -87,12 +87,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="evaluate a trained run")
     e.add_argument("run_dir")
-    e.add_argument("--episodes", type=int, default=20)
+    e.add_argument("--episodes", type=int, default=None,
+                   help="episodes to run (default 20); for a text run, held-out prompts (default 200)")
     e.add_argument("--deterministic", action="store_true", help="take the mode, not a sample")
     e.add_argument("--seed", type=int, default=10_000)
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.add_argument("--video", metavar="DIR", help="record MP4s of the episodes into DIR (deterministic unless --stochastic)")
-    e.add_argument("--stochastic", action="store_true", help="with --video: sample actions")
+    e.add_argument("--stochastic", action="store_true", help="with --video: sample actions; for a text run: sample "
+                   "completions instead of the greedy ones")
     e.add_argument("--frames", metavar="PNG", help="save a strip of rendered frames of one episode")
 
     pl = sub.add_parser("plot", help="plot and overlay runs")
@@ -161,6 +163,11 @@ def _train(args: argparse.Namespace) -> int:
         raise AscentError("train needs ALGO and ENV_ID, e.g. ascent train ppo CartPole-v1 (or --resume RUN_DIR)")
     if args.env_id is not None and args.env_id.startswith("text:"):
         return _train_text(args)
+    if args.resume is not None and args.algo is None and args.seeds is None:
+        from ascent.text.train import is_text_run
+
+        if is_text_run(args.resume):
+            return _resume_text(args)
     preset: Any = None if args.preset == "none" else args.preset
     if preset not in (None, "auto") and not Path(preset).is_file():
         raise AscentError(f"preset file {preset} not found; give a TOML path, 'auto' or 'none'")
@@ -207,7 +214,9 @@ def _train_text(args: argparse.Namespace) -> int:
 
     if args.algo not in ESTIMATORS:
         raise AscentError(f"text tasks train with one of {', '.join(ESTIMATORS)}, not {args.algo!r}")
-    unsupported = [flag for flag, value in (("--resume", args.resume), ("--seeds", args.seeds),
+    if args.resume:
+        raise AscentError(f"resume a text run with: ascent train --resume {args.resume} [--steps N]")
+    unsupported = [flag for flag, value in (("--seeds", args.seeds),
                                             ("--episodes", args.episodes), ("--backend", args.backend)) if value]
     if unsupported:
         raise AscentError(f"{', '.join(unsupported)}: not for text tasks yet; train without it")
@@ -224,9 +233,27 @@ def _train_text(args: argparse.Namespace) -> int:
     return 0
 
 
+def _resume_text(args: argparse.Namespace) -> int:
+    from ascent.text.train import resume_text
+
+    others = [flag for flag, value in (("--episodes", args.episodes), ("--set", args.set), ("--seed", args.seed),
+                                       ("--out", args.out)) if value]
+    if others:
+        raise AscentError(f"--resume continues a text run as it was configured; it takes --steps (a new budget of "
+                          f"updates), not {', '.join(others)}")
+    result = resume_text(args.resume, updates=args.steps, progress=not args.quiet)
+    print(f"held-out exact match {result['accuracy_before']:.1%} -> {result['accuracy']:.1%} in {result['updates']} "
+          f"updates ({result['seconds']:.1f} s); run directory {result['run_dir']}")
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
     from ascent.evaluate import evaluate
+    from ascent.text.train import is_text_run
 
+    if is_text_run(args.run_dir):
+        return _eval_text(args)
+    args.episodes = 20 if args.episodes is None else args.episodes
     if args.episodes < 1:
         raise AscentError(f"--episodes {args.episodes} must be at least 1")
     if args.video or args.frames:
@@ -249,6 +276,22 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_text(args: argparse.Namespace) -> int:
+    from ascent.text.evaluate import evaluate_text
+
+    report = evaluate_text(args.run_dir, prompts=200 if args.episodes is None else args.episodes,
+                           greedy=not args.stochastic, seed=args.seed)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    kind = "sampled" if args.stochastic else "greedy"
+    print(f"text:{report['task']}: held-out exact match {report['accuracy']:.1%} ({kind}, {report['prompts']} prompts); "
+          f"the policy it started from: {report['accuracy_before']:.1%}")
+    for prompt, before, after in report["samples"]:
+        print(f"  {prompt!r}: {before!r} before, {after!r} after")
+    return 0
+
+
 def _plot(args: argparse.Namespace) -> int:
     import matplotlib
 
@@ -257,8 +300,17 @@ def _plot(args: argparse.Namespace) -> int:
 
     from ascent.files import atomic_write
     from ascent.plots import plot_runs
+    from ascent.text.train import is_text_run
 
-    fig = plot_runs(args.run_dirs, x=args.x)
+    text = [is_text_run(r) for r in args.run_dirs]
+    if any(text) and not all(text):
+        raise AscentError("plot text runs and control runs apart: their curves have different axes")
+    if all(text):
+        from ascent.plots import plot_text_runs
+
+        fig = plot_text_runs(args.run_dirs)
+    else:
+        fig = plot_runs(args.run_dirs, x=args.x)
     first = Path(args.run_dirs[0])
     out = Path(args.output) if args.output else (
         first / "curves.png" if len(args.run_dirs) == 1 else first.parent / f"{first.resolve().name}-compare.png")

@@ -18,7 +18,7 @@ from ascent.errors import AscentError
 from ascent.files import atomic_write
 from ascent.logging import read_csv
 
-__all__ = ["plot_runs", "save_curves", "moving_average", "CurvesDrawer"]
+__all__ = ["plot_runs", "save_curves", "plot_text_runs", "save_text_curves", "moving_average", "CurvesDrawer"]
 
 
 def moving_average(x: Sequence[float] | np.ndarray, window: int = 100) -> np.ndarray:
@@ -103,6 +103,57 @@ def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = Non
     # costs about as much as drawing the figure, at the end of every run
     fig.subplots_adjust(left=0.045, right=0.955, bottom=0.12, top=0.93, wspace=0.3)
     return fig
+
+
+def plot_text_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = None) -> Any:
+    """A text run's curves (``ascent.text``): the mean reward of each update's samples with its
+    20-update average, the held-out exact match, and the policy loss with the KL to the
+    reference, each against the completions sampled so far; one colour per run."""
+    import matplotlib
+
+    if matplotlib.get_backend().lower() not in ("agg",) and not _interactive():
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    fig, (ax_r, ax_a, ax_l) = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax_k = ax_l.twinx()
+    for i, run in enumerate(run_dirs):
+        ups = read_csv(Path(run) / "updates.csv") if (Path(run) / "updates.csv").exists() else {}
+        if "samples" not in ups:
+            raise AscentError(f"{run} has no text updates.csv; is it a text run directory?")
+        colour, xs = f"C{i % 10}", ups["samples"]
+        ax_r.plot(xs, ups["reward/mean"], lw=0.6, alpha=0.4, color=colour)
+        ax_r.plot(xs, moving_average(ups["reward/mean"], 20), lw=1.5, color=colour)
+        ax_a.plot(xs, ups["eval/accuracy"], lw=1.5, color=colour)
+        if "loss/policy" in ups:
+            ax_l.plot(xs, ups["loss/policy"], lw=0.8, color=colour)
+        if "policy/kl_ref" in ups:
+            ax_k.plot(xs, ups["policy/kl_ref"], lw=0.8, ls="--", color=colour)
+    ax_r.set(title="Mean reward per update (20-update average)", xlabel="completions sampled", ylabel="reward")
+    ax_a.set(title="Held-out exact match", xlabel="completions sampled", ylabel="accuracy", ylim=(-0.02, 1.02))
+    ax_l.set(title="Loss per update", xlabel="completions sampled", ylabel="policy loss")
+    ax_k.set_ylabel("KL to the reference")
+    for ax in (ax_r, ax_a, ax_l):
+        ax.grid(alpha=0.3)
+    names = [str(labels[i]) if labels else Path(r).name for i, r in enumerate(run_dirs)]
+    ax_a.legend([Line2D([], [], color=f"C{i % 10}") for i in range(len(run_dirs))], names, fontsize=7, loc="lower right")
+    ax_l.legend([Line2D([], [], color="0.2", lw=0.8), Line2D([], [], color="0.2", lw=0.8, ls="--")],
+                ["policy loss (left)", "KL to the reference (right)"], fontsize=7, loc="upper right")
+    fig.subplots_adjust(left=0.045, right=0.955, bottom=0.12, top=0.93, wspace=0.3)
+    return fig
+
+
+def save_text_curves(run_dirs: Sequence[str | Path], out: str | Path) -> Path:
+    """``plot_text_runs`` into the PNG ``out``, atomically."""
+    fig = plot_text_runs(run_dirs)
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write(Path(out), buffer.getvalue())
+    return Path(out)
 
 
 def _target(run: Path) -> float | None:

@@ -201,3 +201,85 @@ def test_a_text_run_that_fails_before_its_first_update_leaves_no_directory(tmp_p
     with pytest.raises(ValueError, match="not in the alphabet"):
         train_text(TextConfig(updates=2, warmup_steps=2), tmp_path / "b", task=task)
     assert not (tmp_path / "b").exists()
+
+
+def _rows(path, drop=None):
+    import csv
+
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if drop is None:
+        return rows
+    i = rows[0].index(drop)
+    return [r[:i] + r[i + 1:] for r in rows]
+
+
+SHORT = {"updates": 6, "warmup_steps": 20, "eval_prompts": 20, "eval_every": 1, "checkpoint_every": 2,
+         "task": "reverse", "prompts": 4, "group": 4}
+
+
+def test_a_text_run_killed_mid_update_resumes_to_the_same_files(tmp_path, monkeypatch) -> None:
+    """Killed in the middle of update 5 (its samples already in episodes.csv), the run resumes from
+    its update-4 checkpoint and ends with every file as the uninterrupted run has it."""
+    from safetensors.torch import load_file
+
+    import ascent.text.train as text_train
+    from ascent.text import resume_text
+
+    cfg = TextConfig.for_estimator("grpo", **SHORT)
+    whole = train_text(cfg, tmp_path / "whole")
+    real, calls = text_train.accuracy, []
+
+    def killed_at_the_fifth_evaluation(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 6:  # the starting accuracy, then one per update: update 5
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(text_train, "accuracy", killed_at_the_fifth_evaluation)
+    with pytest.raises(KeyboardInterrupt):
+        train_text(cfg, tmp_path / "cut")
+    monkeypatch.setattr(text_train, "accuracy", real)
+    assert len(_rows(tmp_path / "cut" / "episodes.csv")) == 1 + 5 * 16  # update 5's samples were written
+    resumed = resume_text(tmp_path / "cut")
+    assert resumed["updates"] == 6 and resumed["accuracy"] == whole["accuracy"]
+    assert _rows(whole["run_dir"] / "episodes.csv") == _rows(tmp_path / "cut" / "episodes.csv")
+    assert _rows(whole["run_dir"] / "updates.csv", "time") == _rows(tmp_path / "cut" / "updates.csv", "time")
+    a, b = load_file(str(whole["run_dir"] / "model.safetensors")), load_file(str(tmp_path / "cut" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "cut" / "curves.png").stat().st_size > 10_000
+
+
+def test_a_finished_text_run_resumed_changes_nothing_and_a_new_budget_extends_it(tmp_path, capsys) -> None:
+    from ascent.text import resume_text
+
+    run = train_text(TextConfig.for_estimator("rloo", **{**SHORT, "updates": 2}), tmp_path / "r")["run_dir"]
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    assert resume_text(run)["updates"] == 2
+    assert "is finished" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+    assert resume_text(run, updates=3)["updates"] == 3
+    assert len(_rows(run / "updates.csv")) == 1 + 3 and "updates = 3" in (run / "config.toml").read_text()
+    with pytest.raises(AscentError, match="behind it"):
+        resume_text(run, updates=1)
+
+
+def test_the_cli_resumes_evaluates_and_plots_a_text_run(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "ascent.cli", *args], capture_output=True, text=True, timeout=300)
+
+    out = str(tmp_path / "g")
+    assert cli("train", "grpo", "text:reverse", "--steps", "2", "--set", "warmup_steps=10", "--set", "eval_prompts=10",
+               "--set", "prompts=4", "--set", "group=4", "--out", out, "--quiet").returncode == 0
+    resumed = cli("train", "--resume", out, "--steps", "3", "--quiet")
+    assert resumed.returncode == 0 and "in 3 updates" in resumed.stdout, resumed.stderr
+    bad = cli("train", "--resume", out, "--set", "lr=1")
+    assert bad.returncode == 2 and "--steps" in bad.stderr and "Traceback" not in bad.stderr
+    evaluated = cli("eval", out, "--episodes", "12")
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert "held-out exact match" in evaluated.stdout and "before," in evaluated.stdout
+    plotted = cli("plot", out, "-o", str(tmp_path / "p.png"))
+    assert plotted.returncode == 0 and (tmp_path / "p.png").exists(), plotted.stderr

@@ -4,8 +4,9 @@ It is the control loop with sequences for episodes: ``collect`` is ``model.sampl
 is the task's reward, ``estimate`` is the estimator's baseline (``ascent.returns``), ``update`` is
 ``ascent.algos.sequence.loss`` by autograd. A run directory holds ``config.toml``,
 ``episodes.csv`` (one row per sampled completion: its prompt, text and reward), ``updates.csv``
-(losses, KL to the reference, clip fraction, held-out accuracy), ``model.safetensors`` and
-``curves.png``.
+(losses, KL to the reference, clip fraction, held-out accuracy), ``model.safetensors``,
+``curves.png`` and ``checkpoint.safetensors``, from which ``resume_text`` continues the run
+exactly (every file as the uninterrupted run writes it, but for the time column).
 """
 
 from __future__ import annotations
@@ -15,20 +16,25 @@ import csv
 import json
 import math
 import random
+import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import tomllib
 import torch
 
 from ascent.algos import sequence
+from ascent.checkpoint import flatten_state, load_tensors, save_tensors, unflatten_state
 from ascent.errors import AscentError
+from ascent.files import atomic_write
+from ascent.logging import truncate_csv
 from ascent.returns import group_normalized_advantages, leave_one_out_advantages
 from ascent.text.model import CharTokenizer, TinyCausalLM, sample, token_log_probs
 from ascent.text.tasks import TASKS, Task, accuracy, supervised_warmup
 
-__all__ = ["TextConfig", "train_text", "ESTIMATORS", "advantages"]
+__all__ = ["TextConfig", "train_text", "resume_text", "load_text_model", "ESTIMATORS", "advantages", "is_text_run"]
 
 ESTIMATORS = ("reinforce", "reinforce_ma", "reinforce_value", "rloo", "grpo")
 
@@ -60,6 +66,7 @@ class TextConfig:
     max_grad_norm: float = 1.0
     d_model: int = 64
     layers: int = 2
+    checkpoint_every: int = field(default=25, metadata={"doc": "updates between checkpoints (0: only at the end)"})
 
     def __post_init__(self) -> None:
         problems = [
@@ -71,6 +78,7 @@ class TextConfig:
             (self.prompts >= 1 and self.group >= 1 and self.updates >= 0 and self.epochs >= 1,
              "prompts, group and epochs must be at least 1, updates at least 0"),
             (self.temperature > 0 and self.lr > 0, "temperature and lr must be positive"),
+            (self.checkpoint_every >= 0, f"checkpoint_every={self.checkpoint_every} must be >= 0"),
         ]
         for ok, message in problems:
             if not ok:
@@ -118,14 +126,17 @@ def train_text(cfg: TextConfig, out: str | Path, *, task: Task | None = None, in
                progress: bool = False) -> dict[str, Any]:
     """Train by ``cfg``; ``task`` replaces the named one (a user reward), ``init`` starts from that
     model instead of a fresh warm-up (the same warm-up checkpoint for every estimator compared).
-    Returns {"run_dir", "accuracy_before", "accuracy", "seconds", "updates"}."""
+    Returns {"run_dir", "accuracy_before", "accuracy", "seconds", "updates", "samples"}."""
     from ascent.rundir import prepare, remove_failed_start
 
     out = Path(out)
     lock, created = prepare(out, force=False)
     started: list[bool] = []
     try:
-        return _train(cfg, out, task or TASKS[cfg.task](), init, progress, started)
+        task = task or TASKS[cfg.task]()
+        atomic_write(out / "config.toml", _to_toml(cfg, task).encode())
+        run = _TextRun.start(cfg, task, init)
+        return run.train(out, progress, started)
     except BaseException:
         if not started:  # failed or stopped before its first update (in the warm-up): no run directory left
             remove_failed_start(out, created)
@@ -134,74 +145,253 @@ def train_text(cfg: TextConfig, out: str | Path, *, task: Task | None = None, in
         lock.release()
 
 
-def _train(cfg: TextConfig, out: Path, task: Task, init: TinyCausalLM | None, progress: bool,
-           started: list[bool]) -> dict[str, Any]:
-    torch.manual_seed(cfg.seed)
-    rng = random.Random(cfg.seed)
-    tok = CharTokenizer(task.alphabet)
-    (out / "config.toml").write_text("".join(f"{k} = {json.dumps(v)}\n" for k, v in asdict(cfg).items()))
-    if init is not None:
-        model = copy.deepcopy(init)
-    else:
-        model = TinyCausalLM(tok.vocab_size, max_len=24, d_model=cfg.d_model, layers=cfg.layers)
-        supervised_warmup(model, tok, task, cfg.warmup_steps, seed=cfg.seed)
-    reference = copy.deepcopy(model).requires_grad_(False)  # pi_ref: the policy RL starts from
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    held_out = [p for p, _ in task.batch(cfg.eval_prompts, random.Random(10_000 + cfg.seed), held_out=True)]
-    gen = torch.Generator().manual_seed(cfg.seed)
-    state: dict[str, float] = {}
-    before = accuracy(model, tok, task, held_out)
-    start = time.perf_counter()
-    ep_file = open(out / "episodes.csv", "w", newline="")
-    up_file = open(out / "updates.csv", "w", newline="")
-    episodes = csv.writer(ep_file)
-    episodes.writerow(["update", "prompt", "completion", "reward"])
-    up_writer: csv.DictWriter | None = None
-    acc = before
-    try:
-        started.append(True)
-        for update in range(1, cfg.updates + 1):
-            pairs = task.batch(cfg.prompts, rng)
-            prompts = [p for p, _ in pairs]
-            model.eval()
-            s = sample(model, [tok.encode(p) for p in prompts], cfg.group, task.max_new, cfg.temperature, gen)
-            texts = [tok.decode(row) for row in s.tokens[:, s.prompt_len:].tolist()]
-            rewards = torch.tensor([task.reward(prompts[i // cfg.group], t) for i, t in enumerate(texts)])
-            for i, (t, r) in enumerate(zip(texts, rewards.tolist())):
-                episodes.writerow([update, prompts[i // cfg.group], t, r])
-            with torch.no_grad():
-                ref_lp = token_log_probs(reference, s.tokens, s.prompt_len)
-                values = _values(model, s.tokens, s.prompt_len) if cfg.estimator == "reinforce_value" else None
-            adv = advantages(rewards.reshape(cfg.prompts, cfg.group), cfg, state, values)
-            batch = sequence.SequenceBatch(s.mask, s.log_probs, ref_lp, adv)
-            model.train()
-            for _ in range(cfg.epochs):
-                lp = token_log_probs(model, s.tokens, s.prompt_len)
-                loss, metrics = sequence.loss(lp, batch, cfg.clip, cfg.kl_coef, cfg.norm)
-                if cfg.estimator == "reinforce_value":
-                    value_loss = (_values(model, s.tokens, s.prompt_len) - rewards).square().mean()
-                    loss = loss + cfg.vf_coef * value_loss
-                    metrics["loss/value"] = value_loss.detach()
-                opt.zero_grad()
-                loss.backward()
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm or math.inf))
-                opt.step()
-            if update % cfg.eval_every == 0 or update == cfg.updates:
-                acc = accuracy(model, tok, task, held_out)
-            row = {"update": update, "samples": update * cfg.prompts * cfg.group,
-                   "time": round(time.perf_counter() - start, 3), "reward/mean": float(rewards.mean()),
-                   **{k: float(v) for k, v in metrics.items()}, "grad/norm": grad_norm, "eval/accuracy": acc}
-            if up_writer is None:
-                up_writer = csv.DictWriter(up_file, fieldnames=list(row))
-                up_writer.writeheader()
-            up_writer.writerow(row)
-            if progress:
-                print(f"update {update}: reward {float(rewards.mean()):.3f}, held-out accuracy {acc:.3f}", flush=True)
-    finally:
-        ep_file.close()
-        up_file.close()
-    from safetensors.torch import save_file
+def resume_text(run_dir: str | Path, *, updates: int | None = None, task: Task | None = None,
+                progress: bool = False) -> dict[str, Any]:
+    """Continue a text run from its checkpoint, to its own budget or to ``updates`` (a new budget:
+    config.toml records it). A finished run is left as it is. ``task`` gives a run of your own
+    reward its task again (a function cannot be recorded)."""
+    from ascent.rundir import RunLock
 
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(out / "model.safetensors"))
-    return {"run_dir": out, "accuracy_before": before, "accuracy": acc, "seconds": time.perf_counter() - start,
-            "updates": cfg.updates}
+    run_dir = Path(run_dir)
+    cfg, task_name = _read_config(run_dir)
+    task = task or _builtin_task(cfg, task_name, run_dir)
+    if task.name != task_name:
+        raise AscentError(f"{run_dir} was trained on the task {task_name!r}, not {task.name!r}")
+    with RunLock(run_dir):
+        tensors, meta = load_tensors(run_dir / "checkpoint", "text-checkpoint")
+        if updates is not None:
+            if updates < int(meta["update"]):
+                raise AscentError(f"{run_dir} is at update {meta['update']}; a new budget of {updates} updates "
+                                  "is behind it")
+            cfg = TextConfig(**{**asdict(cfg), "updates": updates})
+        if int(meta["update"]) >= cfg.updates and meta.get("finished"):
+            print(f"{run_dir} is finished ({cfg.updates} updates); nothing changed; extend it with --steps N",
+                  file=sys.stderr)
+            return _result(run_dir, meta, cfg)
+        atomic_write(run_dir / "config.toml", _to_toml(cfg, task).encode())
+        run = _TextRun.restore(cfg, task, tensors, meta, run_dir)
+        print(f"resumed {run_dir} at update {run.update}", file=sys.stderr)
+        return run.train(run_dir, progress, [True])
+
+
+def is_text_run(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a text run (its config.toml names a sequence estimator)."""
+    path = Path(run_dir) / "config.toml"
+    try:
+        return path.exists() and "estimator" in tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError):
+        return False
+
+
+def load_text_model(run_dir: str | Path) -> tuple[TinyCausalLM, CharTokenizer, TextConfig, str]:
+    """(the trained model, its tokenizer, the run's config, its task's name) from a text run."""
+    run_dir = Path(run_dir)
+    cfg, task_name = _read_config(run_dir)
+    tensors, meta = load_tensors(run_dir / "model", "text-model")
+    tok = CharTokenizer(str(meta["alphabet"]))
+    model = _new_model(cfg, tok)
+    try:
+        model.load_state_dict(tensors)
+    except RuntimeError as e:
+        raise AscentError(f"{run_dir}/model.safetensors does not fit its config ({str(e).splitlines()[0]})") from None
+    return model.eval(), tok, cfg, task_name
+
+
+def _to_toml(cfg: TextConfig, task: Task) -> str:
+    return f"task_name = {json.dumps(task.name)}\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in asdict(cfg).items())
+
+
+def _read_config(run_dir: Path) -> tuple[TextConfig, str]:
+    try:
+        values = tomllib.loads((run_dir / "config.toml").read_text())
+    except FileNotFoundError:
+        raise AscentError(f"no text run at {run_dir} (no config.toml)") from None
+    except tomllib.TOMLDecodeError as e:
+        raise AscentError(f"{run_dir}/config.toml is not valid TOML ({e})") from None
+    task_name = str(values.pop("task_name", ""))
+    known = {f.name for f in fields(TextConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise AscentError(f"{run_dir}/config.toml has unknown text config field(s) {', '.join(unknown)}")
+    try:
+        return TextConfig(**values), task_name
+    except TypeError as e:
+        raise AscentError(f"{run_dir}/config.toml: {e}") from None
+
+
+def _builtin_task(cfg: TextConfig, task_name: str, run_dir: Path) -> Task:
+    task = TASKS[cfg.task]()
+    if task.name != task_name:
+        raise AscentError(f"{run_dir} was trained on a task of your own ({task_name!r}); resume it from Python "
+                          "with resume_text(run_dir, task=...)")
+    return task
+
+
+def _new_model(cfg: TextConfig, tok: CharTokenizer) -> TinyCausalLM:
+    return TinyCausalLM(tok.vocab_size, max_len=24, d_model=cfg.d_model, layers=cfg.layers)
+
+
+def _result(run_dir: Path, meta: dict[str, Any], cfg: TextConfig) -> dict[str, Any]:
+    return {"run_dir": run_dir, "accuracy_before": float(meta["accuracy_before"]), "accuracy": float(meta["accuracy"]),
+            "seconds": float(meta["seconds"]), "updates": int(meta["update"]),
+            "samples": int(meta["update"]) * cfg.prompts * cfg.group}
+
+
+@dataclass
+class _TextRun:
+    """Everything a text run carries from one update to the next, and so everything it checkpoints."""
+
+    cfg: TextConfig
+    task: Task
+    tok: CharTokenizer
+    model: TinyCausalLM
+    reference: TinyCausalLM
+    opt: torch.optim.Optimizer
+    rng: random.Random  # the training prompts
+    gen: torch.Generator  # the sampled completions
+    baseline: dict[str, float]
+    before: float
+    accuracy: float
+    update: int = 0
+    seconds: float = 0.0
+
+    @classmethod
+    def start(cls, cfg: TextConfig, task: Task, init: TinyCausalLM | None) -> _TextRun:
+        torch.manual_seed(cfg.seed)
+        tok = CharTokenizer(task.alphabet)
+        if init is not None:
+            model = copy.deepcopy(init)
+        else:
+            model = _new_model(cfg, tok)
+            supervised_warmup(model, tok, task, cfg.warmup_steps, seed=cfg.seed)
+        reference = copy.deepcopy(model).requires_grad_(False)  # pi_ref: the policy RL starts from
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        run = cls(cfg, task, tok, model, reference, opt, random.Random(cfg.seed),
+                  torch.Generator().manual_seed(cfg.seed), {}, 0.0, 0.0)
+        run.before = run.accuracy = accuracy(model, tok, task, run.held_out())
+        return run
+
+    @classmethod
+    def restore(cls, cfg: TextConfig, task: Task, tensors: dict[str, torch.Tensor], meta: dict[str, Any],
+                run_dir: Path) -> _TextRun:
+        tok = CharTokenizer(task.alphabet)
+        model, reference = _new_model(cfg, tok), _new_model(cfg, tok).requires_grad_(False)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        gen = torch.Generator()
+        rng = random.Random()
+        try:
+            model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+            reference.load_state_dict({k[10:]: v for k, v in tensors.items() if k.startswith("reference.")})
+            opt.load_state_dict(unflatten_state(meta["optimizer"], tensors))
+            gen.set_state(tensors["rng.sampling"])
+            torch.set_rng_state(tensors["rng.torch"])
+            version, internal, gauss = meta["rng.prompts"]
+            rng.setstate((int(version), tuple(int(x) for x in internal), gauss))
+            update, rows = int(meta["update"]), int(meta["rows"])
+            run = cls(cfg, task, tok, model, reference, opt, rng, gen, {k: float(v) for k, v in meta["baseline"].items()},
+                      float(meta["accuracy_before"]), float(meta["accuracy"]), update, float(meta["seconds"]))
+        except (KeyError, ValueError, TypeError, RuntimeError) as e:
+            raise AscentError(f"checkpoint in {run_dir} is damaged or does not fit its config "
+                              f"({str(e).splitlines()[0] if str(e) else type(e).__name__}); restore it, or start afresh"
+                              ) from None
+        if rows != update * cfg.prompts * cfg.group:
+            raise AscentError(f"checkpoint in {run_dir} is damaged (rows {rows} for update {update})")
+        truncate_csv(run_dir / "episodes.csv", rows)
+        truncate_csv(run_dir / "updates.csv", update)
+        return run
+
+    def held_out(self) -> list[str]:
+        return [p for p, _ in self.task.batch(self.cfg.eval_prompts, random.Random(10_000 + self.cfg.seed), held_out=True)]
+
+    def train(self, out: Path, progress: bool, started: list[bool]) -> dict[str, Any]:
+        cfg, model, tok, task = self.cfg, self.model, self.tok, self.task
+        held_out = self.held_out()
+        resuming = self.update > 0
+        start = time.perf_counter() - self.seconds
+        ep_file = open(out / "episodes.csv", "a" if resuming else "w", newline="")
+        up_file = open(out / "updates.csv", "a" if resuming else "w", newline="")
+        episodes = csv.writer(ep_file)
+        if not resuming:
+            episodes.writerow(["update", "prompt", "completion", "reward"])
+        up_writer: csv.DictWriter | None = None
+        try:
+            started.append(True)
+            while self.update < cfg.updates:
+                self.update += 1
+                update = self.update
+                pairs = task.batch(cfg.prompts, self.rng)
+                prompts = [p for p, _ in pairs]
+                model.eval()
+                s = sample(model, [tok.encode(p) for p in prompts], cfg.group, task.max_new, cfg.temperature, self.gen)
+                texts = [tok.decode(row) for row in s.tokens[:, s.prompt_len:].tolist()]
+                rewards = torch.tensor([task.reward(prompts[i // cfg.group], t) for i, t in enumerate(texts)])
+                for i, (t, r) in enumerate(zip(texts, rewards.tolist())):
+                    episodes.writerow([update, prompts[i // cfg.group], t, r])
+                with torch.no_grad():
+                    ref_lp = token_log_probs(self.reference, s.tokens, s.prompt_len)
+                    values = _values(model, s.tokens, s.prompt_len) if cfg.estimator == "reinforce_value" else None
+                adv = advantages(rewards.reshape(cfg.prompts, cfg.group), cfg, self.baseline, values)
+                batch = sequence.SequenceBatch(s.mask, s.log_probs, ref_lp, adv)
+                model.train()
+                for _ in range(cfg.epochs):
+                    lp = token_log_probs(model, s.tokens, s.prompt_len)
+                    loss, metrics = sequence.loss(lp, batch, cfg.clip, cfg.kl_coef, cfg.norm)
+                    if cfg.estimator == "reinforce_value":
+                        value_loss = (_values(model, s.tokens, s.prompt_len) - rewards).square().mean()
+                        loss = loss + cfg.vf_coef * value_loss
+                        metrics["loss/value"] = value_loss.detach()
+                    self.opt.zero_grad()
+                    loss.backward()
+                    grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm or math.inf))
+                    self.opt.step()
+                if update % cfg.eval_every == 0 or update == cfg.updates:
+                    self.accuracy = accuracy(model, tok, task, held_out)
+                self.seconds = time.perf_counter() - start
+                row = {"update": update, "samples": update * cfg.prompts * cfg.group, "time": round(self.seconds, 3),
+                       "reward/mean": float(rewards.mean()), **{k: float(v) for k, v in metrics.items()},
+                       "grad/norm": grad_norm, "eval/accuracy": self.accuracy}
+                if up_writer is None:
+                    up_writer = csv.DictWriter(up_file, fieldnames=list(row))
+                    if not resuming:
+                        up_writer.writeheader()
+                up_writer.writerow(row)
+                if progress:
+                    print(f"update {update}: reward {float(rewards.mean()):.3f}, held-out accuracy "
+                          f"{self.accuracy:.3f}", flush=True)
+                if cfg.checkpoint_every and update % cfg.checkpoint_every == 0 and update < cfg.updates:
+                    ep_file.flush()
+                    up_file.flush()
+                    self.checkpoint(out, finished=False)
+        finally:
+            ep_file.close()
+            up_file.close()
+        # the files first, the checkpoint that says "finished" last: a kill before it resumes and
+        # writes them all again
+        save_tensors(out / "model", model.state_dict(), {"alphabet": task.alphabet, "task": task.name,
+                                                         "config": asdict(cfg)}, "text-model")
+        _draw_curves(out)
+        self.checkpoint(out, finished=True)
+        return {"run_dir": out, "accuracy_before": self.before, "accuracy": self.accuracy, "seconds": self.seconds,
+                "updates": self.update, "samples": self.update * cfg.prompts * cfg.group}
+
+    def checkpoint(self, out: Path, finished: bool) -> None:
+        tensors: dict[str, torch.Tensor] = {f"model.{k}": v for k, v in self.model.state_dict().items()}
+        tensors.update({f"reference.{k}": v for k, v in self.reference.state_dict().items()})
+        optimizer = flatten_state("opt", self.opt.state_dict(), tensors)
+        tensors["rng.sampling"] = self.gen.get_state()
+        tensors["rng.torch"] = torch.get_rng_state()
+        version, internal, gauss = self.rng.getstate()
+        meta = {"update": self.update, "rows": self.update * self.cfg.prompts * self.cfg.group, "finished": finished,
+                "accuracy_before": self.before, "accuracy": self.accuracy, "seconds": self.seconds,
+                "baseline": self.baseline, "optimizer": optimizer, "rng.prompts": [version, list(internal), gauss],
+                "task": self.task.name}
+        save_tensors(out / "checkpoint", tensors, meta, "text-checkpoint")
+
+
+def _draw_curves(out: Path) -> None:
+    from ascent.plots import save_text_curves
+
+    try:
+        save_text_curves([out], out / "curves.png")
+    except Exception as e:  # noqa: BLE001 - a plot must never cost the run
+        print(f"warning: could not draw curves.png: {e}", file=sys.stderr)
