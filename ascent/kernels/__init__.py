@@ -406,6 +406,33 @@ class _MLPKernel:
             ptrs[i] = p.data_ptr()
         return True
 
+    def _rows(self, obs: np.ndarray, actions: np.ndarray, log_probs: np.ndarray, action_dtype: np.dtype,
+              action_shape: tuple[int, ...]) -> Callable[[int], tuple[int, int, int]] | None:
+        """For a sampler's ``over_rows``: check time-major NumPy buffers (float32 obs [T or T+1, N,
+        obs_dim], actions [T, N, *action_shape] of ``action_dtype``, float32 log_probs [T, N], all
+        C-contiguous), bind the parameters, and give ``t -> the addresses of row t of each``; None
+        where ``bind()`` fails or the buffers are empty."""
+        steps, batch = log_probs.shape
+        if (obs.dtype != np.float32 or actions.dtype != action_dtype or log_probs.dtype != np.float32
+                or obs.shape[1:] != (batch, self.obs_dim) or obs.shape[0] < steps
+                or actions.shape != (steps, batch, *action_shape)
+                or not all(x.flags.c_contiguous for x in (obs, actions, log_probs))):
+            want = ", ".join(["T", "N", *map(str, action_shape)])
+            raise ValueError(f"over_rows takes float32 obs [T, N, {self.obs_dim}], {action_dtype} actions [{want}] and "
+                             f"float32 log_probs [T, N], C-contiguous; got {obs.shape} {obs.dtype}, {actions.shape} "
+                             f"{actions.dtype}, {log_probs.shape} {log_probs.dtype}")
+        if not self.bind() or steps == 0 or batch == 0:
+            return None
+        obs_at, actions_at, log_probs_at = obs.ctypes.data, actions.ctypes.data, log_probs.ctypes.data
+        obs_row, actions_row, log_probs_row = obs[0].nbytes, actions[0].nbytes, log_probs[0].nbytes
+
+        def at(t: int) -> tuple[int, int, int]:
+            if not 0 <= t < steps:
+                raise IndexError(f"row {t} of a {steps}-step buffer")
+            return obs_at + t * obs_row, actions_at + t * actions_row, log_probs_at + t * log_probs_row
+
+        return at
+
     def _input(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.dim() != 2 or obs.shape[1] != self.obs_dim or obs.shape[0] == 0:
             raise ValueError(f"obs of shape {tuple(obs.shape)} for an MLP over {self.obs_dim} features")
@@ -452,26 +479,16 @@ class CategoricalSampleKernel(_MLPKernel):
         step an optimiser between the calls. The T steps' uniforms are drawn here in one
         ``torch.rand`` call, which takes the generator's numbers in the order T calls of
         ``__call__`` would (torch's CPU uniforms are drawn serially)."""
-        steps, batch = actions.shape
-        if (obs.dtype != np.float32 or actions.dtype != np.int64 or log_probs.dtype != np.float32
-                or obs.shape[1:] != (batch, self.obs_dim) or obs.shape[0] < steps or log_probs.shape != actions.shape
-                or not all(x.flags.c_contiguous for x in (obs, actions, log_probs))):
-            raise ValueError(f"over_rows takes float32 obs [T, N, {self.obs_dim}], int64 actions and float32 "
-                             f"log_probs [T, N], C-contiguous; got {obs.shape} {obs.dtype}, {actions.shape} "
-                             f"{actions.dtype}, {log_probs.shape} {log_probs.dtype}")
-        if not self.bind() or steps == 0 or batch == 0:
+        rows = self._rows(obs, actions, log_probs, np.dtype(np.int64), ())
+        if rows is None:
             return None
+        steps, batch = log_probs.shape
         uniforms = torch.rand(steps, batch, self.num_actions)
-        draw = self._draw
-        obs_at, uniforms_at, actions_at, log_probs_at = (
-            obs.ctypes.data, uniforms.data_ptr(), actions.ctypes.data, log_probs.ctypes.data)
-        obs_row, uniforms_row = batch * self.obs_dim * 4, batch * self.num_actions * 4  # bytes per row
+        draw, uniforms_at, uniforms_row = self._draw, uniforms.data_ptr(), batch * self.num_actions * 4
 
         def sample(t: int, _keep_alive: torch.Tensor = uniforms) -> None:  # the kernel reads its memory
-            if not 0 <= t < steps:
-                raise IndexError(f"row {t} of a {steps}-step buffer")
-            draw(batch, obs_at + t * obs_row, uniforms_at + t * uniforms_row, actions_at + t * batch * 8,
-                 log_probs_at + t * batch * 4)
+            obs_at, actions_at, log_probs_at = rows(t)
+            draw(batch, obs_at, uniforms_at + t * uniforms_row, actions_at, log_probs_at)
 
         return sample
 
@@ -517,25 +534,15 @@ class GaussianSampleKernel(_MLPKernel):
         ``log_probs[t]`` of time-major NumPy buffers, as ``CategoricalSampleKernel.over_rows``. The
         noise is drawn at each call, as the per-step ``sample`` draws it (torch's normal sampler
         takes its numbers in a different order for one large draw)."""
-        steps, batch = log_probs.shape
-        dim = self.action_dim
-        if (obs.dtype != np.float32 or actions.dtype != np.float32 or log_probs.dtype != np.float32
-                or obs.shape[1:] != (batch, self.obs_dim) or obs.shape[0] < steps or actions.shape != (steps, batch, dim)
-                or not all(x.flags.c_contiguous for x in (obs, actions, log_probs))):
-            raise ValueError(f"over_rows takes float32 obs [T, N, {self.obs_dim}], float32 actions [T, N, {dim}] and "
-                             f"float32 log_probs [T, N], C-contiguous; got {obs.shape} {obs.dtype}, {actions.shape} "
-                             f"{actions.dtype}, {log_probs.shape} {log_probs.dtype}")
-        if not self.bind() or steps == 0 or batch == 0:
+        rows = self._rows(obs, actions, log_probs, np.dtype(np.float32), (self.action_dim,))
+        if rows is None:
             return None
-        draw, randn = self._draw, torch.randn
-        obs_at, actions_at, log_probs_at = obs.ctypes.data, actions.ctypes.data, log_probs.ctypes.data
-        obs_row, actions_row = batch * self.obs_dim * 4, batch * dim * 4  # bytes per row
+        batch, dim, draw, randn = log_probs.shape[1], self.action_dim, self._draw, torch.randn
 
         def sample(t: int) -> None:
-            if not 0 <= t < steps:
-                raise IndexError(f"row {t} of a {steps}-step buffer")
+            obs_at, actions_at, log_probs_at = rows(t)
             noise = randn(batch, dim)
-            draw(batch, obs_at + t * obs_row, noise.data_ptr(), actions_at + t * actions_row, log_probs_at + t * batch * 4)
+            draw(batch, obs_at, noise.data_ptr(), actions_at, log_probs_at)
 
         return sample
 
