@@ -55,14 +55,16 @@ def _rows(path: Path) -> dict[str, list[float]]:
 def train(args: argparse.Namespace) -> None:
     Path(args.runs).mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, str(HERE / "preset_check.py"), args.algo, args.env, "--seeds", str(args.seeds),
-           "--episodes", "10", "--keep", args.runs, "--results", str(Path(args.runs) / "evaluations.md")]
+           "--first-seed", str(args.first_seed), "--episodes", "10", "--keep", args.runs,
+           "--results", str(Path(args.runs) / f"evaluations-{args.algo}-{args.env}-from{args.first_seed}.md")]
     subprocess.run(cmd, check=True)
 
 
 def _evaluations(runs: Path) -> dict[tuple[str, str, int], tuple[float, float]]:
-    """(algo, env, seed) -> (deterministic, stochastic) mean return, from preset_check's tables."""
+    """(algo, env, seed) -> (deterministic, stochastic) mean return, from preset_check's tables
+    (``evaluations*.md``: seeds run apart, e.g. in parallel, may each have written their own)."""
     out: dict[tuple[str, str, int], tuple[float, float]] = {}
-    text = (runs / "evaluations.md").read_text() if (runs / "evaluations.md").exists() else ""
+    text = "\n".join(p.read_text() for p in sorted(runs.glob("evaluations*.md")))
     algo = env = ""
     for line in text.splitlines():
         if line.startswith("### "):
@@ -134,8 +136,7 @@ def report(args: argparse.Namespace) -> None:
     fig.savefig(HERE / "results" / "locomotion.png", dpi=100)
     text = "\n".join(lines) + "\n"
     print(text)
-    with open(HERE / "results" / "locomotion.md", "a") as f:
-        f.write(text)
+    (HERE / "results" / "locomotion.md").write_text(text)  # the table of the runs there now
 
 
 def main() -> None:
@@ -145,6 +146,7 @@ def main() -> None:
     t.add_argument("--algo", required=True)
     t.add_argument("--env", required=True)
     t.add_argument("--seeds", type=int, default=3)
+    t.add_argument("--first-seed", type=int, default=0)
     t.add_argument("--runs", default=str(HERE / "runs" / "loco"))
     r = sub.add_parser("report")
     r.add_argument("--runs", default=str(HERE / "runs" / "loco"))
