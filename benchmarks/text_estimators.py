@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--task", default="addition", choices=sorted(TASKS))
     ap.add_argument("--updates", type=int, default=1500)
     ap.add_argument("--seeds", type=int, default=1)
-    ap.add_argument("--warmup-steps", type=int, default=600)
+    ap.add_argument("--warmup-steps", type=int, default=TextConfig.warmup_steps)
     ap.add_argument("--estimators", nargs="+", default=list(ESTIMATORS))
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -56,8 +56,8 @@ def main() -> None:
                 rows = list(csv.DictReader(f))
             curves[name].append(rows)
             best = max(float(r["eval/accuracy"]) for r in rows)
-            t50, t80 = _first(rows, 0.5), _first(rows, 0.8)
-            table.append((name, seed, result["accuracy_before"], result["accuracy"], best, t50, t80,
+            t50, t80, t95 = _first(rows, 0.5), _first(rows, 0.8), _first(rows, 0.95)
+            table.append((name, seed, result["accuracy_before"], result["accuracy"], best, t50, t80, t95,
                           result["seconds"]))
             print(f"{name} seed {seed}: {result['accuracy_before']:.1%} -> {result['accuracy']:.1%} (best {best:.1%}) "
                   f"in {result['seconds']:.0f} s", flush=True)
@@ -87,11 +87,13 @@ def main() -> None:
 
     lines = [f"\n## {time.strftime('%Y-%m-%d %H:%M')} — {task.name}, {args.updates} updates of 16 prompts x 8, "
              f"warm-up {args.warmup_steps} steps, {args.seeds} seed(s)\n",
-             f"`python benchmarks/text_estimators.py --task {args.task} --updates {args.updates} --seeds {args.seeds}`\n",
-             "| estimator | seed | exact match at start | at end | best | s to 50% | s to 80% | training s |",
-             "|---|---|---|---|---|---|---|---|"]
-    for name, seed, a0, a1, best, t50, t80, secs in table:
-        lines.append(f"| {name} | {seed} | {a0:.1%} | {a1:.1%} | {best:.1%} | {fmt(t50)} | {fmt(t80)} | {secs:.0f} |")
+             f"`python benchmarks/text_estimators.py --task {args.task} --updates {args.updates} --seeds {args.seeds} "
+             f"--warmup-steps {args.warmup_steps} --estimators {' '.join(args.estimators)}`\n",
+             "| estimator | seed | exact match at start | at end | best | s to 50% | s to 80% | s to 95% | training s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, seed, a0, a1, best, t50, t80, t95, secs in table:
+        lines.append(f"| {name} | {seed} | {a0:.1%} | {a1:.1%} | {best:.1%} | {fmt(t50)} | {fmt(t80)} | {fmt(t95)} | "
+                     f"{secs:.0f} |")
     finals = {n: statistics.mean(r[3] for r in table if r[0] == n) for n in args.estimators}
     lines.append("\nmean final exact match: " + ", ".join(f"{n} {v:.1%}" for n, v in finals.items()))
     text = "\n".join(lines) + "\n"

@@ -127,7 +127,9 @@ def test_tasks_score_exactly_and_keep_their_held_out_prompts_apart() -> None:
     train = {p for p, _ in task.batch(300, rng)}
     held = {p for p, _ in task.batch(100, rng, held_out=True)}
     assert not train & held
-    assert task.reward("12+30=", "42") == 1.0 and task.reward("12+30=", "41") == 0.0
+    # the sum at the task's fixed width, digits + 1: one answer per prompt
+    assert task.reward("12+30=", "042") == 1.0 and task.reward("12+30=", "42") == 0.0
+    assert task.reward("57+45=", "102") == 1.0 and task.reward("12+30=", "041") == 0.0
     rev = reverse(4)
     assert rev.reward("abcd>", "dcba") == 1.0 and rev.reward("abcd>", "abcd") == 0.0
     mine = custom("even", "0123456789", 2, lambda r, h: (str(r.randrange(10)), "0"), lambda p, c: float(c == "0"))
@@ -152,7 +154,7 @@ def test_baselines_of_each_estimator() -> None:
 def test_grpo_improves_a_warmed_up_model_on_addition(tmp_path) -> None:
     """A short run: from the same warm-up, GRPO's held-out exact match rises and the run directory
     has one episodes.csv row per sampled completion."""
-    cfg = TextConfig.for_estimator("grpo", updates=60, eval_every=30, prompts=8, group=8, warmup_steps=600, seed=0)
+    cfg = TextConfig.for_estimator("grpo", updates=60, eval_every=30, prompts=8, group=8, warmup_steps=500, seed=0)
     result = train_text(cfg, tmp_path / "g")
     assert result["accuracy"] > result["accuracy_before"]
     with open(tmp_path / "g" / "episodes.csv") as f:

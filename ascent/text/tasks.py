@@ -21,13 +21,20 @@ __all__ = ["Task", "addition", "reverse", "custom", "TASKS", "supervised_warmup"
 
 @dataclass
 class Task:
-    """``draw(rng, held_out) -> (prompt, answer)``; ``reward(prompt, completion) -> float``."""
+    """``draw(rng, held_out) -> (prompt, answer)``; ``reward(prompt, completion) -> float``;
+    ``answer(prompt)``, where given, is the one right completion, and exact-match accuracy counts
+    completions equal to it (without it, accuracy is the mean reward)."""
 
     name: str
     alphabet: str
     max_new: int  # completion tokens, EOS included
     draw: Callable[[random.Random, bool], tuple[str, str]]
     reward: Callable[[str, str], float]
+    answer: Callable[[str], str] | None = None
+
+    def correct(self, prompt: str, completion: str) -> float:
+        """1.0 for the exact answer (or the reward, for a task without one)."""
+        return float(completion == self.answer(prompt)) if self.answer is not None else self.reward(prompt, completion)
 
     def batch(self, n: int, rng: random.Random, held_out: bool = False) -> list[tuple[str, str]]:
         return [self.draw(rng, held_out) for _ in range(n)]
@@ -61,7 +68,7 @@ def addition(digits: int = 2) -> Task:
         a, b = prompt.rstrip("=").split("+")
         return sum_of(int(a), int(b))
 
-    return Task(f"addition{digits}", "0123456789+=", digits + 2, draw, _exact(answer))
+    return Task(f"addition{digits}", "0123456789+=", digits + 2, draw, _exact(answer), answer)
 
 
 def reverse(length: int = 4, letters: str = "abcde") -> Task:
@@ -74,7 +81,10 @@ def reverse(length: int = 4, letters: str = "abcde") -> Task:
             if (s[0] == letters[-1]) == held_out:
                 return s + ">", s[::-1]
 
-    return Task(f"reverse{length}", letters + ">", length + 1, draw, _exact(lambda p: p.rstrip(">")[::-1]))
+    def answer(prompt: str) -> str:
+        return prompt.rstrip(">")[::-1]
+
+    return Task(f"reverse{length}", letters + ">", length + 1, draw, _exact(answer), answer)
 
 
 def custom(name: str, alphabet: str, max_new: int, draw: Callable[[random.Random, bool], tuple[str, str]],
@@ -110,11 +120,12 @@ def supervised_warmup(model: TinyCausalLM, tok: CharTokenizer, task: Task, steps
 @torch.no_grad()
 def accuracy(model: TinyCausalLM, tok: CharTokenizer, task: Task, prompts: list[str], greedy: bool = True,
              seed: int = 0) -> float:
-    """Mean reward of one completion per prompt: the greedy one (temperature -> 0), or a sample."""
+    """Exact-match accuracy (``Task.correct``) of one completion per prompt: the greedy one
+    (temperature -> 0), or a sample."""
     from ascent.text.model import sample
 
     gen = torch.Generator().manual_seed(seed)
     out = sample(model, [tok.encode(p) for p in prompts], 1, task.max_new, temperature=1e-4 if greedy else 1.0,
                  generator=gen)
     texts = [tok.decode(row) for row in out.tokens[:, out.prompt_len:].tolist()]
-    return sum(task.reward(p, c) for p, c in zip(prompts, texts)) / len(prompts)
+    return sum(task.correct(p, c) for p, c in zip(prompts, texts)) / len(prompts)

@@ -60,7 +60,8 @@ class TextConfig:
     scale_advantages: bool = field(default=True, metadata={"doc": "GRPO: divide by the group's std (false: Dr. GRPO)"})
     baseline_decay: float = field(default=0.9, metadata={"doc": "reinforce_ma: the moving average's decay"})
     vf_coef: float = field(default=0.5, metadata={"doc": "reinforce_value: weight of the value loss"})
-    warmup_steps: int = field(default=600, metadata={"doc": "supervised steps on the task's answers first"})
+    warmup_steps: int = field(default=450, metadata={"doc": "supervised steps on the task's answers first "
+                                                            "(addition: ~20% held-out exact match after 450)"})
     eval_every: int = 10
     eval_prompts: int = 200
     max_grad_norm: float = 1.0
