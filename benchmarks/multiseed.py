@@ -35,7 +35,7 @@ def main() -> None:
     args = ap.parse_args()
     ascent = str(Path(sys.executable).parent / "ascent")
     common = ["train", "ppo", "CartPole-v1", "--steps", str(args.steps), "--quiet"]
-    ones, manys, solved = [], [], []
+    ones, manys, solved, solved_det = [], [], [], []
     for r in range(args.repeats):
         tmp = Path(tempfile.mkdtemp())
         ones.append(_wall([ascent, *common, "--seed", "0", "--out", str(tmp / "one")]))
@@ -43,12 +43,17 @@ def main() -> None:
         # solved: a 20-episode evaluation of the final policy >= 475 (the training average lags behind it)
         evals = [ascent_api.evaluate(tmp / "many" / f"seed_{k}", episodes=20)["mean_return"] for k in range(args.seeds)]
         solved.append(sum(e >= 475 for e in evals))
+        # and deterministic, SB3's convention (evaluate_policy's default)
+        det = [ascent_api.evaluate(tmp / "many" / f"seed_{k}", episodes=20, deterministic=True)["mean_return"]
+               for k in range(args.seeds)]
+        solved_det.append(sum(e >= 475 for e in det))
         print(f"repeat {r}: one seed {ones[-1]:.1f} s, {args.seeds} seeds {manys[-1]:.1f} s, "
-              f"{solved[-1]}/{args.seeds} solved (20-episode evaluation >= 475)", flush=True)
+              f"{solved[-1]}/{args.seeds} solved (20-episode evaluation >= 475; deterministic: {solved_det[-1]})", flush=True)
     one, many = statistics.median(ones), statistics.median(manys)
     line = (f"PPO CartPole-v1 preset, {args.steps:,} steps per seed, wall time from the shell: one seed {one:.1f} s, "
             f"{args.seeds} seeds {many:.1f} s (**{many / one:.2f}×** one seed; medians of {args.repeats}); "
-            f"{min(solved)}/{args.seeds} seeds solved (20-episode evaluation of the final policy >= 475). Command: "
+            f"{min(solved)}/{args.seeds} seeds solved (20-episode stochastic evaluation of the final policy >= 475), "
+            f"{min(solved_det)}/{args.seeds} by the deterministic one. Command: "
             f"`python benchmarks/multiseed.py --seeds {args.seeds} --repeats {args.repeats}`")
     print(line)
     (Path(__file__).parent / "results" / "multiseed.md").write_text(line + "\n")
