@@ -38,6 +38,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--warmup-steps", type=int, default=TextConfig.warmup_steps)
     ap.add_argument("--estimators", nargs="+", default=list(ESTIMATORS))
+    ap.add_argument("--stop-at", type=float, default=0.0, help="stop a run once its held-out exact match reaches this")
     args = ap.parse_args()
     torch.set_num_threads(1)
     task = TASKS[args.task]()
@@ -50,7 +51,8 @@ def main() -> None:
         init = TinyCausalLM(tok.vocab_size, max_len=24)
         supervised_warmup(init, tok, task, args.warmup_steps, seed=seed)
         for name in args.estimators:
-            cfg = TextConfig.for_estimator(name, task=args.task, updates=args.updates, seed=seed, eval_every=25)
+            cfg = TextConfig.for_estimator(name, task=args.task, updates=args.updates, seed=seed, eval_every=25,
+                                           stop_at_accuracy=args.stop_at)
             result = train_text(cfg, tmp / f"{name}-s{seed}", init=init)
             with open(tmp / f"{name}-s{seed}" / "updates.csv") as f:
                 rows = list(csv.DictReader(f))
@@ -88,7 +90,8 @@ def main() -> None:
     lines = [f"\n## {time.strftime('%Y-%m-%d %H:%M')} — {task.name}, {args.updates} updates of 16 prompts x 8, "
              f"warm-up {args.warmup_steps} steps, {args.seeds} seed(s)\n",
              f"`python benchmarks/text_estimators.py --task {args.task} --updates {args.updates} --seeds {args.seeds} "
-             f"--warmup-steps {args.warmup_steps} --estimators {' '.join(args.estimators)}`\n",
+             f"--warmup-steps {args.warmup_steps} --estimators {' '.join(args.estimators)}"
+             f"{f' --stop-at {args.stop_at}' if args.stop_at else ''}`\n",
              "| estimator | seed | exact match at start | at end | best | s to 50% | s to 80% | s to 95% | training s |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, seed, a0, a1, best, t50, t80, t95, secs in table:

@@ -285,3 +285,13 @@ def test_the_cli_resumes_evaluates_and_plots_a_text_run(tmp_path) -> None:
     assert "held-out exact match" in evaluated.stdout and "before," in evaluated.stdout
     plotted = cli("plot", out, "-o", str(tmp_path / "p.png"))
     assert plotted.returncode == 0 and (tmp_path / "p.png").exists(), plotted.stderr
+
+
+def test_a_text_run_stops_once_its_held_out_accuracy_reaches_the_target(tmp_path) -> None:
+    from ascent.text import resume_text
+
+    cfg = TextConfig.for_estimator("rloo", **{**SHORT, "updates": 40, "eval_every": 2, "stop_at_accuracy": 0.5})
+    result = train_text(cfg, tmp_path / "s")
+    assert result["accuracy"] >= 0.5 and result["updates"] < 40  # (reversing 4 letters is learnt in the warm-up)
+    assert len(_rows(tmp_path / "s" / "updates.csv")) == 1 + result["updates"]
+    assert resume_text(tmp_path / "s")["updates"] == result["updates"]  # finished: nothing more to train

@@ -68,6 +68,8 @@ class TextConfig:
     d_model: int = 64
     layers: int = 2
     checkpoint_every: int = field(default=25, metadata={"doc": "updates between checkpoints (0: only at the end)"})
+    stop_at_accuracy: float = field(default=0.0, metadata={"doc": "stop once the held-out exact match reaches this "
+                                                                  "(0: train the whole budget)"})
 
     def __post_init__(self) -> None:
         problems = [
@@ -165,7 +167,7 @@ def resume_text(run_dir: str | Path, *, updates: int | None = None, task: Task |
                 raise AscentError(f"{run_dir} is at update {meta['update']}; a new budget of {updates} updates "
                                   "is behind it")
             cfg = TextConfig(**{**asdict(cfg), "updates": updates})
-        if int(meta["update"]) >= cfg.updates and meta.get("finished"):
+        if meta.get("finished") and (updates is None or int(meta["update"]) >= cfg.updates):
             print(f"{run_dir} is finished ({cfg.updates} updates); nothing changed; extend it with --steps N",
                   file=sys.stderr)
             return _result(run_dir, meta, cfg)
@@ -347,6 +349,8 @@ class _TextRun:
                     self.opt.step()
                 if update % cfg.eval_every == 0 or update == cfg.updates:
                     self.accuracy = accuracy(model, tok, task, held_out)
+                    if cfg.stop_at_accuracy and self.accuracy >= cfg.stop_at_accuracy:
+                        cfg = self.cfg = TextConfig(**{**asdict(cfg), "updates": update})  # done: the budget ends here
                 self.seconds = time.perf_counter() - start
                 row = {"update": update, "samples": update * cfg.prompts * cfg.group, "time": round(self.seconds, 3),
                        "reward/mean": float(rewards.mean()), **{k: float(v) for k, v in metrics.items()},
