@@ -17,15 +17,14 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+from throughput import ascent_rate, sb3_rate
 
-import ascent
 from ascent.envs import atari
 
 
@@ -45,10 +44,7 @@ def env_only(env_id: str, steps: int) -> float:
 
 
 def run_ascent(env_id: str, steps: int, seed: int) -> float:
-    with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
-        ascent.train("ppo", env_id, steps=steps, seed=seed, out=Path(tmp) / "run", progress=False, target=None)
-        return steps / (time.perf_counter() - start)
+    return ascent_rate("ppo", env_id, steps, seed=seed)
 
 
 def run_sb3(env_id: str, steps: int, seed: int) -> float:
@@ -66,11 +62,7 @@ def run_sb3(env_id: str, steps: int, seed: int) -> float:
                                         env_kwargs={"frameskip": 1}), n_stack=4)
     model = PPO("CnnPolicy", venv, n_steps=128, n_epochs=4, batch_size=256, learning_rate=_lin(2.5e-4),
                 clip_range=_lin(0.1), vf_coef=0.5, ent_coef=0.01, seed=seed, verbose=0, device="cpu")
-    start = time.perf_counter()
-    model.learn(total_timesteps=steps)
-    rate = model.num_timesteps / (time.perf_counter() - start)
-    venv.close()
-    return rate
+    return sb3_rate(model, steps)
 
 
 def main() -> None:

@@ -23,14 +23,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
 import gymnasium as gym
 import torch
-
-import ascent
+from throughput import ascent_rate, sb3_rate
 
 CASES = {
     # name: (algo, env, num_envs, ascent overrides beyond its defaults, SB3 policy_kwargs)
@@ -90,11 +88,7 @@ def env_only(env_id: str, num_envs: int, steps: int, seed: int) -> float:
 
 def run_ascent(algo: str, env_id: str, num_envs: int, sets: dict, steps: int, seed: int, preset: str | None = None
                ) -> float:
-    with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
-        ascent.train(algo, env_id, preset=preset, steps=steps, out=Path(tmp) / "run", progress=False, target=None,
-                     overrides={"seed": seed, "num_envs": num_envs, **sets})
-        return steps / (time.perf_counter() - start)
+    return ascent_rate(algo, env_id, steps, preset=preset, overrides={"seed": seed, "num_envs": num_envs, **sets})
 
 
 def run_sb3(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, steps: int, seed: int,
@@ -112,11 +106,7 @@ def run_sb3(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, steps: i
         venv = VecNormalize(venv, norm_obs=normalize[0], norm_reward=normalize[1])
     model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", policy_kwargs=policy_kwargs or None,
                 **(kwargs or {}))
-    start = time.perf_counter()
-    model.learn(total_timesteps=steps)
-    rate = model.num_timesteps / (time.perf_counter() - start)
-    venv.close()
-    return rate
+    return sb3_rate(model, steps)
 
 
 def main() -> None:
