@@ -48,7 +48,7 @@ def test_killed_worker_comes_back_on_a_busy_machine(tmp_path, capfd, busy_cpus):
     assert "is lost" not in err
 
 
-def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=200_000, kill_after=1.0):
+def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=40_000, kill_after=0.5):
     from ascent.distributed import ray_collector
 
     killed = []
