@@ -146,14 +146,7 @@ def plot_text_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None 
 
 def save_text_curves(run_dirs: Sequence[str | Path], out: str | Path) -> Path:
     """``plot_text_runs`` into the PNG ``out``, atomically."""
-    fig = plot_text_runs(run_dirs)
-    import matplotlib.pyplot as plt
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write(Path(out), buffer.getvalue())
-    return Path(out)
+    return _write_png(plot_text_runs(run_dirs), Path(out))
 
 
 def _target(run: Path) -> float | None:
@@ -179,9 +172,13 @@ def save_curves(run_dir: str | Path | Sequence[str | Path], out: str | Path | No
     """One run's curves (or several runs' in one figure) into ``out``, RUN_DIR/curves.png by default."""
     runs = [run_dir] if isinstance(run_dir, (str, Path)) else list(run_dir)
     fig = plot_runs(runs, x=x)  # (it picks the backend before pyplot loads)
+    return _write_png(fig, Path(out) if out else Path(runs[0]) / "curves.png")
+
+
+def _write_png(fig: Any, path: Path) -> Path:
+    """``fig`` as a PNG at ``path``, atomically, then closed."""
     import matplotlib.pyplot as plt
 
-    path = Path(out) if out else Path(runs[0]) / "curves.png"
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)

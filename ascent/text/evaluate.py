@@ -3,6 +3,7 @@ started from, with a few held-out prompts answered by each."""
 
 from __future__ import annotations
 
+import copy
 import random
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ def evaluate_text(run_dir: str | Path, prompts: int = 200, show: int = 5, greedy
     if prompts < 1:
         raise AscentError(f"--episodes {prompts} must be at least 1 (held-out prompts)")
     tensors, _ = load_tensors(run_dir / "checkpoint", "text-checkpoint")
-    reference = load_text_model(run_dir)[0]  # the same architecture, given the starting weights
+    reference = copy.deepcopy(model)  # the same architecture, given the starting weights
     reference.load_state_dict({k[10:]: v for k, v in tensors.items() if k.startswith("reference.")})
     held_out = [p for p, _ in task.batch(prompts, random.Random(20_000 + seed), held_out=True)]
     shown = held_out[:show]
