@@ -187,6 +187,12 @@ class A2CConfig(Config):
     lr: float = 7e-4
     optimizer: str = field(default="rmsprop", metadata=_doc("'rmsprop' (as A2C's paper) or 'adam'"))
     normalize_advantages: bool = field(default=False, metadata=_doc("standardise advantages per batch"))
+    anneal_lr: bool = field(default=False, metadata=_doc("decay lr linearly to 0 over total_steps (SB3's lin_ "
+                                                         "schedules)"))
+
+    def lr_at(self, progress: float) -> float:
+        """The learning rate at ``progress`` (the fraction of total_steps done)."""
+        return self.lr * (1.0 - progress) if self.anneal_lr else self.lr
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [

@@ -152,3 +152,18 @@ def test_wandb_logs_offline_into_the_run_directory(tmp_path: Path, monkeypatch: 
     assert len(runs) == 1 and any(p.suffix == ".wandb" for p in runs[0].iterdir())
     p = _cli("train", "ppo", "CartPole-v1", "--steps", "512", "--out", str(run.run_dir), "--force", "--quiet")
     assert p.returncode == 0, p.stderr  # W&B's folder is ascent's own: --force may clear it
+
+
+@pytest.mark.parametrize("algo", ["a2c", "ppo"])
+def test_anneal_lr_decays_the_learning_rate_linearly(algo: str, tmp_path: Path) -> None:
+    # lr * (1 - progress), progress the fraction of total_steps collected before the update's own
+    # rollout (CleanRL's convention: the first update steps at the full lr)
+    lr, total, batch = 1e-3, 4096, 1024
+    run = ascent.train(algo, "CartPole-v1", steps=total, target=None, preset=None, progress=False,
+                       overrides={"anneal_lr": True, "lr": lr, "num_envs": 4, "num_steps": 256}, out=tmp_path / algo)
+    with open(run.run_dir / "updates.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == total // batch
+    for row in rows:
+        assert float(row["train/lr"]) == pytest.approx(lr * (1 - (int(row["step"]) - batch) / total), rel=1e-6)
+    assert float(rows[-1]["train/lr"]) == pytest.approx(lr / 4)

@@ -36,7 +36,7 @@ _PPO_FIELDS = _OUTSIDE_THE_GRADIENT | {
     # outside the gradient
     "minibatch_size", "epochs", "target_kl", "anneal_lr",
 }
-_A2C_FIELDS = _OUTSIDE_THE_GRADIENT | {"vf_coef", "ent_coef", "normalize_advantages", "optimizer"}
+_A2C_FIELDS = _OUTSIDE_THE_GRADIENT | {"vf_coef", "ent_coef", "normalize_advantages", "optimizer", "anneal_lr"}
 
 
 class CompiledActorCriticStep:

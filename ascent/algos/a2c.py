@@ -60,7 +60,7 @@ def update_from_rollout(
     opt = optimizers["all"]
     opt.zero_grad(set_to_none=True)
     metrics, explained = gradient.from_rollout(rollout, progress, reference)
-    return _step(opt, cfg, metrics, explained)
+    return _step(opt, cfg, metrics, explained, progress)
 
 
 def update(
@@ -71,12 +71,16 @@ def update(
     gradient = gradient or Gradient(loss, policy, cfg)
     opt = optimizers["all"]
     opt.zero_grad(set_to_none=True)
-    return _step(opt, cfg, gradient(batch, progress), explained_variance(batch.values, batch.returns))
+    return _step(opt, cfg, gradient(batch, progress), explained_variance(batch.values, batch.returns), progress)
 
 
-def _step(opt: torch.optim.Optimizer, cfg: A2CConfig, metrics: dict[str, Any], explained: float) -> dict[str, float]:
+def _step(opt: torch.optim.Optimizer, cfg: A2CConfig, metrics: dict[str, Any], explained: float, progress: float
+          ) -> dict[str, float]:
+    for group in opt.param_groups:
+        group["lr"] = cfg.lr_at(progress)
     grad_norm = float(clip_and_step(opt, cfg.max_grad_norm))
     out = read_metrics(metrics)  # one read
     out["value/explained_variance"] = explained
     out["grad/norm"] = grad_norm
+    out["train/lr"] = cfg.lr_at(progress)
     return out
