@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import random
 import statistics
 import tempfile
 import time
@@ -22,7 +23,17 @@ from pathlib import Path
 
 import torch
 
-from ascent.text import ESTIMATORS, TASKS, CharTokenizer, TextConfig, TinyCausalLM, supervised_warmup, train_text
+from ascent.text import (
+    ESTIMATORS,
+    TASKS,
+    CharTokenizer,
+    TextConfig,
+    TinyCausalLM,
+    accuracy,
+    load_text_model,
+    supervised_warmup,
+    train_text,
+)
 
 HERE = Path(__file__).resolve().parent
 
@@ -39,28 +50,39 @@ def main() -> None:
     ap.add_argument("--warmup-steps", type=int, default=TextConfig.warmup_steps)
     ap.add_argument("--estimators", nargs="+", default=list(ESTIMATORS))
     ap.add_argument("--stop-at", type=float, default=0.0, help="stop a run once its held-out exact match reaches this")
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a TextConfig field for every estimator, e.g. --set group=16")
     args = ap.parse_args()
+    overrides = {}
+    for item in args.set:
+        key, value = item.split("=", 1)
+        kind = type(getattr(TextConfig, key))
+        overrides[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
     torch.set_num_threads(1)
     task = TASKS[args.task]()
     tok = CharTokenizer(task.alphabet)
     curves: dict[str, list[list[dict]]] = {e: [] for e in args.estimators}
     table = []
     tmp = Path(tempfile.mkdtemp())
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         torch.manual_seed(seed)
         init = TinyCausalLM(tok.vocab_size, max_len=24)
         supervised_warmup(init, tok, task, args.warmup_steps, seed=seed)
         for name in args.estimators:
-            cfg = TextConfig.for_estimator(name, task=args.task, updates=args.updates, seed=seed, eval_every=25,
-                                           stop_at_accuracy=args.stop_at)
+            cfg = TextConfig.for_estimator(name, **{"task": args.task, "updates": args.updates, "seed": seed,
+                                                    "eval_every": 25, "stop_at_accuracy": args.stop_at, **overrides})
             result = train_text(cfg, tmp / f"{name}-s{seed}", init=init)
             with open(tmp / f"{name}-s{seed}" / "updates.csv") as f:
                 rows = list(csv.DictReader(f))
             curves[name].append(rows)
             best = max(float(r["eval/accuracy"]) for r in rows)
             t50, t80, t95 = _first(rows, 0.5), _first(rows, 0.8), _first(rows, 0.95)
+            # the final model on training prompts too: a gap to held-out is generalisation, not optimisation
+            model, *_ = load_text_model(tmp / f"{name}-s{seed}")
+            seen = accuracy(model, tok, task, [p for p, _ in task.batch(200, random.Random(20_000 + seed))])
             table.append((name, seed, result["accuracy_before"], result["accuracy"], best, t50, t80, t95,
-                          result["seconds"]))
+                          result["seconds"], seen))
             print(f"{name} seed {seed}: {result['accuracy_before']:.1%} -> {result['accuracy']:.1%} (best {best:.1%}) "
                   f"in {result['seconds']:.0f} s", flush=True)
     import matplotlib
@@ -91,12 +113,15 @@ def main() -> None:
              f"warm-up {args.warmup_steps} steps, {args.seeds} seed(s)\n",
              f"`python benchmarks/text_estimators.py --task {args.task} --updates {args.updates} --seeds {args.seeds} "
              f"--warmup-steps {args.warmup_steps} --estimators {' '.join(args.estimators)}"
-             f"{f' --stop-at {args.stop_at}' if args.stop_at else ''}`\n",
-             "| estimator | seed | exact match at start | at end | best | s to 50% | s to 80% | s to 95% | training s |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for name, seed, a0, a1, best, t50, t80, t95, secs in table:
+             f"{f' --stop-at {args.stop_at}' if args.stop_at else ''}"
+             f"{f' --first-seed {args.first_seed}' if args.first_seed else ''}"
+             f"{''.join(f' --set {x}' for x in args.set)}`\n",
+             "| estimator | seed | exact match at start | at end | best | s to 50% | s to 80% | s to 95% | training s "
+             "| at end, training prompts |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, seed, a0, a1, best, t50, t80, t95, secs, seen in table:
         lines.append(f"| {name} | {seed} | {a0:.1%} | {a1:.1%} | {best:.1%} | {fmt(t50)} | {fmt(t80)} | {fmt(t95)} | "
-                     f"{secs:.0f} |")
+                     f"{secs:.0f} | {seen:.1%} |")
     finals = {n: statistics.mean(r[3] for r in table if r[0] == n) for n in args.estimators}
     lines.append("\nmean final exact match: " + ", ".join(f"{n} {v:.1%}" for n, v in finals.items()))
     text = "\n".join(lines) + "\n"
