@@ -47,7 +47,9 @@ def main() -> None:
     ap.add_argument("--task", default="addition", choices=sorted(TASKS))
     ap.add_argument("--updates", type=int, default=1500)
     ap.add_argument("--seeds", type=int, default=1)
-    ap.add_argument("--warmup-steps", type=int, default=TextConfig.warmup_steps)
+    ap.add_argument("--warmup-steps", type=int, default=TextConfig.warmup_steps, help="the warm-up's most steps")
+    ap.add_argument("--warmup-until", type=float, default=TextConfig.warmup_until,
+                    help="end the warm-up at this exact match on training prompts (0: all its steps)")
     ap.add_argument("--estimators", nargs="+", default=list(ESTIMATORS))
     ap.add_argument("--stop-at", type=float, default=0.0, help="stop a run once its held-out exact match reaches this")
     ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
@@ -68,7 +70,8 @@ def main() -> None:
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         torch.manual_seed(seed)
         init = TinyCausalLM(tok.vocab_size, max_len=24)
-        supervised_warmup(init, tok, task, args.warmup_steps, seed=seed)
+        warm = supervised_warmup(init, tok, task, args.warmup_steps, seed=seed, until=args.warmup_until)
+        print(f"seed {seed}: warm-up {warm} steps", flush=True)
         for name in args.estimators:
             cfg = TextConfig.for_estimator(name, **{"task": args.task, "updates": args.updates, "seed": seed,
                                                     "eval_every": 25, "stop_at_accuracy": args.stop_at, **overrides})
@@ -110,9 +113,9 @@ def main() -> None:
         return "—" if x is None else f"{x:.0f}"
 
     lines = [f"\n## {time.strftime('%Y-%m-%d %H:%M')} — {task.name}, {args.updates} updates of 16 prompts x 8, "
-             f"warm-up {args.warmup_steps} steps, {args.seeds} seed(s)\n",
+             f"warm-up to {args.warmup_until:.0%} (at most {args.warmup_steps} steps), {args.seeds} seed(s)\n",
              f"`python benchmarks/text_estimators.py --task {args.task} --updates {args.updates} --seeds {args.seeds} "
-             f"--warmup-steps {args.warmup_steps} --estimators {' '.join(args.estimators)}"
+             f"--warmup-steps {args.warmup_steps} --warmup-until {args.warmup_until} --estimators {' '.join(args.estimators)}"
              f"{f' --stop-at {args.stop_at}' if args.stop_at else ''}"
              f"{f' --first-seed {args.first_seed}' if args.first_seed else ''}"
              f"{''.join(f' --set {x}' for x in args.set)}`\n",

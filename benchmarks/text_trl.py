@@ -132,21 +132,24 @@ def run_trl(policy: HFPolicy, hf_tok: object, seed: int, target: float, minutes:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--target", type=float, default=0.8)
     ap.add_argument("--minutes", type=float, default=15.0, help="TRL's training budget")
     ap.add_argument("--updates", type=int, default=4000, help="ascent's step budget")
-    ap.add_argument("--warmup-steps", type=int, default=TextConfig.warmup_steps)
+    ap.add_argument("--warmup-steps", type=int, default=TextConfig.warmup_steps, help="the warm-up's most steps")
+    ap.add_argument("--warmup-until", type=float, default=TextConfig.warmup_until,
+                    help="end the warm-up at this exact match on training prompts (0: all its steps)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     task = TASKS["addition"]()
     tok = CharTokenizer(task.alphabet)
     tmp = Path(tempfile.mkdtemp())
     rows = []
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         import copy
 
         policy, hf_tok = build(task.alphabet, seed)
-        supervised_warmup(policy, tok, task, args.warmup_steps, seed=seed)
+        supervised_warmup(policy, tok, task, args.warmup_steps, seed=seed, until=args.warmup_until)
         held_out = [p for p, _ in task.batch(200, random.Random(10_000 + seed), held_out=True)]
         start_acc = accuracy(policy, tok, task, held_out)
         a_reached, a_acc, a_steps, a_train = run_ascent(copy.deepcopy(policy), seed, args.target, args.updates,
@@ -155,9 +158,10 @@ def main() -> None:
                                                      tmp / f"trl-s{seed}", held_out)
         ratio = (f"{t_reached / a_reached:.1f}×" if a_reached and t_reached else
                  (f"> {args.minutes * 60 / a_reached:.1f}×" if a_reached else "—"))
-        row = (f"| {seed} | {start_acc:.1%} | {a_reached or float('nan'):.0f} | {a_acc:.1%} ({a_steps} steps, "
+        row = (f"| {seed} | {start_acc:.1%} | {a_reached or float('nan'):.0f} | {a_acc:.1%} ({a_steps} updates, "
                f"{a_train:.0f} s) | "
-               f"{t_reached or float('nan'):.0f} | {t_acc:.1%} ({t_steps} steps, {t_train:.0f} s) | {ratio} |")
+               f"{t_reached or float('nan'):.0f} | {t_acc:.1%} ({t_steps // 2} batches, {t_steps} optimizer steps, "
+               f"{t_train:.0f} s) | {ratio} |")
         print(row, flush=True)
         rows.append(row)
     import sys

@@ -295,3 +295,27 @@ def test_a_text_run_stops_once_its_held_out_accuracy_reaches_the_target(tmp_path
     assert result["accuracy"] >= 0.5 and result["updates"] < 40  # (reversing 4 letters is learnt in the warm-up)
     assert len(_rows(tmp_path / "s" / "updates.csv")) == 1 + result["updates"]
     assert resume_text(tmp_path / "s")["updates"] == result["updates"]  # finished: nothing more to train
+
+
+def test_warmup_until_stops_at_the_first_check_past_the_accuracy() -> None:
+    from ascent.text import accuracy, supervised_warmup
+
+    task = addition()
+    tok = CharTokenizer(task.alphabet)
+    probe = [p for p, _ in task.batch(200, random.Random(30_000 + 0))]  # the warm-up's own probe, seed 0
+
+    def warmed(steps: int, until: float = 0.0) -> tuple[TinyCausalLM, int]:
+        torch.manual_seed(0)
+        model = TinyCausalLM(tok.vocab_size, max_len=24)
+        return model, supervised_warmup(model, tok, task, steps, seed=0, until=until)
+
+    early, taken = warmed(1000, until=0.1)
+    assert 0 < taken < 1000 and taken % 25 == 0
+    assert accuracy(early, tok, task, probe) >= 0.1
+    # the checks draw nothing from the training's random streams: the same steps without them agree
+    same, _ = warmed(taken)
+    assert all(torch.equal(a, b) for a, b in zip(early.state_dict().values(), same.state_dict().values()))
+    before, _ = warmed(taken - 25)
+    assert accuracy(before, tok, task, probe) < 0.1
+    with pytest.raises(AscentError, match="warmup_until"):
+        TextConfig(warmup_until=1.5)

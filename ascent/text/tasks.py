@@ -98,11 +98,19 @@ TASKS: dict[str, Callable[[], Task]] = {"addition": addition, "reverse": reverse
 
 
 def supervised_warmup(model: TinyCausalLM, tok: CharTokenizer, task: Task, steps: int, *, batch: int = 64,
-                      lr: float = 3e-3, seed: int = 0) -> None:
-    """Cross-entropy on the task's own prompt + answer + EOS, answer tokens only, for ``steps`` steps."""
+                      lr: float = 3e-3, seed: int = 0, until: float = 0.0, check_every: int = 25) -> int:
+    """Cross-entropy on the task's own prompt + answer + EOS, answer tokens only, for at most
+    ``steps`` steps; with ``until`` > 0, stop once the greedy exact match on 200 training prompts
+    reaches it (checked every ``check_every`` steps). Returns the steps taken.
+
+    A fixed number of steps lands different seeds far apart (addition, 450 steps: 9.5% for one
+    seed, 83% for another); stopping at an accuracy starts every seed's RL from the same place."""
     rng = random.Random(seed)
+    probe = [p for p, _ in task.batch(200, random.Random(30_000 + seed))] if until > 0 else []
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    for _ in range(steps):
+    for step in range(steps):
+        if probe and step % check_every == 0 and step > 0 and accuracy(model, tok, task, probe) >= until:
+            return step
         pairs = task.batch(batch, rng)
         rows = [tok.encode(p) + tok.encode(a) + [tok.EOS] for p, a in pairs]
         width = max(len(r) for r in rows)
@@ -115,6 +123,7 @@ def supervised_warmup(model: TinyCausalLM, tok: CharTokenizer, task: Task, steps
         opt.zero_grad()
         loss.backward()
         opt.step()
+    return steps
 
 
 @torch.no_grad()

@@ -60,8 +60,11 @@ class TextConfig:
     scale_advantages: bool = field(default=True, metadata={"doc": "GRPO: divide by the group's std (false: Dr. GRPO)"})
     baseline_decay: float = field(default=0.9, metadata={"doc": "reinforce_ma: the moving average's decay"})
     vf_coef: float = field(default=0.5, metadata={"doc": "reinforce_value: weight of the value loss"})
-    warmup_steps: int = field(default=450, metadata={"doc": "supervised steps on the task's answers first "
-                                                            "(addition: ~20% held-out exact match after 450)"})
+    warmup_steps: int = field(default=1000, metadata={"doc": "at most this many supervised steps on the task's "
+                                                             "answers first"})
+    warmup_until: float = field(default=0.2, metadata={"doc": "end the warm-up once the greedy exact match on "
+                                                              "training prompts reaches this (0: all warmup_steps), "
+                                                              "so RL starts where it succeeds sometimes"})
     eval_every: int = 10
     eval_prompts: int = 200
     max_grad_norm: float = 1.0
@@ -82,6 +85,8 @@ class TextConfig:
              "prompts, group and epochs must be at least 1, updates at least 0"),
             (self.temperature > 0 and self.lr > 0, "temperature and lr must be positive"),
             (self.checkpoint_every >= 0, f"checkpoint_every={self.checkpoint_every} must be >= 0"),
+            (0.0 <= self.warmup_until <= 1.0 and self.warmup_steps >= 0,
+             f"warmup_until={self.warmup_until} must be in [0, 1] and warmup_steps={self.warmup_steps} >= 0"),
         ]
         for ok, message in problems:
             if not ok:
@@ -266,7 +271,7 @@ class _TextRun:
             model = copy.deepcopy(init)
         else:
             model = _new_model(cfg, tok)
-            supervised_warmup(model, tok, task, cfg.warmup_steps, seed=cfg.seed)
+            supervised_warmup(model, tok, task, cfg.warmup_steps, seed=cfg.seed, until=cfg.warmup_until)
         reference = copy.deepcopy(model).requires_grad_(False)  # pi_ref: the policy RL starts from
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         run = cls(cfg, task, tok, model, reference, opt, random.Random(cfg.seed),
