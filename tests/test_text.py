@@ -101,6 +101,12 @@ def test_kl_to_the_reference_is_zero_at_initialisation_and_the_first_ratio_is_on
     assert float(metrics["policy/kl_ref"]) == pytest.approx(0.0, abs=1e-6)
     assert float(metrics["policy/approx_kl"]) == pytest.approx(0.0, abs=1e-6)  # sampled log-probs are the model's
     assert torch.allclose(lp * s.mask, s.log_probs, atol=1e-5)
+    # the loop samples in eval mode (torch's fused inference path) and trains in train mode: the
+    # log-probs kept at sampling must still be the training forward's, or epoch 1's ratio is not 1
+    model.eval()
+    s = sample(model, [tok.encode("12+3="), tok.encode("7+45=")], 4, task.max_new, generator=torch.Generator().manual_seed(2))
+    model.train()
+    assert torch.allclose(token_log_probs(model, s.tokens, s.prompt_len) * s.mask, s.log_probs, atol=1e-5)
 
 
 def test_samples_stop_at_their_end_of_sequence_and_mask_after_it() -> None:

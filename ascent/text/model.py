@@ -114,11 +114,14 @@ def sample(model: TinyCausalLM, prompts: list[list[int]], group: int, max_new: i
     base = _left_pad(prompts, CharTokenizer.PAD).repeat_interleave(group, 0)
     tokens = base
     done = torch.zeros(base.shape[0], dtype=torch.bool)
+    chosen = []  # log pi(y_t | x, y_<t) at temperature 1, from the logits each draw used
     for _ in range(max_new):
-        logits = model(tokens)[:, -1] / temperature
-        probs = torch.softmax(logits.float(), -1)
-        nxt = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+        logits = model(tokens)[:, -1].float()
+        nxt = torch.multinomial(torch.softmax(logits / temperature, -1), 1, generator=generator).squeeze(1)
         nxt = torch.where(done, torch.full_like(nxt, CharTokenizer.PAD), nxt)
+        # causal attention: these are the logits a teacher-forced pass gives at this position, so
+        # no second forward pass is needed for the log-probs the losses compare against
+        chosen.append(torch.log_softmax(logits, -1).gather(-1, nxt[:, None]).squeeze(1))
         tokens = torch.cat([tokens, nxt[:, None]], 1)
         done |= nxt == CharTokenizer.EOS
         if bool(done.all()):
@@ -126,7 +129,7 @@ def sample(model: TinyCausalLM, prompts: list[list[int]], group: int, max_new: i
     completion = tokens[:, base.shape[1]:]
     ended_before = torch.cumsum((completion == CharTokenizer.EOS).long(), 1) - (completion == CharTokenizer.EOS).long()
     mask = (ended_before == 0) & (completion != CharTokenizer.PAD)
-    log_probs = token_log_probs(model, tokens, base.shape[1]) * mask
+    log_probs = torch.where(mask, torch.stack(chosen, 1), 0.0)
     return Samples(tokens, base.shape[1], mask, log_probs, group)
 
 
