@@ -325,3 +325,22 @@ def test_warmup_until_stops_at_the_first_check_past_the_accuracy() -> None:
     assert accuracy(before, tok, task, probe) < 0.1
     with pytest.raises(AscentError, match="warmup_until"):
         TextConfig(warmup_until=1.5)
+
+
+def test_a_baseline_at_the_success_rate_can_raise_the_variance() -> None:
+    # the text tutorial's worked case: two actions, the right one at probability 0.8, reward 1 for it.
+    # Exact expectation over both outcomes of g = (R - b) grad log pi(a), by autograd.
+    logits = torch.tensor([math.log(0.8), math.log(0.2)], requires_grad=True)
+    scores = [torch.autograd.grad(torch.log_softmax(logits, 0)[a], logits)[0] for a in (0, 1)]
+    probs, rewards = (0.8, 0.2), (1.0, 0.0)
+
+    def variance(b: float) -> float:
+        g = [(r - b) * s for r, s in zip(rewards, scores)]
+        mean = sum(p * gi for p, gi in zip(probs, g))
+        return float(sum(p * (gi - mean).square().sum() for p, gi in zip(probs, g)))
+
+    assert variance(0.8) / variance(0.0) == pytest.approx(9.0)  # "9 times"
+    best = min((variance(b / 100), b / 100) for b in range(101))[1]
+    norms = [float(s.square().sum()) for s in scores]
+    b_star = sum(p * r * n for p, r, n in zip(probs, rewards, norms)) / sum(p * n for p, n in zip(probs, norms))
+    assert best == pytest.approx(b_star, abs=0.01) and b_star == pytest.approx(0.2)
