@@ -213,8 +213,18 @@ def _rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         tensors["rng.cuda"] = torch.cuda.get_rng_state()
     return tensors, {
         "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
-        "python": [py_state[0], list(py_state[1]), py_state[2]],
+        "python": python_rng_meta(py_state),
     }
+
+
+def python_rng_meta(state: tuple[Any, ...]) -> list[Any]:
+    """A ``random`` state as JSON (``random.getstate()`` or an instance's)."""
+    return [state[0], list(state[1]), state[2]]
+
+
+def python_rng_state(meta: list[Any]) -> tuple[Any, ...]:
+    """The state ``python_rng_meta`` wrote, for ``setstate``."""
+    return int(meta[0]), tuple(int(x) for x in meta[1]), meta[2]
 
 
 def _set_rng_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
@@ -223,8 +233,7 @@ def _set_rng_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> No
         torch.cuda.set_rng_state(tensors["rng.cuda"])
     n = meta["numpy"]
     np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
-    p = meta["python"]
-    random.setstate((p[0], tuple(p[1]), p[2]))
+    random.setstate(python_rng_state(meta["python"]))
 
 
 def save_checkpoint(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, Any], collector: Any, env: Any,

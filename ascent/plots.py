@@ -39,15 +39,22 @@ def _loss_key(cols: dict[str, list[float]]) -> str | None:
     return None
 
 
-def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = None, x: str = "episodes") -> Any:
-    """Reward per episode with its 100-episode average, and the losses per update, for each run:
-    one colour per run in every panel, the run's target (or the env's threshold) as a dotted line,
-    against episodes or env steps (``x="steps"``)."""
+def _pyplot() -> Any:
+    """pyplot, on the Agg backend unless a notebook or a display asked for another."""
     import matplotlib
 
     if matplotlib.get_backend().lower() not in ("agg",) and not _interactive():
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = None, x: str = "episodes") -> Any:
+    """Reward per episode with its 100-episode average, and the losses per update, for each run:
+    one colour per run in every panel, the run's target (or the env's threshold) as a dotted line,
+    against episodes or env steps (``x="steps"``)."""
+    plt = _pyplot()
     from matplotlib.lines import Line2D
 
     if x not in ("episodes", "steps"):
@@ -109,11 +116,7 @@ def plot_text_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None 
     """A text run's curves (``ascent.text``): the mean reward of each update's samples with its
     20-update average, the held-out exact match, and the policy loss with the KL to the
     reference, each against the completions sampled so far; one colour per run."""
-    import matplotlib
-
-    if matplotlib.get_backend().lower() not in ("agg",) and not _interactive():
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     from matplotlib.lines import Line2D
 
     fig, (ax_r, ax_a, ax_l) = plt.subplots(1, 3, figsize=(15, 4.2))

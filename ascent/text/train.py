@@ -26,7 +26,14 @@ import tomllib
 import torch
 
 from ascent.algos import sequence
-from ascent.checkpoint import flatten_state, load_tensors, save_tensors, unflatten_state
+from ascent.checkpoint import (
+    flatten_state,
+    load_tensors,
+    python_rng_meta,
+    python_rng_state,
+    save_tensors,
+    unflatten_state,
+)
 from ascent.errors import AscentError
 from ascent.files import atomic_write
 from ascent.logging import truncate_csv
@@ -293,8 +300,7 @@ class _TextRun:
             opt.load_state_dict(unflatten_state(meta["optimizer"], tensors))
             gen.set_state(tensors["rng.sampling"])
             torch.set_rng_state(tensors["rng.torch"])
-            version, internal, gauss = meta["rng.prompts"]
-            rng.setstate((int(version), tuple(int(x) for x in internal), gauss))
+            rng.setstate(python_rng_state(meta["rng.prompts"]))
             update, rows = int(meta["update"]), int(meta["rows"])
             run = cls(cfg, task, tok, model, reference, opt, rng, gen, {k: float(v) for k, v in meta["baseline"].items()},
                       float(meta["accuracy_before"]), float(meta["accuracy"]), update, float(meta["seconds"]))
@@ -390,10 +396,9 @@ class _TextRun:
         optimizer = flatten_state("opt", self.opt.state_dict(), tensors)
         tensors["rng.sampling"] = self.gen.get_state()
         tensors["rng.torch"] = torch.get_rng_state()
-        version, internal, gauss = self.rng.getstate()
         meta = {"update": self.update, "rows": self.update * self.cfg.prompts * self.cfg.group, "finished": finished,
                 "accuracy_before": self.before, "accuracy": self.accuracy, "seconds": self.seconds,
-                "baseline": self.baseline, "optimizer": optimizer, "rng.prompts": [version, list(internal), gauss],
+                "baseline": self.baseline, "optimizer": optimizer, "rng.prompts": python_rng_meta(self.rng.getstate()),
                 "task": self.task.name}
         save_tensors(out / "checkpoint", tensors, meta, "text-checkpoint")
 
