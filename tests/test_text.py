@@ -344,3 +344,18 @@ def test_a_baseline_at_the_success_rate_can_raise_the_variance() -> None:
     norms = [float(s.square().sum()) for s in scores]
     b_star = sum(p * r * n for p, r, n in zip(probs, rewards, norms)) / sum(p * n for p, n in zip(probs, norms))
     assert best == pytest.approx(b_star, abs=0.01) and b_star == pytest.approx(0.2)
+
+
+def test_torch_threads_applies_to_a_text_run(tmp_path) -> None:
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        train_text(TextConfig(updates=1, warmup_steps=2, eval_prompts=5, torch_threads=1), tmp_path / "one")
+        assert torch.get_num_threads() == 1
+        torch.set_num_threads(2)
+        train_text(TextConfig(updates=1, warmup_steps=2, eval_prompts=5), tmp_path / "default")
+        assert torch.get_num_threads() == 2  # 0: left as torch has it
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(AscentError, match="torch_threads"):
+        TextConfig(torch_threads=-1)

@@ -78,6 +78,9 @@ class TextConfig:
     d_model: int = 64
     layers: int = 2
     checkpoint_every: int = field(default=25, metadata={"doc": "updates between checkpoints (0: only at the end)"})
+    torch_threads: int = field(default=0, metadata={"doc": "torch intra-op threads (0: torch's default, every core; "
+                                                           "2 is ~20% faster than 1 for this model alone, 1 is right "
+                                                           "for runs side by side)"})
     stop_at_accuracy: float = field(default=0.0, metadata={"doc": "stop once the held-out exact match reaches this "
                                                                   "(0: train the whole budget)"})
 
@@ -92,6 +95,7 @@ class TextConfig:
              "prompts, group and epochs must be at least 1, updates at least 0"),
             (self.temperature > 0 and self.lr > 0, "temperature and lr must be positive"),
             (self.checkpoint_every >= 0, f"checkpoint_every={self.checkpoint_every} must be >= 0"),
+            (self.torch_threads >= 0, f"torch_threads={self.torch_threads} must be >= 0"),
             (0.0 <= self.warmup_until <= 1.0 and self.warmup_steps >= 0,
              f"warmup_until={self.warmup_until} must be in [0, 1] and warmup_steps={self.warmup_steps} >= 0"),
         ]
@@ -150,6 +154,8 @@ def train_text(cfg: TextConfig, out: str | Path, *, task: Task | None = None, in
     try:
         task = task or TASKS[cfg.task]()
         atomic_write(out / "config.toml", _to_toml(cfg, task).encode())
+        if cfg.torch_threads:  # before the warm-up, which is part of the run
+            torch.set_num_threads(cfg.torch_threads)
         run = _TextRun.start(cfg, task, init)
         return run.train(out, progress, started)
     except BaseException:
@@ -184,6 +190,8 @@ def resume_text(run_dir: str | Path, *, updates: int | None = None, task: Task |
                   file=sys.stderr)
             return _result(run_dir, meta, cfg)
         atomic_write(run_dir / "config.toml", _to_toml(cfg, task).encode())
+        if cfg.torch_threads:
+            torch.set_num_threads(cfg.torch_threads)
         run = _TextRun.restore(cfg, task, tensors, meta, run_dir)
         print(f"resumed {run_dir} at update {run.update}", file=sys.stderr)
         return run.train(run_dir, progress, [True])
