@@ -174,8 +174,22 @@ class ReinforceConfig(Config):
         ] + super().checks()
 
 
+_ANNEAL_LR = "decay lr linearly to 0 over total_steps (SB3's lin_ schedules)"
+
+
+class _LinearLr:
+    """``lr_at`` for the configs with an ``anneal_lr`` field (A2C, PPO)."""
+
+    lr: float
+    anneal_lr: bool
+
+    def lr_at(self, progress: float) -> float:
+        """The learning rate at ``progress`` (the fraction of total_steps done)."""
+        return self.lr * (1.0 - progress) if self.anneal_lr else self.lr
+
+
 @dataclass
-class A2CConfig(Config):
+class A2CConfig(_LinearLr, Config):
     """Synchronous advantage actor-critic: one gradient step per n-step rollout."""
 
     algo: ClassVar[str] = "a2c"
@@ -187,12 +201,7 @@ class A2CConfig(Config):
     lr: float = 7e-4
     optimizer: str = field(default="rmsprop", metadata=_doc("'rmsprop' (as A2C's paper) or 'adam'"))
     normalize_advantages: bool = field(default=False, metadata=_doc("standardise advantages per batch"))
-    anneal_lr: bool = field(default=False, metadata=_doc("decay lr linearly to 0 over total_steps (SB3's lin_ "
-                                                         "schedules)"))
-
-    def lr_at(self, progress: float) -> float:
-        """The learning rate at ``progress`` (the fraction of total_steps done)."""
-        return self.lr * (1.0 - progress) if self.anneal_lr else self.lr
+    anneal_lr: bool = field(default=False, metadata=_doc(_ANNEAL_LR))
 
     def checks(self) -> list[tuple[bool, str]]:
         return super().checks() + [
@@ -202,7 +211,7 @@ class A2CConfig(Config):
 
 
 @dataclass
-class PPOConfig(Config):
+class PPOConfig(_LinearLr, Config):
     """PPO with the clipped surrogate objective."""
 
     algo: ClassVar[str] = "ppo"
@@ -216,12 +225,8 @@ class PPOConfig(Config):
                                                            "Carlo return minus V(s); between trades bias for variance"))
     normalize_advantages: bool = field(default=True, metadata=_doc("standardise advantages to zero mean, unit "
                                                                    "std (per minibatch in PPO, per batch in TRPO)"))
-    anneal_lr: bool = field(default=False, metadata=_doc("decay lr linearly to 0 over total_steps"))
+    anneal_lr: bool = field(default=False, metadata=_doc(_ANNEAL_LR))
     anneal_clip: bool = field(default=False, metadata=_doc("decay clip_range linearly to 0"))
-
-    def lr_at(self, progress: float) -> float:
-        """The learning rate at ``progress`` (the fraction of total_steps done)."""
-        return self.lr * (1.0 - progress) if self.anneal_lr else self.lr
 
     def clip_at(self, progress: float) -> float:
         """The clip range epsilon at ``progress``."""

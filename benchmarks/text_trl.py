@@ -21,8 +21,10 @@ to the target for each, and their ratio. Appends to benchmarks/results/text_trl.
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import random
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -46,9 +48,7 @@ class HFPolicy(nn.Module):
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         logits = self.lm(input_ids=tokens, attention_mask=(tokens != CharTokenizer.PAD).long()).logits
-        logits = logits.clone()
-        logits[..., CharTokenizer.PAD] = -1e9
-        return logits
+        return logits.index_fill(-1, torch.tensor([CharTokenizer.PAD]), -1e9)
 
 
 def build(task_alphabet: str, seed: int) -> tuple[HFPolicy, object]:
@@ -79,7 +79,7 @@ def run_ascent(policy: HFPolicy, seed: int, target: float, updates: int, out: Pa
 
 
 def run_trl(policy: HFPolicy, hf_tok: object, seed: int, target: float, minutes: float, out: Path,
-            held_out: list[str]) -> tuple[float | None, float, int]:
+            held_out: list[str]) -> tuple[float | None, float, int, float]:
     from datasets import Dataset
     from transformers import TrainerCallback
     from trl import GRPOConfig, GRPOTrainer
@@ -146,8 +146,6 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     rows = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        import copy
-
         policy, hf_tok = build(task.alphabet, seed)
         supervised_warmup(policy, tok, task, args.warmup_steps, seed=seed, until=args.warmup_until)
         held_out = [p for p, _ in task.batch(200, random.Random(10_000 + seed), held_out=True)]
@@ -164,8 +162,6 @@ def main() -> None:
                f"{t_train:.0f} s) | {ratio} |")
         print(row, flush=True)
         rows.append(row)
-    import sys
-
     import transformers
     import trl
 

@@ -76,11 +76,12 @@ def update(
 
 def _step(opt: torch.optim.Optimizer, cfg: A2CConfig, metrics: dict[str, Any], explained: float, progress: float
           ) -> dict[str, float]:
+    lr = cfg.lr_at(progress)
     for group in opt.param_groups:
-        group["lr"] = cfg.lr_at(progress)
+        group["lr"] = lr
     grad_norm = float(clip_and_step(opt, cfg.max_grad_norm))
     out = read_metrics(metrics)  # one read
     out["value/explained_variance"] = explained
     out["grad/norm"] = grad_norm
-    out["train/lr"] = cfg.lr_at(progress)
+    out["train/lr"] = lr
     return out
