@@ -8,7 +8,7 @@ estimator (REINFORCE without a baseline, with a moving average, with a learned v
 trains a copy of it with the same prompts per update and samples per prompt. Reported: held-out
 exact match at the start and the end, the best reached, and the training seconds to reach 50%
 and 80%. Appends to benchmarks/results/text_estimators.md; the curves go to
-benchmarks/results/text_estimators.png.
+benchmarks/results/text_estimators.png (another task: text_estimators-TASK.png).
 """
 
 from __future__ import annotations
@@ -40,6 +40,32 @@ HERE = Path(__file__).resolve().parent
 
 def _first(rows: list[dict], level: float) -> float | None:
     return next((float(r["time"]) for r in rows if float(r["eval/accuracy"]) >= level), None)
+
+
+def draw(curves: dict[str, list[list[dict]]], title: str, path: Path) -> None:
+    """Held-out exact match against completions sampled and against seconds, every estimator's
+    runs (the rows of their updates.csv) in one colour."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_n, ax_t) = plt.subplots(1, 2, figsize=(11, 4))
+    for i, (name, runs) in enumerate(curves.items()):
+        for k, rows in enumerate(runs):
+            samples = [int(r["samples"]) for r in rows]
+            acc = [float(r["eval/accuracy"]) for r in rows]
+            secs = [float(r["time"]) for r in rows]
+            ax_n.plot(samples, acc, color=f"C{i}", lw=1, label=name if k == 0 else None)
+            ax_t.plot(secs, acc, color=f"C{i}", lw=1, label=name if k == 0 else None)
+    ax_n.set(xlabel="sampled completions", ylabel="held-out exact match", title=f"{title}, one warm-up per seed")
+    ax_t.set(xlabel="training seconds", ylabel="held-out exact match")
+    for ax in (ax_n, ax_t):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def main() -> None:
@@ -88,26 +114,8 @@ def main() -> None:
                           result["seconds"], seen))
             print(f"{name} seed {seed}: {result['accuracy_before']:.1%} -> {result['accuracy']:.1%} (best {best:.1%}) "
                   f"in {result['seconds']:.0f} s", flush=True)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_n, ax_t) = plt.subplots(1, 2, figsize=(11, 4))
-    for i, (name, runs) in enumerate(curves.items()):
-        for k, rows in enumerate(runs):
-            samples = [int(r["samples"]) for r in rows]
-            acc = [float(r["eval/accuracy"]) for r in rows]
-            secs = [float(r["time"]) for r in rows]
-            ax_n.plot(samples, acc, color=f"C{i}", lw=1, label=name if k == 0 else None)
-            ax_t.plot(secs, acc, color=f"C{i}", lw=1, label=name if k == 0 else None)
-    ax_n.set(xlabel="sampled completions", ylabel="held-out exact match", title=f"{task.name}, one warm-up per seed")
-    ax_t.set(xlabel="training seconds", ylabel="held-out exact match")
-    for ax in (ax_n, ax_t):
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(HERE / "results" / "text_estimators.png", dpi=100)
+    figure = "text_estimators.png" if args.task == "addition" else f"text_estimators-{args.task}.png"
+    draw(curves, task.name, HERE / "results" / figure)
 
     def fmt(x: float | None) -> str:
         return "—" if x is None else f"{x:.0f}"

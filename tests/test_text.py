@@ -14,7 +14,18 @@ import torch
 from ascent.algos import sequence
 from ascent.errors import AscentError
 from ascent.returns import group_normalized_advantages, leave_one_out_advantages
-from ascent.text import CharTokenizer, TextConfig, TinyCausalLM, addition, custom, reverse, sample, train_text
+from ascent.text import (
+    TASKS,
+    CharTokenizer,
+    TextConfig,
+    TinyCausalLM,
+    addition,
+    custom,
+    partial_credit,
+    reverse,
+    sample,
+    train_text,
+)
 from ascent.text.model import token_log_probs
 from ascent.text.train import advantages
 
@@ -140,6 +151,19 @@ def test_tasks_score_exactly_and_keep_their_held_out_prompts_apart() -> None:
     assert rev.reward("abcd>", "dcba") == 1.0 and rev.reward("abcd>", "abcd") == 0.0
     mine = custom("even", "0123456789", 2, lambda r, h: (str(r.randrange(10)), "0"), lambda p, c: float(c == "0"))
     assert mine.reward("3", "0") == 1.0
+
+
+def test_partial_credit_scores_characters_in_place_and_keeps_exact_match_as_the_accuracy() -> None:
+    task = TASKS["addition-partial"]()
+    assert task.name == "addition2-partial"
+    assert task.reward("7+91=", "098") == 1.0 and task.reward("7+91=", "099") == 2 / 3
+    assert task.reward("7+91=", "98") == 0.0  # shifted: no digit in its place
+    assert task.reward("7+91=", "09") == 2 / 3 and task.reward("7+91=", "0981") == 3 / 4  # length costs
+    assert task.reward("7+91=", "") == 0.0
+    assert task.correct("7+91=", "099") == 0.0 and task.correct("7+91=", "098") == 1.0
+    assert TASKS["reverse-partial"]().reward("abcd>", "dcbb") == 3 / 4
+    with pytest.raises(ValueError, match="no answer"):
+        partial_credit(custom("free", "ab", 2, lambda r, h: ("a", "b"), lambda p, c: 0.0))
 
 
 def test_baselines_of_each_estimator() -> None:

@@ -16,7 +16,7 @@ import torch
 
 from ascent.text.model import CharTokenizer, TinyCausalLM
 
-__all__ = ["Task", "addition", "reverse", "custom", "TASKS", "supervised_warmup", "accuracy"]
+__all__ = ["Task", "addition", "reverse", "custom", "partial_credit", "TASKS", "supervised_warmup", "accuracy"]
 
 
 @dataclass
@@ -42,6 +42,22 @@ class Task:
 
 def _exact(expected: Callable[[str], str]) -> Callable[[str, str], float]:
     return lambda prompt, completion: float(completion == expected(prompt))
+
+
+def partial_credit(task: Task) -> Task:
+    """``task`` scored by the fraction of answer characters in their place (``098`` for ``099``:
+    2/3), over the longer of answer and completion, so a wrong length costs too; exact match, the
+    accuracy, is unchanged. Every completion that is nearly right now earns most of the reward,
+    the common offset a baseline exists to remove (the text tutorial measures what it does)."""
+    expected = task.answer
+    if expected is None:
+        raise ValueError(f"task {task.name!r} has no answer to give partial credit against")
+
+    def reward(prompt: str, completion: str) -> float:
+        want = expected(prompt)
+        return sum(a == b for a, b in zip(want, completion)) / max(len(want), len(completion), 1)
+
+    return Task(f"{task.name}-partial", task.alphabet, task.max_new, task.draw, reward, expected)
 
 
 def addition(digits: int = 2) -> Task:
@@ -94,7 +110,12 @@ def custom(name: str, alphabet: str, max_new: int, draw: Callable[[random.Random
     return Task(name, alphabet, max_new, draw, reward)
 
 
-TASKS: dict[str, Callable[[], Task]] = {"addition": addition, "reverse": reverse}
+TASKS: dict[str, Callable[[], Task]] = {
+    "addition": addition,
+    "reverse": reverse,
+    "addition-partial": lambda: partial_credit(addition()),
+    "reverse-partial": lambda: partial_credit(reverse()),
+}
 
 
 def supervised_warmup(model: TinyCausalLM, tok: CharTokenizer, task: Task, steps: int, *, batch: int = 64,

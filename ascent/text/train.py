@@ -52,7 +52,8 @@ class TextConfig:
 
     estimator: str = field(default="grpo", metadata={"doc": "reinforce (no baseline), reinforce_ma (moving "
                                                             "average), reinforce_value (learned V), rloo, grpo"})
-    task: str = field(default="addition", metadata={"doc": "addition or reverse"})
+    task: str = field(default="addition", metadata={"doc": "addition or reverse (exact-match reward), or "
+                                                         "addition-partial / reverse-partial (partial credit)"})
     seed: int = 0
     updates: int = 200
     prompts: int = field(default=16, metadata={"doc": "prompts per update"})
@@ -154,8 +155,7 @@ def train_text(cfg: TextConfig, out: str | Path, *, task: Task | None = None, in
     try:
         task = task or TASKS[cfg.task]()
         atomic_write(out / "config.toml", _to_toml(cfg, task).encode())
-        if cfg.torch_threads:  # before the warm-up, which is part of the run
-            torch.set_num_threads(cfg.torch_threads)
+        _use_threads(cfg)  # before the warm-up, which is part of the run
         run = _TextRun.start(cfg, task, init)
         return run.train(out, progress, started)
     except BaseException:
@@ -190,8 +190,7 @@ def resume_text(run_dir: str | Path, *, updates: int | None = None, task: Task |
                   file=sys.stderr)
             return _result(run_dir, meta, cfg)
         atomic_write(run_dir / "config.toml", _to_toml(cfg, task).encode())
-        if cfg.torch_threads:
-            torch.set_num_threads(cfg.torch_threads)
+        _use_threads(cfg)
         run = _TextRun.restore(cfg, task, tensors, meta, run_dir)
         print(f"resumed {run_dir} at update {run.update}", file=sys.stderr)
         return run.train(run_dir, progress, [True])
@@ -248,6 +247,11 @@ def _builtin_task(cfg: TextConfig, task_name: str, run_dir: Path) -> Task:
         raise AscentError(f"{run_dir} was trained on a task of your own ({task_name!r}); resume it from Python "
                           "with resume_text(run_dir, task=...)")
     return task
+
+
+def _use_threads(cfg: TextConfig) -> None:
+    if cfg.torch_threads:  # 0 leaves torch's own choice (or the caller's) alone
+        torch.set_num_threads(cfg.torch_threads)
 
 
 def _new_model(cfg: TextConfig, tok: CharTokenizer) -> TinyCausalLM:
