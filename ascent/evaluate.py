@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -81,16 +82,22 @@ def record_video(agent_or_run: Any, video_dir: str, episodes: int = 1, determini
     except Exception as e:  # noqa: BLE001 - any env that cannot render is the same user problem
         raise AscentError(f"{agent.env_id} cannot render rgb_array frames ({str(e).splitlines()[0]})") from None
     try:
-        env = RecordVideo(env, video_dir, episode_trigger=lambda _: True, name_prefix=_file_safe(agent.env_id))
+        env = RecordVideo(_video_frames(env), video_dir, episode_trigger=lambda _: True,
+                          name_prefix=_file_safe(agent.env_id))
     except gym.error.DependencyNotInstalled:
         raise AscentError("recording videos needs moviepy: pip install 'ascent[video]'") from None
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        done = False
-        while not done:
-            obs, _, term, trunc, _ = env.step(agent.act(obs, deterministic=deterministic))
-            done = term or trunc
-    env.close()
+    with warnings.catch_warnings():
+        # the env checker's notes on float frames (which _video_frames converts) and a missing
+        # render_fps (RecordVideo then writes 30 frames a second): nothing for the user to do
+        warnings.filterwarnings("ignore", message=".*RGB-array rendering should return a numpy array with dtype uint8")
+        warnings.filterwarnings("ignore", message=".*No render fps was declared")
+        for i in range(episodes):
+            obs, _ = env.reset(seed=seed + i)
+            done = False
+            while not done:
+                obs, _, term, trunc, _ = env.step(agent.act(obs, deterministic=deterministic))
+                done = term or trunc
+        env.close()
     from pathlib import Path
 
     return sorted(str(p) for p in Path(video_dir).glob("*.mp4"))
@@ -125,6 +132,31 @@ def frame_strip(agent_or_run: Any, out: str, frames: int = 6, every: int = 40, s
     fig.savefig(out, dpi=90)
     plt.close(fig)
     return out
+
+
+def video_frame(frame: Any, min_side: int = 160) -> np.ndarray:
+    """A rendered frame as a video encoder takes it: uint8 RGB (MinAtar renders floats in [0, 1],
+    which a cast alone turns black), and a frame under ``min_side`` pixels scaled up by a whole
+    factor, each cell a block (MinAtar's 10 x 10 frames are a dot in a player otherwise)."""
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8:
+        scale = 255.0 if frame.size and float(frame.max()) <= 1.0 else 1.0
+        frame = np.clip(frame * scale, 0, 255).round().astype(np.uint8)
+    short = min(frame.shape[:2])
+    if 0 < short < min_side:
+        k = -(-min_side // short)
+        frame = frame.repeat(k, 0).repeat(k, 1)
+    return frame
+
+
+def _video_frames(env: Any) -> Any:
+    import gymnasium as gym
+
+    class VideoFrames(gym.Wrapper):
+        def render(self) -> Any:
+            return video_frame(self.env.render())
+
+    return VideoFrames(env)
 
 
 def _rendering_env(agent: Any) -> Any:

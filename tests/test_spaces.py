@@ -225,6 +225,24 @@ def test_minatar_frames_are_binary_planes_for_the_small_cnn(tmp_path):
 
     videos = record_video(agent, str(tmp_path / "video"), episodes=1)
     assert len(videos) == 1 and videos[0].endswith(".mp4") and ":" not in Path(videos[0]).name
+    from moviepy import VideoFileClip
+
+    frames = np.stack(list(VideoFileClip(videos[0]).iter_frames()))
+    # MinAtar renders 10 x 10 floats in [0, 1]: the video has them as 160 x 160 uint8, not black
+    assert frames.shape[1:] == (160, 160, 3) and frames.max() > 100
+
+
+def test_video_frames_are_uint8_and_small_ones_are_scaled_up_by_whole_blocks():
+    from ascent.evaluate import video_frame
+
+    cells = np.zeros((10, 10, 3))
+    cells[2, 3] = [1.0, 0.5, 0.0]
+    frame = video_frame(cells)
+    assert frame.dtype == np.uint8 and frame.shape == (160, 160, 3)
+    assert (frame[32:48, 48:64] == [255, 128, 0]).all() and frame[:32].max() == 0  # one cell, one 16 x 16 block
+    big = np.full((400, 600, 3), 7, dtype=np.uint8)
+    assert video_frame(big) is big  # a uint8 frame of a usual size passes through untouched
+    assert video_frame(np.full((200, 200, 3), 300.0)).max() == 255  # floats on 0-255 are clipped, not scaled
 
 
 def test_a_namespace_without_its_package_names_the_extra(monkeypatch):
