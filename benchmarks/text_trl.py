@@ -50,6 +50,28 @@ class HFPolicy(nn.Module):
         logits = self.lm(input_ids=tokens, attention_mask=(tokens != CharTokenizer.PAD).long()).logits
         return logits.index_fill(-1, torch.tensor([CharTokenizer.PAD]), -1e9)
 
+    def next_token_logits(self, tokens: torch.Tensor, cache: object) -> tuple[torch.Tensor, object]:
+        """The sampler's incremental step with the model's KV cache, as ``generate`` (and so TRL)
+        samples: the prefix once, then one new token per call. Positions count the padding, as
+        ``forward`` does, so the logits are ``forward``'s (``check_cache`` holds them to it)."""
+        mask = (tokens != CharTokenizer.PAD).long()
+        step = tokens if cache is None else tokens[:, -1:]
+        out = self.lm(input_ids=step, attention_mask=mask, cache=cache, use_cache=True)
+        logits = out.logits[:, -1].index_fill(-1, torch.tensor([CharTokenizer.PAD]), -1e9)
+        return logits, out.past_key_values
+
+
+def check_cache(policy: HFPolicy, prompts: list[list[int]]) -> None:
+    """The cached sampler draws what the uncached one draws, with the same log-probs."""
+    from ascent.text import sample
+
+    plain = copy.copy(policy)
+    plain.next_token_logits = None  # type: ignore[assignment,method-assign]  # getattr -> None: forward() per token
+    a = sample(policy, prompts, 4, 5, generator=torch.Generator().manual_seed(0))
+    b = sample(plain, prompts, 4, 5, generator=torch.Generator().manual_seed(0))
+    if not (torch.equal(a.tokens, b.tokens) and torch.allclose(a.log_probs, b.log_probs, atol=1e-5)):
+        raise SystemExit("the KV-cached sampler disagrees with the uncached one; not measuring")
+
 
 def build(task_alphabet: str, seed: int) -> tuple[HFPolicy, object]:
     from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers
@@ -148,6 +170,7 @@ def main() -> None:
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         policy, hf_tok = build(task.alphabet, seed)
         supervised_warmup(policy, tok, task, args.warmup_steps, seed=seed, until=args.warmup_until)
+        check_cache(policy, [tok.encode(p) for p, _ in task.batch(16, random.Random(seed))])
         held_out = [p for p, _ in task.batch(200, random.Random(10_000 + seed), held_out=True)]
         start_acc = accuracy(policy, tok, task, held_out)
         a_reached, a_acc, a_steps, a_train = run_ascent(copy.deepcopy(policy), seed, args.target, args.updates,

@@ -138,6 +138,29 @@ def test_samples_stop_at_their_end_of_sequence_and_mask_after_it() -> None:
         tok.encode("abc")
 
 
+class _CachingLM(TinyCausalLM):
+    """A model with the sampler's incremental step: its "cache" is the prefix seen so far, so the
+    test can check what the sampler hands back to it each call."""
+
+    def next_token_logits(self, tokens: torch.Tensor, cache: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        if cache is not None:  # the step before's sequence: the new one extends it by one token
+            assert torch.equal(tokens[:, :-1], cache)
+        self.calls = getattr(self, "calls", 0) + 1
+        return self(tokens)[:, -1], tokens
+
+
+def test_the_sampler_takes_a_models_incremental_step_and_draws_what_forward_draws() -> None:
+    torch.manual_seed(0)
+    tok = CharTokenizer("ab")
+    plain = TinyCausalLM(tok.vocab_size, max_len=12, d_model=16, layers=1)
+    caching = _CachingLM(tok.vocab_size, max_len=12, d_model=16, layers=1)
+    caching.load_state_dict(plain.state_dict())
+    prompts = [tok.encode("ab"), tok.encode("a")]
+    a = sample(plain, prompts, 5, 6, generator=torch.Generator().manual_seed(0))
+    b = sample(caching, prompts, 5, 6, generator=torch.Generator().manual_seed(0))
+    assert caching.calls >= 1 and torch.equal(a.tokens, b.tokens) and torch.equal(a.log_probs, b.log_probs)
+
+
 def test_tasks_score_exactly_and_keep_their_held_out_prompts_apart() -> None:
     rng = random.Random(0)
     task = addition(2)
@@ -147,6 +170,9 @@ def test_tasks_score_exactly_and_keep_their_held_out_prompts_apart() -> None:
     # the sum at the task's fixed width, digits + 1: one answer per prompt
     assert task.reward("12+30=", "042") == 1.0 and task.reward("12+30=", "42") == 0.0
     assert task.reward("57+45=", "102") == 1.0 and task.reward("12+30=", "041") == 0.0
+    three = TASKS["addition3"]()
+    assert three.reward("123+456=", "0579") == 1.0 and three.reward("999+999=", "1998") == 1.0
+    assert three.reward("123+456=", "579") == 0.0 and three.max_new == 5  # four digits and the EOS
     rev = reverse(4)
     assert rev.reward("abcd>", "dcba") == 1.0 and rev.reward("abcd>", "abcd") == 0.0
     mine = custom("even", "0123456789", 2, lambda r, h: (str(r.randrange(10)), "0"), lambda p, c: float(c == "0"))

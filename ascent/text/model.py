@@ -108,15 +108,26 @@ def sample(model: TinyCausalLM, prompts: list[list[int]], group: int, max_new: i
     """``group`` completions of up to ``max_new`` tokens for each prompt, drawn token by token from
     softmax(logits / temperature); a completion ends at its first EOS. Prompts are left-padded so
     that every completion starts at the same position. The log-probs kept are the model's own at
-    temperature 1, the ones the losses compare against."""
+    temperature 1, the ones the losses compare against.
+
+    A model may offer ``next_token_logits(tokens, cache) -> (logits [B, V], cache)``, called with
+    the whole sequence so far and what it returned the step before (None at the first): a KV
+    cache there saves recomputing the prefix for every new token. Its logits must be those of
+    ``model(tokens)[:, -1]``; without it, that is what runs."""
     if temperature <= 0:
         raise ValueError(f"temperature={temperature} must be positive")
     base = _left_pad(prompts, CharTokenizer.PAD).repeat_interleave(group, 0)
     tokens = base
     done = torch.zeros(base.shape[0], dtype=torch.bool)
     chosen = []  # log pi(y_t | x, y_<t) at temperature 1, from the logits each draw used
+    incremental = getattr(model, "next_token_logits", None)
+    cache = None
     for _ in range(max_new):
-        logits = model(tokens)[:, -1].float()
+        if incremental is not None:
+            logits, cache = incremental(tokens, cache)
+            logits = logits.float()
+        else:
+            logits = model(tokens)[:, -1].float()
         nxt = torch.multinomial(torch.softmax(logits / temperature, -1), 1, generator=generator).squeeze(1)
         nxt = torch.where(done, torch.full_like(nxt, CharTokenizer.PAD), nxt)
         # causal attention: these are the logits a teacher-forced pass gives at this position, so
