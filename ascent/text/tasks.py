@@ -112,6 +112,7 @@ def custom(name: str, alphabet: str, max_new: int, draw: Callable[[random.Random
 
 TASKS: dict[str, Callable[[], Task]] = {
     "addition": addition,
+    "addition3": lambda: addition(3),
     "reverse": reverse,
     "addition-partial": lambda: partial_credit(addition()),
     "reverse-partial": lambda: partial_credit(reverse()),

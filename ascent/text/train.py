@@ -52,8 +52,9 @@ class TextConfig:
 
     estimator: str = field(default="grpo", metadata={"doc": "reinforce (no baseline), reinforce_ma (moving "
                                                             "average), reinforce_value (learned V), rloo, grpo"})
-    task: str = field(default="addition", metadata={"doc": "addition or reverse (exact-match reward), or "
-                                                         "addition-partial / reverse-partial (partial credit)"})
+    task: str = field(default="addition", metadata={"doc": "addition, addition3 (three-digit numbers) or reverse "
+                                                         "(exact-match reward), or addition-partial / "
+                                                         "reverse-partial (partial credit)"})
     seed: int = 0
     updates: int = 200
     prompts: int = field(default=16, metadata={"doc": "prompts per update"})
