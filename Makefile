@@ -26,7 +26,7 @@ demo: $(CORE)
 test: $(TEST)
 	$(BIN)/ruff check ascent benchmarks tests
 	$(BIN)/mypy
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadfile  # one worker per core; a file's tests share one worker
 
 docs: $(TEST)
 	$(BIN)/mkdocs build --strict -q

@@ -58,7 +58,7 @@ class HFPolicy(nn.Module):
         step = tokens if cache is None else tokens[:, -1:]
         out = self.lm(input_ids=step, attention_mask=mask, cache=cache, use_cache=True)
         logits = out.logits[:, -1].index_fill(-1, torch.tensor([CharTokenizer.PAD]), -1e9)
-        return logits, out.past_key_values
+        return logits, out.cache  # transformers 5 names the returned KV cache `cache`
 
 
 def check_cache(policy: HFPolicy, prompts: list[list[int]]) -> None:
