@@ -151,6 +151,10 @@ def run_trl(policy: HFPolicy, hf_tok: object, seed: int, target: float, minutes:
     return state["reached"], state["accuracy"], state["steps"], state["train_seconds"]
 
 
+def _seconds(reached: float | None) -> str:
+    return "—" if reached is None else f"{reached:.0f}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=1)
@@ -179,9 +183,9 @@ def main() -> None:
                                                      tmp / f"trl-s{seed}", held_out)
         ratio = (f"{t_reached / a_reached:.1f}×" if a_reached and t_reached else
                  (f"> {args.minutes * 60 / a_reached:.1f}×" if a_reached else "—"))
-        row = (f"| {seed} | {start_acc:.1%} | {a_reached or float('nan'):.0f} | {a_acc:.1%} ({a_steps} updates, "
+        row = (f"| {seed} | {start_acc:.1%} | {_seconds(a_reached)} | {a_acc:.1%} ({a_steps} updates, "
                f"{a_train:.0f} s) | "
-               f"{t_reached or float('nan'):.0f} | {t_acc:.1%} ({t_steps // 2} batches, {t_steps} optimizer steps, "
+               f"{_seconds(t_reached)} | {t_acc:.1%} ({t_steps // 2} batches, {t_steps} optimizer steps, "
                f"{t_train:.0f} s) | {ratio} |")
         print(row, flush=True)
         rows.append(row)
