@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("algo", nargs="?", help="reinforce | a2c | ppo | trpo; for text:TASK envs: grpo | rloo | "
                    "reinforce | reinforce_ma | reinforce_value")
     t.add_argument("env_id", nargs="?", help="Gymnasium id, e.g. CartPole-v1, 'module:EnvName-v0', or text:addition / "
-                   "text:reverse (-partial: a partial-credit reward)")
+                   "text:addition3 / text:reverse (addition-partial, reverse-partial: a partial-credit reward)")
     t.add_argument("--seed", type=int)
     budget = t.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=int, help="env-step budget")

@@ -5,5 +5,6 @@ from ascent.text.model import CharTokenizer, TinyCausalLM, sample
 from ascent.text.tasks import TASKS, Task, accuracy, addition, custom, partial_credit, reverse, supervised_warmup
 from ascent.text.train import ESTIMATORS, TextConfig, load_text_model, resume_text, train_text
 
-__all__ = ["CharTokenizer", "TinyCausalLM", "sample", "TASKS", "Task", "accuracy", "addition", "custom", "partial_credit", "reverse",
-           "supervised_warmup", "ESTIMATORS", "TextConfig", "train_text", "resume_text", "load_text_model"]
+__all__ = ["CharTokenizer", "TinyCausalLM", "sample", "TASKS", "Task", "accuracy", "addition", "custom",
+           "partial_credit", "reverse", "supervised_warmup", "ESTIMATORS", "TextConfig", "train_text", "resume_text",
+           "load_text_model"]
