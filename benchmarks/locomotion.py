@@ -8,7 +8,7 @@
 deterministic and 10 stochastic evaluation episodes) and keeps the run directories. ``report``
 reads them back: a table of the final deterministic and stochastic evaluation, the last-100
 training average and the training wall time (the episodes' clock) per (algorithm, env), mean ± std over seeds, beside the
-published figures at 1M steps, into benchmarks/results/locomotion.md, and a plot of the training
+published figures at 1M steps, appended to benchmarks/results/locomotion.md, and a plot of the training
 return (100-episode average) against env steps and against wall time,
 benchmarks/results/locomotion.png.
 """
@@ -40,10 +40,17 @@ PUBLISHED = {
     ("trpo", "HalfCheetah-v5"): "zoo 1,786 ± 69",
     ("trpo", "Ant-v5"): "zoo 4,982 ± 664",
     ("a2c", "Hopper-v5"): "zoo 734 ± 377",
+    # Tianshou's REINFORCE ("PG", no baseline) publishes these only after 3M steps; no library
+    # publishes REINFORCE with a baseline on MuJoCo
+    ("reinforce", "Hopper-v5"): "Tianshou PG 396 (at 3M)",
+    ("reinforce", "Walker2d-v5"): "Tianshou PG 412 (at 3M)",
+    ("reinforce", "HalfCheetah-v5"): "Tianshou PG 884 (at 3M)",
+    ("reinforce", "Ant-v5"): "Tianshou PG 475 (at 3M)",
     ("a2c", "HalfCheetah-v5"): "zoo 3,041 ± 157",
 }
 ZOO = {("ppo", env): float(PUBLISHED[("ppo", env)].split("·")[0].split()[1].replace(",", "")) for env in ENVS}
 ZOO.update({("trpo", env): float(PUBLISHED[("trpo", env)].split()[1].replace(",", "")) for env in ENVS})
+ZOO.update({("reinforce", env): float(PUBLISHED[("reinforce", env)].split()[2]) for env in ENVS})
 
 
 def _rows(path: Path) -> dict[str, list[float]]:
@@ -97,7 +104,7 @@ def report(args: argparse.Namespace) -> None:
     lines = [f"\n## {time.strftime('%Y-%m-%d')} — 1M env steps per run, presets as shipped\n",
              f"`python benchmarks/locomotion.py report --runs {args.runs}` (runs by `locomotion.py train`)\n",
              "| algo | env | seeds | deterministic eval (10 ep.) | stochastic eval | last-100 training avg "
-             "| training min per run | published at 1M | ≥ zoo? |",
+             "| training min per run | published at 1M | ≥ published? |",
              "|---|---|---|---|---|---|---|---|---|"]
     fig, axes = plt.subplots(2, len(ENVS), figsize=(4.2 * len(ENVS), 7.5), squeeze=False)
     for (algo, env), dirs in sorted(groups.items(), key=lambda kv: (kv[0][0], ENVS.index(kv[0][1])
@@ -117,7 +124,7 @@ def report(args: argparse.Namespace) -> None:
             secs = np.asarray(eps["time"])[len(ret) - len(avg):]  # seconds since the run started
             last.append(float(ret[-100:].mean()))
             walls.append(float(eps["time"][-1]) / 60)
-            colour = "tab:blue" if algo == "ppo" else "tab:orange" if algo == "trpo" else "tab:green"
+            colour = {"ppo": "tab:blue", "trpo": "tab:orange", "a2c": "tab:green"}.get(algo, "tab:red")
             axes[0][col].plot(steps, avg, color=colour, lw=1, alpha=0.8, label=algo.upper() if i == 0 else None)
             axes[1][col].plot(secs / 60, avg, color=colour, lw=1, alpha=0.8, label=algo.upper() if i == 0 else None)
         zoo = ZOO.get((algo, env))
@@ -136,7 +143,8 @@ def report(args: argparse.Namespace) -> None:
     fig.savefig(HERE / "results" / "locomotion.png", dpi=100)
     text = "\n".join(lines) + "\n"
     print(text)
-    (HERE / "results" / "locomotion.md").write_text(text)  # the table of the runs there now
+    with open(HERE / "results" / "locomotion.md", "a") as f:  # a dated section per report: earlier runs stay on record
+        f.write(text)
 
 
 def main() -> None:

@@ -1,149 +1,137 @@
-"""One PPO minibatch step, five ways, on the same data and the same 2x64 actor-critic:
+"""One PPO minibatch gradient, each way ascent can compute it, and what a seed axis would cost:
 
-    python benchmarks/minibatch_step.py                # 256 samples, CartPole's shapes
-    python benchmarks/minibatch_step.py --batch 512 --no-compile
+    python benchmarks/minibatch_step.py                 # 512 samples: the CartPole preset's minibatch
+    python benchmarks/minibatch_step.py --seeds 16 --threads 2
 
-- ``torch.optim + autograd``: the loss composed from ``ascent.losses``, ``backward()``, torch's
-  ``clip_grad_norm_`` and fused ``Adam`` (how ascent's PPO update worked before the flat optimisers);
-- ``flat + autograd``: the same loss and backward, ``ascent.optim.FlatAdam`` and its clipping;
-- ``flat + closed form, tensor code``: ascent's PPO update (``ascent.algos.ppo.update``, ``--steps``
-  epochs of one whole-batch minibatch) with the compiled kernels off (``ASCENT_KERNELS=0``):
-  ``evaluate_actions_vjp`` on the stacked actor-critic and the ``*_grad`` losses;
-- ``compiled kernel``: the same update as it runs by default, the whole gradient in one call of
-  ``ascent.kernels`` and the flat Adam step and clipping in one pass each;
-- ``flat + torch.compile``: the autograd loss compiled by ``torch.compile`` (compile time reported
-  separately), with the flat optimiser.
+Per seed and per minibatch, on the same data and the same 64-64 tanh actor-critic (CartPole's
+shapes), one torch thread unless ``--threads``:
 
-Each variant runs in an alternating round-robin (``--rounds`` rounds of ``--steps`` steps); the
-table gives the median µs per step and writes benchmarks/results/minibatch_step.md. One thread.
+- ``autograd``: ``ppo.loss`` differentiated by autograd, the run's path wherever no accelerator
+  claims the case (``Gradient(..., accelerate=False)``);
+- ``accelerator``: the registered compiled step that claims PPO's Categorical MLP
+  (``Gradient(..., accelerate=True)``), the default path of a CartPole run;
+- ``vmap over K seeds``: ``ppo.loss`` with a seed axis, K stacked policies
+  (``torch.func.stack_module_state`` + ``functional_call`` + ``vmap``), one backward of the sum of
+  the K losses; the time is divided by K;
+- ``K accelerator calls``: the compiled step once per seed, K policies in one process.
+
+The optimiser step is left out of every variant (the same flat Adam in each). Variants alternate
+(``--rounds`` rounds of ``--steps`` minibatches); the table gives medians and appends to
+benchmarks/results/minibatch_step.md. Where the seed-axis rows are not faster per seed than the
+single ones, a batched multi-seed trainer can only save the rollout's per-seed overhead, not the
+update's arithmetic.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
-import os
 import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from torch import nn
 
+from ascent.accel import Gradient
 from ascent.algos import ppo
-from ascent.algos.common import Batch, clip_grads, normalize
+from ascent.algos.common import Batch
 from ascent.config import PPOConfig
 from ascent.distributions import ActionSpec
-from ascent.losses import approx_kl, clipped_surrogate_loss, value_loss
-from ascent.optim import FlatAdam
 from ascent.policy import ActorCritic
 
 
-def make_data(batch: int) -> dict[str, torch.Tensor]:
-    gen = torch.Generator().manual_seed(0)
-    return {"obs": torch.randn(batch, 4, generator=gen), "actions": torch.randint(0, 2, (batch,), generator=gen),
-            "old_log_probs": torch.full((batch,), -0.69), "advantages": torch.randn(batch, generator=gen),
-            "returns": torch.randn(batch, generator=gen), "values": torch.randn(batch, generator=gen)}
+def make_batch(n: int, gen: torch.Generator) -> Batch:
+    return Batch(torch.randn(n, 4, generator=gen), torch.randint(0, 2, (n,), generator=gen),
+                 torch.full((n,), -0.69), torch.randn(n, generator=gen), torch.randn(n, generator=gen),
+                 torch.randn(n, generator=gen))
 
 
-def autograd_step(policy: ActorCritic, opt: torch.optim.Optimizer, d: dict, loss_fn: Callable | None = None) -> None:
-    loss, _ = (loss_fn or autograd_loss)(policy, d)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    clip_grads(opt, 0.5)
-    opt.step()
+class _LossOf(nn.Module):
+    """``ppo.loss`` as a module's forward, so ``functional_call`` can swap the policy's parameters."""
 
+    def __init__(self, policy: ActorCritic, cfg: PPOConfig) -> None:
+        super().__init__()
+        self.policy, self.cfg = policy, cfg
 
-def autograd_loss(policy: ActorCritic, d: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    adv = normalize(d["advantages"])
-    log_probs, entropy, values = policy.evaluate_actions(d["obs"], d["actions"])
-    assert values is not None
-    pg, ratio = clipped_surrogate_loss(log_probs, d["old_log_probs"], adv, 0.2)
-    vf = value_loss(values, d["returns"], d["values"], 0.0)
-    metrics = torch.stack([pg.detach(), vf.detach(), entropy.mean().detach(),
-                           approx_kl((log_probs - d["old_log_probs"]).detach()),
-                           ((ratio.detach() - 1).abs() > 0.2).float().mean()])
-    return pg + 0.5 * vf, metrics
+    def forward(self, *fields: torch.Tensor) -> torch.Tensor:
+        return ppo.loss(self.policy, Batch(*fields), self.cfg)[0]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--batch", type=int, default=256)
-    ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--rounds", type=int, default=7)
-    ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument("--batch", type=int, default=512)
+    ap.add_argument("--seeds", type=int, default=16, help="K for the seed-axis rows")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    base = ActorCritic(4, ActionSpec("discrete", 2))
-    d = make_data(args.batch)
-    # each variant runs ``args.steps`` minibatch steps per call
-    variants: dict[str, Callable[[], None]] = {}
+    torch.set_num_threads(args.threads)
+    k = args.seeds
+    cfg = PPOConfig(env_id="CartPole-v1", minibatch_size=args.batch, ent_coef=0.01, max_grad_norm=0.5)
+    gen = torch.Generator().manual_seed(0)
+    policies = []
+    for s in range(k):
+        torch.manual_seed(s)
+        policies.append(ActorCritic(4, ActionSpec("discrete", 2)))
+    batches = [make_batch(args.batch, gen) for _ in range(k)]
 
-    def repeat(step: Callable[[], None]) -> Callable[[], None]:
-        def run() -> None:
-            for _ in range(args.steps):
-                step()
-        return run
+    # the flat optimiser buffer the accelerator needs (its step is not timed)
+    _optimizers = [ppo.make_optimizers(p, cfg) for p in policies]  # kept alive with their buffers
+    plain = Gradient(ppo.loss, policies[0], cfg, accelerate=False)
+    fast = [Gradient(ppo.loss, p, cfg, accelerate=True, notice=print) for p in policies]
+    if fast[0].accelerator is None:
+        raise SystemExit(f"no accelerator claims this case here: {fast[0].reason}")
+    for g, b in zip(fast, batches):
+        g(b, 0.0)  # the self-check, before any timing
 
-    p1 = copy.deepcopy(base)
-    o1 = torch.optim.Adam(p1.parameters(), lr=1e-3, eps=1e-5, fused=True)
-    variants["torch.optim + autograd"] = repeat(lambda: autograd_step(p1, o1, d))
-    p2 = copy.deepcopy(base)
-    o2 = FlatAdam(p2.parameters(), lr=1e-3, eps=1e-5)
-    variants["flat + autograd"] = repeat(lambda: autograd_step(p2, o2, d))
-    # the same loss terms as autograd_loss: clip 0.2, vf_coef 0.5, no entropy bonus, clip at 0.5
-    cfg = PPOConfig(env_id="CartPole-v1", epochs=args.steps, minibatch_size=args.batch, lr=1e-3, clip_range=0.2,
-                    vf_coef=0.5, ent_coef=0.0, max_grad_norm=0.5, anneal_lr=False, anneal_clip=False)
-    batch = Batch(d["obs"], d["actions"], d["old_log_probs"], d["advantages"], d["returns"], d["values"])
-    p3 = copy.deepcopy(base)
-    os.environ["ASCENT_KERNELS"] = "0"  # read when the optimiser is made and at each update
-    opts3 = ppo.make_optimizers(p3, cfg)
-    del os.environ["ASCENT_KERNELS"]
+    params, buffers = torch.func.stack_module_state(policies)  # type: ignore[arg-type]
+    stacked = {f"policy.{name}": t for name, t in {**params, **buffers}.items()}
+    leaves = [t for name, t in stacked.items() if name[len("policy."):] in params]
+    shell = _LossOf(copy.deepcopy(policies[0]), cfg)
+    fields = [torch.stack([getattr(b, f) for b in batches]) for f in
+              ("obs", "actions", "log_probs", "advantages", "returns", "values")]
 
-    def tensor_code() -> None:
-        os.environ["ASCENT_KERNELS"] = "0"
-        try:
-            ppo.update(p3, opts3, batch, cfg, 0.0)
-        finally:
-            del os.environ["ASCENT_KERNELS"]
+    def one_loss(state: dict[str, torch.Tensor], *data: torch.Tensor) -> torch.Tensor:
+        return torch.func.functional_call(shell, state, data)
 
-    variants["flat + closed form, tensor code"] = tensor_code
-    p5 = copy.deepcopy(base)
-    opts5 = ppo.make_optimizers(p5, cfg)
-    if p5.step_kernel() is None:
-        raise SystemExit("the compiled kernel is not available here (no C compiler?): see ascent.kernels")
-    variants["compiled kernel (ascent's ppo.update)"] = lambda: ppo.update(p5, opts5, batch, cfg, 0.0)
-    compile_s = None
-    if not args.no_compile:
-        p4 = copy.deepcopy(base)
-        o4 = FlatAdam(p4.parameters(), lr=1e-3, eps=1e-5)
-        compiled = torch.compile(autograd_loss)
-        t = time.perf_counter()
-        autograd_step(p4, o4, d, compiled)
-        compile_s = time.perf_counter() - t
-        variants["flat + torch.compile"] = repeat(lambda: autograd_step(p4, o4, d, compiled))
-    for f in variants.values():  # warm up
-        f()
-    times: dict[str, list[float]] = {k: [] for k in variants}
+    losses = torch.func.vmap(one_loss)
+
+    def vmapped() -> None:
+        torch.autograd.grad(losses(stacked, *fields).sum(), leaves)
+
+    def zero(ps: list[ActorCritic]) -> None:
+        for p in ps:  # in place: the accelerator writes into the flat optimiser's gradient buffer
+            for t in p.parameters():
+                if t.grad is not None:
+                    t.grad.zero_()
+
+    variants: dict[str, tuple[Callable[[], None], int]] = {
+        "autograd (one seed)": (lambda: (zero(policies[:1]), plain(batches[0], 0.0)), 1),
+        f"accelerator: {fast[0].path} (one seed)": (lambda: (zero(policies[:1]), fast[0](batches[0], 0.0)), 1),
+        f"vmap of ppo.loss over {k} seeds, per seed": (vmapped, k),
+        f"{k} accelerator calls, per seed": (lambda: (zero(policies), [g(b, 0.0) for g, b in zip(fast, batches)]), k),
+    }
+    for run, _ in variants.values():  # warm up
+        run()
+    times: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(args.rounds):
-        for name, f in variants.items():
+        for name, (run, per) in variants.items():
             t = time.perf_counter()
-            f()
-            times[name].append((time.perf_counter() - t) / args.steps * 1e6)
-    ref = statistics.median(times["torch.optim + autograd"])
-    cmd = f"python benchmarks/minibatch_step.py --batch {args.batch}" + (" --no-compile" if args.no_compile else "")
-    lines = [f"One PPO minibatch step of {args.batch} samples, 2x64 actor-critic, one thread — `{cmd}`", "",
-             "| variant | µs per step (median of rounds) | speed-up vs torch.optim + autograd |", "|---|---|---|"]
+            for _ in range(args.steps):
+                run()
+            times[name].append((time.perf_counter() - t) / args.steps / per * 1e6)
+    cmd = f"python benchmarks/minibatch_step.py --batch {args.batch} --seeds {k} --threads {args.threads}"
+    lines = [f"## {time.strftime('%Y-%m-%d')}: one PPO minibatch gradient of {args.batch} samples, 64-64 tanh "
+             f"actor-critic, {args.threads} torch thread(s) — `{cmd}`", "",
+             "| variant | µs per seed per minibatch (median of rounds) |", "|---|---|"]
     for name, ts in times.items():
-        med = statistics.median(ts)
-        lines.append(f"| {name} | {med:,.0f} | {ref / med:.2f}× |")
-    if compile_s is not None:
-        lines += ["", f"torch.compile's first call (compile): {compile_s:.1f} s"]
+        lines.append(f"| {name} | {statistics.median(ts):,.0f} |")
     text = "\n".join(lines) + "\n"
     print(text)
     with open(Path(__file__).parent / "results" / "minibatch_step.md", "a") as f:
-        f.write(text + "\n")
+        f.write("\n" + text)
 
 
 if __name__ == "__main__":

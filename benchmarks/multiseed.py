@@ -32,9 +32,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--steps", type=int, default=50_000)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config field on both sides, as ascent train --set (for candidate presets)")
     args = ap.parse_args()
     ascent = str(Path(sys.executable).parent / "ascent")
-    common = ["train", "ppo", "CartPole-v1", "--steps", str(args.steps), "--quiet"]
+    common = ["train", "ppo", "CartPole-v1", "--steps", str(args.steps), "--quiet",
+              *(a for kv in args.set for a in ("--set", kv))]
     ones, manys, solved, solved_det = [], [], [], []
     for r in range(args.repeats):
         tmp = Path(tempfile.mkdtemp())
@@ -54,9 +57,11 @@ def main() -> None:
             f"{args.seeds} seeds {many:.1f} s (**{many / one:.2f}×** one seed; medians of {args.repeats}); "
             f"{min(solved)}/{args.seeds} seeds solved (20-episode stochastic evaluation of the final policy >= 475), "
             f"{min(solved_det)}/{args.seeds} by the deterministic one. Command: "
-            f"`python benchmarks/multiseed.py --seeds {args.seeds} --repeats {args.repeats}`")
+            f"`python benchmarks/multiseed.py --seeds {args.seeds} --repeats {args.repeats}"
+            f"{''.join(f' --set {kv}' for kv in args.set)}`")
     print(line)
-    (Path(__file__).parent / "results" / "multiseed.md").write_text(line + "\n")
+    with open(Path(__file__).parent / "results" / "multiseed.md", "a") as f:
+        f.write(f"\n{time.strftime('%Y-%m-%d')}: {line}\n")
 
 
 if __name__ == "__main__":

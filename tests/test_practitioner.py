@@ -167,3 +167,20 @@ def test_anneal_lr_decays_the_learning_rate_linearly(algo: str, tmp_path: Path) 
     for row in rows:
         assert float(row["train/lr"]) == pytest.approx(lr * (1 - (int(row["step"]) - batch) / total), rel=1e-6)
     assert float(rows[-1]["train/lr"]) == pytest.approx(lr / 4)
+
+
+def test_every_shipped_preset_is_a_valid_config_found_by_its_name() -> None:
+    """A preset with a misspelt field or a bad value fails here, not at a user's first run; and
+    ``preset="auto"`` finds each one from its (algo, env) name."""
+    from importlib import resources
+
+    from ascent.config import make_config, preset_path
+
+    files = sorted(p for p in (resources.files("ascent") / "presets").iterdir() if p.name.endswith(".toml"))
+    assert len(files) >= 20
+    for path in files:
+        algo, env = path.name[:-len(".toml")].split("-", 1)
+        env_id = "ALE/Pong-v5" if env == "atari" else env.replace("MinAtar-", "MinAtar/")
+        assert preset_path(algo, env_id) == Path(str(path)), path.name
+        cfg = make_config(algo, env_id)  # raises on an unknown field or a bad value
+        assert cfg.algo == algo and cfg.env_id == env_id
