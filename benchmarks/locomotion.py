@@ -2,10 +2,15 @@
 
     pip install -e ".[bench]"
     python benchmarks/locomotion.py train --algo ppo --env Hopper-v5 --seeds 3 --runs benchmarks/runs/loco
+    python benchmarks/locomotion.py sb3 --algo trpo --env Hopper-v5 --runs benchmarks/runs/loco
     python benchmarks/locomotion.py report --runs benchmarks/runs/loco
 
 ``train`` runs ``benchmarks/preset_check.py`` (each seed to the preset's 1M-step budget, then 10
-deterministic and 10 stochastic evaluation episodes) and keeps the run directories. ``report``
+deterministic and 10 stochastic evaluation episodes) and keeps the run directories. ``sb3``
+trains Stable-Baselines3 (sb3-contrib for TRPO) once with the zoo's settings for the same budget
+(the preset's values, which are the zoo's, mapped by ``mujoco_throughput.zoo_case``; VecNormalize
+as the zoo's ``normalize: true``, its reward discount the algorithm's gamma) and evaluates it the
+same way (VecNormalize frozen, rewards unnormalised), for the wall-time ratio. ``report``
 reads them back: a table of the final deterministic and stochastic evaluation, the last-100
 training average and the training wall time (the episodes' clock) per (algorithm, env), mean ± std over seeds, beside the
 published figures at 1M steps, appended to benchmarks/results/locomotion.md, and a plot of the training
@@ -25,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 HERE = Path(__file__).resolve().parent
 ENVS = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5"]
@@ -67,6 +73,53 @@ def train(args: argparse.Namespace) -> None:
     subprocess.run(cmd, check=True)
 
 
+def sb3(args: argparse.Namespace) -> None:
+    from mujoco_throughput import zoo_case
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from ascent.config import make_config
+
+    torch.set_num_threads(1)
+    cfg = make_config(args.algo, args.env)
+    if args.algo == "trpo":
+        from sb3_contrib import TRPO as cls
+    elif args.algo == "ppo":
+        cls = PPO
+    else:
+        raise SystemExit(f"sb3: ppo or trpo, not {args.algo}")
+    num_envs, kwargs, policy_kwargs, (norm_obs, norm_reward) = zoo_case(args.algo, args.env)
+    venv = VecNormalize(make_vec_env(args.env, n_envs=num_envs, seed=args.seed), norm_obs=norm_obs,
+                        norm_reward=norm_reward, gamma=cfg.gamma)
+    model = cls("MlpPolicy", venv, seed=args.seed, verbose=0, device="cpu", policy_kwargs=policy_kwargs, **kwargs)
+    start = time.perf_counter()
+    model.learn(total_timesteps=args.steps or cfg.total_steps)
+    seconds = time.perf_counter() - start
+    last100 = [float(info["r"]) for info in model.ep_info_buffer]  # Monitor's returns: unnormalised
+    eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000), norm_obs=norm_obs,
+                            norm_reward=False, training=False, gamma=cfg.gamma)
+    eval_env.obs_rms = venv.obs_rms
+    result = {"algo": args.algo, "env": args.env, "seed": args.seed, "steps": model.num_timesteps,
+              "seconds": seconds, "last100": statistics.mean(last100) if last100 else None}
+    for name, det in (("deterministic", True), ("stochastic", False)):
+        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=det)
+        result[name] = [float(mean), float(std)]
+    Path(args.runs).mkdir(parents=True, exist_ok=True)
+    out = Path(args.runs) / f"sb3-{args.algo}-{args.env}-s{args.seed}.json"
+    out.write_text(json.dumps(result, indent=1))
+    print(json.dumps(result))
+
+
+def _sb3_runs(runs: Path) -> dict[tuple[str, str], list[dict]]:
+    out: dict[tuple[str, str], list[dict]] = {}
+    for p in sorted(runs.glob("sb3-*.json")):
+        r = json.loads(p.read_text())
+        out.setdefault((r["algo"], r["env"]), []).append(r)
+    return out
+
+
 def _evaluations(runs: Path) -> dict[tuple[str, str, int], tuple[float, float]]:
     """(algo, env, seed) -> (deterministic, stochastic) mean return, from preset_check's tables
     (``evaluations*.md``: seeds run apart, e.g. in parallel, may each have written their own)."""
@@ -96,6 +149,7 @@ def report(args: argparse.Namespace) -> None:
 
     runs = Path(args.runs)
     evals = _evaluations(runs)
+    sb3_runs = _sb3_runs(runs)
     groups: dict[tuple[str, str], list[Path]] = {}
     for d in sorted(runs.iterdir()):
         if (d / "model.safetensors").exists() and (d / "episodes.csv").exists():  # finished runs only
@@ -104,8 +158,9 @@ def report(args: argparse.Namespace) -> None:
     lines = [f"\n## {time.strftime('%Y-%m-%d')} — 1M env steps per run, presets as shipped\n",
              f"`python benchmarks/locomotion.py report --runs {args.runs}` (runs by `locomotion.py train`)\n",
              "| algo | env | seeds | deterministic eval (10 ep.) | stochastic eval | last-100 training avg "
-             "| training min per run | published at 1M | ≥ published? |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| training min per run | published at 1M | ≥ published? | SB3 at the zoo's settings here: det. eval, "
+             "min (ascent's wall time / SB3's) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     fig, axes = plt.subplots(2, len(ENVS), figsize=(4.2 * len(ENVS), 7.5), squeeze=False)
     for (algo, env), dirs in sorted(groups.items(), key=lambda kv: (kv[0][0], ENVS.index(kv[0][1])
                                                                       if kv[0][1] in ENVS else 99)):
@@ -129,9 +184,16 @@ def report(args: argparse.Namespace) -> None:
             axes[1][col].plot(secs / 60, avg, color=colour, lw=1, alpha=0.8, label=algo.upper() if i == 0 else None)
         zoo = ZOO.get((algo, env))
         verdict = "—" if zoo is None or not det else ("yes" if statistics.mean(det) >= zoo else "no")
+        theirs = sb3_runs.get((algo, env), [])
+        if theirs and walls:
+            minutes = statistics.mean(r["seconds"] for r in theirs) / 60
+            versus = (f"{_mean_std([r['deterministic'][0] for r in theirs])} ({len(theirs)} seed), {minutes:.1f} min "
+                      f"({statistics.mean(walls) / minutes:.2f})")
+        else:
+            versus = "—"
         lines.append(f"| {algo.upper()} | {env} | {len(dirs)} | {_mean_std(det)} | {_mean_std(sto)} | {_mean_std(last)} "
                      f"| {statistics.mean(walls) if walls else float('nan'):.1f} | {PUBLISHED.get((algo, env), '—')} "
-                     f"| {verdict} |")
+                     f"| {verdict} | {versus} |")
     for col, env in enumerate(ENVS):
         axes[0][col].set(title=env, xlabel="env steps", ylabel="training return (100-episode average)")
         axes[1][col].set(xlabel="wall minutes", ylabel="training return (100-episode average)")
@@ -156,10 +218,16 @@ def main() -> None:
     t.add_argument("--seeds", type=int, default=3)
     t.add_argument("--first-seed", type=int, default=0)
     t.add_argument("--runs", default=str(HERE / "runs" / "loco"))
+    b = sub.add_parser("sb3")
+    b.add_argument("--algo", required=True)
+    b.add_argument("--env", required=True)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--steps", type=int, help="default: the preset's budget (1M)")
+    b.add_argument("--runs", default=str(HERE / "runs" / "loco"))
     r = sub.add_parser("report")
     r.add_argument("--runs", default=str(HERE / "runs" / "loco"))
     args = ap.parse_args()
-    train(args) if args.cmd == "train" else report(args)
+    {"train": train, "sb3": sb3, "report": report}[args.cmd](args)
 
 
 if __name__ == "__main__":
