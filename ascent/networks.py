@@ -88,7 +88,11 @@ class ImageEncoder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x.reshape(x.shape[0], *self.shape)
         if self.layout == "HWC":
-            x = x.permute(0, 3, 1, 2)
+            x = x.permute(0, 3, 1, 2)  # NCHW in shape, NHWC in memory: channels-last already
+        # oneDNN's CPU convolutions run ~1.4x faster forward and backward on channels-last input
+        # (Nature CNN, 256 frames of 4 x 84 x 84, one thread); the same convolution, in another
+        # memory order, and the weights (and the flat optimiser's buffer) stay as they are
+        x = x.contiguous(memory_format=torch.channels_last)
         return self.project(self.convs(x / self.scale))
 
 
