@@ -107,6 +107,24 @@ def test_image_encoder_reads_pixels_the_same_in_either_layout():
     assert big.features == 512 and big(torch.zeros(2, 84 * 84)).shape == (2, 512)
 
 
+def test_channels_last_input_computes_the_plain_convolutions_and_their_gradients():
+    """The encoder's channels-last input is a memory order, not other math: its features and
+    weight gradients match the same layers applied to contiguous NCHW frames."""
+    torch.manual_seed(0)
+    enc = ImageEncoder((4, 44, 44), "CHW")
+    frames = torch.randint(0, 256, (6, 4, 44, 44)).float()
+    fast = enc(frames.reshape(6, -1))
+    fast.square().sum().backward()
+    fast_grads = [p.grad.clone() for p in enc.parameters()]
+    enc.zero_grad()
+    plain = enc.project(enc.convs(frames.contiguous() / 255.0))
+    plain.square().sum().backward()
+    torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5)
+    for got, want in zip(fast_grads, (p.grad for p in enc.parameters())):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+    assert all(p.is_contiguous() for p in enc.parameters())  # the weights keep their layout
+
+
 def test_image_actor_and_critic_have_disjoint_encoders():
     policy = ActorCritic(100, ActionSpec("discrete", n=2), image={"shape": [10, 10, 1], "layout": "HWC"})
     actor_ids = {id(p) for p in policy.actor_parameters()}
