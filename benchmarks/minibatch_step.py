@@ -78,7 +78,7 @@ def main() -> None:
     batches = [make_batch(args.batch, gen) for _ in range(k)]
 
     # the flat optimiser buffer the accelerator needs (its step is not timed)
-    _optimizers = [ppo.make_optimizers(p, cfg) for p in policies]  # kept alive with their buffers
+    optimizers = [ppo.make_optimizers(p, cfg)["all"] for p in policies]
     plain = Gradient(ppo.loss, policies[0], cfg, accelerate=False)
     fast = [Gradient(ppo.loss, p, cfg, accelerate=True, notice=print) for p in policies]
     if fast[0].accelerator is None:
@@ -88,7 +88,7 @@ def main() -> None:
 
     params, buffers = torch.func.stack_module_state(policies)  # type: ignore[arg-type]
     stacked = {f"policy.{name}": t for name, t in {**params, **buffers}.items()}
-    leaves = [t for name, t in stacked.items() if name[len("policy."):] in params]
+    leaves = list(params.values())
     shell = _LossOf(copy.deepcopy(policies[0]), cfg)
     fields = [torch.stack([getattr(b, f) for b in batches]) for f in
               ("obs", "actions", "log_probs", "advantages", "returns", "values")]
@@ -101,17 +101,15 @@ def main() -> None:
     def vmapped() -> None:
         torch.autograd.grad(losses(stacked, *fields).sum(), leaves)
 
-    def zero(ps: list[ActorCritic]) -> None:
-        for p in ps:  # in place: the accelerator writes into the flat optimiser's gradient buffer
-            for t in p.parameters():
-                if t.grad is not None:
-                    t.grad.zero_()
+    def zero(opts: list[torch.optim.Optimizer]) -> None:
+        for opt in opts:  # in place: the accelerator writes into the flat optimiser's gradient buffer
+            opt.zero_grad(set_to_none=False)
 
     variants: dict[str, tuple[Callable[[], None], int]] = {
-        "autograd (one seed)": (lambda: (zero(policies[:1]), plain(batches[0], 0.0)), 1),
-        f"accelerator: {fast[0].path} (one seed)": (lambda: (zero(policies[:1]), fast[0](batches[0], 0.0)), 1),
+        "autograd (one seed)": (lambda: (zero(optimizers[:1]), plain(batches[0], 0.0)), 1),
+        f"accelerator: {fast[0].path} (one seed)": (lambda: (zero(optimizers[:1]), fast[0](batches[0], 0.0)), 1),
         f"vmap of ppo.loss over {k} seeds, per seed": (vmapped, k),
-        f"{k} accelerator calls, per seed": (lambda: (zero(policies), [g(b, 0.0) for g, b in zip(fast, batches)]), k),
+        f"{k} accelerator calls, per seed": (lambda: (zero(optimizers), [g(b, 0.0) for g, b in zip(fast, batches)]), k),
     }
     for run, _ in variants.values():  # warm up
         run()
