@@ -74,33 +74,26 @@ def train(args: argparse.Namespace) -> None:
 
 
 def sb3(args: argparse.Namespace) -> None:
-    from mujoco_throughput import zoo_case
-    from stable_baselines3 import PPO
+    from mujoco_throughput import sb3_model, zoo_case
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import VecNormalize
 
     from ascent.config import make_config
 
+    if args.algo not in ("ppo", "trpo"):
+        raise SystemExit(f"sb3: ppo or trpo, not {args.algo}")
     torch.set_num_threads(1)
     cfg = make_config(args.algo, args.env)
-    if args.algo == "trpo":
-        from sb3_contrib import TRPO as cls
-    elif args.algo == "ppo":
-        cls = PPO
-    else:
-        raise SystemExit(f"sb3: ppo or trpo, not {args.algo}")
-    num_envs, kwargs, policy_kwargs, (norm_obs, norm_reward) = zoo_case(args.algo, args.env)
-    venv = VecNormalize(make_vec_env(args.env, n_envs=num_envs, seed=args.seed), norm_obs=norm_obs,
-                        norm_reward=norm_reward, gamma=cfg.gamma)
-    model = cls("MlpPolicy", venv, seed=args.seed, verbose=0, device="cpu", policy_kwargs=policy_kwargs, **kwargs)
+    num_envs, kwargs, policy_kwargs, normalize = zoo_case(args.algo, args.env)
+    model = sb3_model(args.algo, args.env, num_envs, policy_kwargs, args.seed, kwargs, normalize, gamma=cfg.gamma)
     start = time.perf_counter()
     model.learn(total_timesteps=args.steps or cfg.total_steps)
     seconds = time.perf_counter() - start
     last100 = [float(info["r"]) for info in model.ep_info_buffer]  # Monitor's returns: unnormalised
-    eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000), norm_obs=norm_obs,
+    eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000), norm_obs=normalize[0],
                             norm_reward=False, training=False, gamma=cfg.gamma)
-    eval_env.obs_rms = venv.obs_rms
+    eval_env.obs_rms = model.get_env().obs_rms
     result = {"algo": args.algo, "env": args.env, "seed": args.seed, "steps": model.num_timesteps,
               "seconds": seconds, "last100": statistics.mean(last100) if last100 else None}
     for name, det in (("deterministic", True), ("stochastic", False)):

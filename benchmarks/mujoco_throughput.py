@@ -25,6 +25,7 @@ import argparse
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import torch
@@ -91,8 +92,11 @@ def run_ascent(algo: str, env_id: str, num_envs: int, sets: dict, steps: int, se
     return ascent_rate(algo, env_id, steps, preset=preset, overrides={"seed": seed, "num_envs": num_envs, **sets})
 
 
-def run_sb3(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, steps: int, seed: int,
-            kwargs: dict | None = None, normalize: tuple[bool, bool] = (False, False)) -> float:
+def sb3_model(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, seed: int, kwargs: dict | None = None,
+              normalize: tuple[bool, bool] = (False, False), gamma: float | None = None) -> Any:
+    """An SB3 (sb3-contrib for TRPO) ``MlpPolicy`` model on ``num_envs`` copies of ``env_id``,
+    behind ``VecNormalize`` where ``normalize`` (obs, reward) asks for it (its reward discount
+    ``gamma``, SB3's 0.99 if None)."""
     from stable_baselines3 import A2C, PPO
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
@@ -103,10 +107,15 @@ def run_sb3(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, steps: i
         cls = {"ppo": PPO, "a2c": A2C}[algo]
     venv = make_vec_env(env_id, n_envs=num_envs, seed=seed)
     if any(normalize):
-        venv = VecNormalize(venv, norm_obs=normalize[0], norm_reward=normalize[1])
-    model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", policy_kwargs=policy_kwargs or None,
-                **(kwargs or {}))
-    return sb3_rate(model, steps)
+        venv = VecNormalize(venv, norm_obs=normalize[0], norm_reward=normalize[1],
+                            **({} if gamma is None else {"gamma": gamma}))
+    return cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", policy_kwargs=policy_kwargs or None,
+               **(kwargs or {}))
+
+
+def run_sb3(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, steps: int, seed: int,
+            kwargs: dict | None = None, normalize: tuple[bool, bool] = (False, False)) -> float:
+    return sb3_rate(sb3_model(algo, env_id, num_envs, policy_kwargs, seed, kwargs, normalize), steps)
 
 
 def main() -> None:
