@@ -70,11 +70,9 @@ def sweep(algo: str, env_id: str, grid: dict[str, list[str]], seeds: int, out: s
                                                 "steps": steps, "overrides": overrides or {}}, indent=1))
     trials = [(combo, seed, str(out / _name(combo) / f"seed_{seed}")) for combo in combos for seed in range(seeds)]
     if backend == "ray":
-        from ascent.distributed.ray_collector import import_ray
+        from ascent.distributed.ray_collector import init_ray
 
-        ray = import_ray()
-        if not ray.is_initialized():
-            ray.init(address=ray_address or None, log_to_driver=False, include_dashboard=False)
+        ray = init_ray(ray_address)
         task = ray.remote(num_cpus=1)(_trial)
         results = ray.get([task.remote(algo, env_id, c, s, d, steps, overrides or {}) for c, s, d in trials])
     else:

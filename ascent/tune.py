@@ -182,11 +182,9 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
     trials -= 1
 
     if backend == "ray":
-        from ascent.distributed.ray_collector import import_ray
+        from ascent.distributed.ray_collector import init_ray
 
-        ray = import_ray()
-        if not ray.is_initialized():
-            ray.init(address=ray_address or None, log_to_driver=False, include_dashboard=False)
+        ray = init_ray(ray_address)
         task = ray.remote(num_cpus=1)(_ray_trial)
         width = max(1, int(ray.cluster_resources().get("CPU", 1)))
         done = 0

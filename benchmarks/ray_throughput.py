@@ -22,7 +22,7 @@ import torch
 from ascent.algos import ALGORITHMS
 from ascent.build import build_policy
 from ascent.config import make_config
-from ascent.distributed.ray_collector import RayCollector, import_ray
+from ascent.distributed.ray_collector import RayCollector, init_ray
 from ascent.envs import make_env
 from ascent.rollout import Collector, add_values
 
@@ -60,8 +60,7 @@ def main() -> None:
     t_update = time.perf_counter() - t
     env.close()
 
-    ray = import_ray()
-    ray.init(num_cpus=max(2, args.workers), include_dashboard=False, log_to_driver=False)
+    ray = init_ray(num_cpus=max(2, args.workers))
     remote = RayCollector(cfg, policy, workers=args.workers)
     remote.collect(args.steps)
     t_ray, t_worker, t_bcast = [], [], []

@@ -17,7 +17,9 @@ ray = pytest.importorskip("ray")
 
 @pytest.fixture(scope="module", autouse=True)
 def local_cluster():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    from ascent.distributed.ray_collector import init_ray
+
+    init_ray(num_cpus=2)  # the cluster ascent starts for a user, with its worker priority
     yield
     ray.shutdown()
 
@@ -29,6 +31,24 @@ def test_ppo_on_ray_learns_like_local(tmp_path):
     header = (tmp_path / "r" / "updates.csv").read_text().splitlines()[0]
     assert "ray/worker_restarts" in header and "loss/policy" in header  # the same run files, plus Ray's
     assert ascent.evaluate(run.run_dir, episodes=10)["mean_return"] > 150
+
+
+def test_workers_run_at_the_drivers_priority():
+    # Ray's default nices its workers to 15: beside ordinary processes they starved, and a worker
+    # restart on a busy machine took minutes
+    from ascent.build import build_policy
+    from ascent.config import make_config
+    from ascent.distributed.ray_collector import RayCollector
+    from ascent.envs import make_env
+
+    cfg = make_config("ppo", "CartPole-v1", {"backend": "ray", "workers": 2, "num_envs": 2, "minibatch_size": 64})
+    env = make_env("CartPole-v1", 1)
+    collector = RayCollector(cfg, build_policy(cfg, env.obs_dim, env.action), workers=2)
+    driver = os.getpriority(os.PRIO_PROCESS, 0)
+    assert [os.getpriority(os.PRIO_PROCESS, pid) for pid in collector.pids()] == [driver, driver]
+    assert "RAY_worker_niceness" not in os.environ  # the driver's own environment is left as it was
+    for w in collector.workers:
+        ray.kill(w)
 
 
 @pytest.fixture

@@ -25,7 +25,7 @@ from ascent.errors import AscentError
 from ascent.rollout import Rollout
 from ascent.seeds import derive_seed
 
-__all__ = ["RayCollector", "import_ray"]
+__all__ = ["RayCollector", "import_ray", "init_ray"]
 
 _FIELDS = ("obs", "actions", "log_probs", "rewards", "terminated", "truncated", "next_obs", "valid")
 
@@ -35,6 +35,33 @@ def import_ray() -> Any:
         import ray
     except ImportError:
         raise AscentError("the Ray backend needs Ray: pip install 'ascent[ray]'") from None
+    return ray
+
+
+def init_ray(address: str = "", num_cpus: int | None = None) -> Any:
+    """Ray, connected: to the cluster at ``address`` ('auto' or HOST:PORT), or to a local one
+    started here with ``num_cpus`` CPUs (None: the machine's). Already connected: as it is.
+
+    Ray runs its worker processes at nice 15 (its ``worker_niceness``), to yield to the driver.
+    ascent's rollout workers and trials are the work the driver waits on, and at nice 15 anything
+    else running at normal priority starves them (a Ray actor took 55 s to import torch beside two
+    ordinary training processes on a 2-core machine, against 2 s): a local cluster started here
+    runs them at normal priority, unless ``RAY_worker_niceness`` is set. A joined cluster keeps
+    its own setting."""
+    ray = import_ray()
+    if ray.is_initialized():
+        return ray
+    if address:
+        ray.init(address=address, log_to_driver=False)
+        return ray
+    unset = "RAY_worker_niceness" not in os.environ
+    if unset:
+        os.environ["RAY_worker_niceness"] = "0"  # read by the raylet this starts, and its workers
+    try:
+        ray.init(num_cpus=num_cpus, log_to_driver=False, include_dashboard=False)
+    finally:
+        if unset:
+            del os.environ["RAY_worker_niceness"]
     return ray
 
 
@@ -74,18 +101,12 @@ class RayCollector:
     """``collect(num_steps)`` / ``collect_episodes()`` over ``workers`` Ray actors."""
 
     def __init__(self, cfg: Any, policy: Any, *, workers: int, address: str = "", log: Any = None) -> None:
-        ray = import_ray()
-        self.ray = ray
         if cfg.num_envs % workers:
             raise AscentError(f"num_envs={cfg.num_envs} does not split over {workers} workers; "
                               "pick num_envs a multiple of --workers")
         if cfg.normalize_obs or cfg.scale_rewards:
             raise AscentError("normalize_obs and scale_rewards are not yet supported with --backend ray")
-        if not ray.is_initialized():
-            if address:
-                ray.init(address=address, log_to_driver=False)
-            else:
-                ray.init(num_cpus=max(os.cpu_count() or 1, workers), log_to_driver=False, include_dashboard=False)
+        ray = self.ray = init_ray(address, num_cpus=max(os.cpu_count() or 1, workers))
         from ascent.config import to_dict
 
         values = to_dict(cfg)
