@@ -26,7 +26,7 @@ demo: $(CORE)
 test: $(TEST)
 	$(BIN)/ruff check ascent benchmarks tests
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -n auto --dist loadfile  # one worker per core; a file's tests share one worker
+	$(BIN)/python -m pytest -n auto --dist loadgroup  # one worker per core; tests/conftest.py keeps each file on one worker but the docs pages
 
 docs: $(TEST)
 	$(BIN)/mkdocs build --strict -q

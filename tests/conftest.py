@@ -20,3 +20,16 @@ def cli_env():
 
 def ascent_bin() -> str:
     return str(Path(sys.executable).parent / "ascent")
+
+
+# Files whose tests may run on different xdist workers: no module-scoped state, each case a
+# separate long run (the docs pages). Every other file's tests stay together on one worker, as
+# `--dist loadfile` would keep them (their module fixtures start once: a Ray cluster, a trained run).
+SPREAD = {"test_docs.py"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        name = item.path.name
+        if name not in SPREAD:
+            item.add_marker(pytest.mark.xdist_group(name))
