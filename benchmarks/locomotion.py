@@ -7,8 +7,8 @@
 
 ``train`` runs ``benchmarks/preset_check.py`` (each seed to the preset's 1M-step budget, then 10
 deterministic and 10 stochastic evaluation episodes) and keeps the run directories. ``sb3``
-trains Stable-Baselines3 (sb3-contrib for TRPO) once with the zoo's settings for the same budget
-(the preset's values, which are the zoo's, mapped by ``mujoco_throughput.zoo_case``; VecNormalize
+trains Stable-Baselines3 (sb3-contrib for TRPO) once with the preset's settings for the same budget
+(the zoo's, or CleanRL's where the preset names it, mapped by ``mujoco_throughput.zoo_case``; VecNormalize
 as the zoo's ``normalize: true``, its reward discount the algorithm's gamma) and evaluates it the
 same way (VecNormalize frozen, rewards unnormalised), for the wall-time ratio. ``report``
 reads them back: a table of the final deterministic and stochastic evaluation, the last-100

@@ -55,15 +55,19 @@ SB3_NAMES = {
 
 def zoo_case(algo: str, env_id: str) -> tuple[int, dict, dict, tuple[bool, bool]]:
     """(num_envs, SB3 kwargs, SB3 policy_kwargs, VecNormalize (obs, reward)) from ascent's shipped
-    preset for (algo, env), whose values are the zoo's."""
+    preset for (algo, env), in SB3's terms: the zoo's values, or CleanRL's where the preset says so
+    (a linearly annealed lr is SB3's schedule callable, value clipping its ``clip_range_vf``)."""
     from ascent.config import make_config
 
     cfg = make_config(algo, env_id)
     kwargs = {sb3: getattr(cfg, ours) for ours, sb3 in SB3_NAMES[algo].items()}
+    if getattr(cfg, "anneal_lr", False):
+        kwargs["learning_rate"] = lambda remaining, lr=cfg.lr: lr * remaining  # SB3 passes 1 - progress
+    if getattr(cfg, "clip_range_vf", 0.0):
+        kwargs["clip_range_vf"] = cfg.clip_range_vf
     act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[cfg.activation]
-    policy_kwargs = {"net_arch": list(cfg.hidden_sizes), "activation_fn": act, "log_std_init": cfg.log_std_init}
-    if cfg.log_std_init != 0.0:
-        policy_kwargs["ortho_init"] = False  # as the zoo's tuned MuJoCo entries, which set log_std_init
+    policy_kwargs = {"net_arch": list(cfg.hidden_sizes), "activation_fn": act, "log_std_init": cfg.log_std_init,
+                     "ortho_init": cfg.ortho_init}
     return cfg.num_envs, kwargs, policy_kwargs, (cfg.normalize_obs, cfg.scale_rewards)
 
 
