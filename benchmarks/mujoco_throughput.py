@@ -128,8 +128,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20_480, help="env steps per training run")
     ap.add_argument("--repeats", type=int, default=2, help="alternating repeats (seeds) per case")
     ap.add_argument("--zoo", nargs=2, action="append", metavar=("ALGO", "ENV"),
-                    help="instead: ascent's shipped preset against SB3 with the same (zoo) settings, VecNormalize "
-                         "included; repeatable")
+                    help="instead: ascent's shipped preset against SB3 with the same settings (the preset's: the zoo's, "
+                         "or CleanRL's where it says so), VecNormalize included; repeatable")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "mujoco_throughput.md"))
     args = ap.parse_args()
     torch.set_num_threads(1)
