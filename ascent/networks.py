@@ -136,11 +136,13 @@ class RunningNorm(nn.Module):
                 self._update(x)
 
     def _update(self, x: torch.Tensor) -> None:
-        if x.device.type == "cpu" and self.mean.device.type == "cpu":
+        buffers = self._buffers  # direct: nn.Module's attribute lookup costs more than the arithmetic here
+        mean, var, count = buffers["mean"], buffers["var"], buffers["count"]
+        if x.device.type == "cpu" and mean.device.type == "cpu":
             # on NumPy views of the same memory: the collector calls this every env step, where a
             # dozen tiny tensor ops cost more than the step of a MuJoCo env
-            rows = x.detach().reshape(-1, *self.mean.shape).numpy()
-            arrays = (self.mean.numpy(), self.var.numpy(), self.count.numpy())
+            rows = x.detach().reshape(-1, *mean.shape).numpy()
+            arrays = (mean.numpy(), var.numpy(), count.numpy())
             if rows.shape[0] == 1:  # one env: the row is the batch mean, its variance zero (exactly)
                 merged = _merged_moments(*arrays, rows[0].astype(np.float64), 0.0, 1)
             else:
@@ -157,12 +159,17 @@ class RunningNorm(nn.Module):
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         if not self.enabled:
             return x
-        if x.device.type == "cpu" and self.mean.device.type == "cpu" and not x.requires_grad:
-            # the same float32 operations, each correctly rounded in NumPy as in torch
+        buffers = self._buffers
+        if x.device.type == "cpu" and buffers["mean"].device.type == "cpu" and not x.requires_grad:
+            # the same float32 operations, each correctly rounded in NumPy as in torch (np.clip's
+            # argument handling costs several times its arithmetic: maximum then minimum, in place)
             xs = x.numpy()
-            mean_x = self.mean.numpy().astype(xs.dtype)
-            std_x = np.sqrt(self.var.numpy().astype(xs.dtype) + 1e-8)
-            return torch.from_numpy(np.clip((xs - mean_x) / std_x, -self.clip, self.clip).astype(xs.dtype, copy=False))
+            mean_x = buffers["mean"].numpy().astype(xs.dtype)
+            std_x = np.sqrt(buffers["var"].numpy().astype(xs.dtype) + 1e-8)
+            out = (xs - mean_x) / std_x
+            np.maximum(out, -self.clip, out=out)
+            np.minimum(out, self.clip, out=out)
+            return torch.from_numpy(out.astype(xs.dtype, copy=False))
         mean = self.mean.to(x.dtype)
         std = torch.sqrt(self.var.to(x.dtype) + 1e-8)
         return ((x - mean) / std).clamp(-self.clip, self.clip)

@@ -89,8 +89,11 @@ class RewardScaler:
             self.norm.update(self.ret)
             ret[done.numpy()] = 0.0
             r = reward.numpy()
-            std_r = np.sqrt(self.norm.var.numpy() + 1e-8).astype(r.dtype)
-            return torch.from_numpy(np.clip(r / std_r, -self.clip, self.clip).astype(r.dtype, copy=False))
+            std_r = np.sqrt(self.norm._buffers["var"].numpy() + 1e-8).astype(r.dtype)
+            out = r / std_r
+            np.maximum(out, -self.clip, out=out)  # np.clip, without its argument handling's cost
+            np.minimum(out, self.clip, out=out)
+            return torch.from_numpy(out.astype(r.dtype, copy=False))
         self.ret = self.ret * self.gamma + reward
         self.norm.update(self.ret)
         self.ret[done] = 0.0
