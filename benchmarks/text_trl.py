@@ -13,7 +13,7 @@ completions per step, 2 clipped epochs per batch (epsilon 0.2), KL 0.04 to the f
 model, per-sequence means (TRL's ``loss_type="grpo"``, ascent's ``norm="sequence"``), Adam at a
 constant 3e-4, gradient norm clipped at 1, temperature 1, completions of at most 4 tokens. Both
 are scored by the same held-out exact match (greedy, the 200 prompts ascent's run holds out), every
-10 steps, and stop at ``--target`` (ascent also after ``--updates``, TRL after ``--minutes`` of
+10 batches of completions (20 of TRL's optimizer steps), and stop at ``--target`` (ascent also after ``--updates``, TRL after ``--minutes`` of
 training). Reported: training seconds
 to the target for each, and their ratio. Appends to benchmarks/results/text_trl.md.
 """
@@ -36,6 +36,7 @@ from ascent.text import TASKS, CharTokenizer, TextConfig, supervised_warmup, tra
 from ascent.text.tasks import accuracy
 
 HERE = Path(__file__).resolve().parent
+ITERATIONS = 2  # clipped steps per batch on both sides (TRL's num_iterations, ascent's epochs)
 
 
 class HFPolicy(nn.Module):
@@ -92,7 +93,8 @@ def build(task_alphabet: str, seed: int) -> tuple[HFPolicy, object]:
 def run_ascent(policy: HFPolicy, seed: int, target: float, updates: int, out: Path
                ) -> tuple[float | None, float, int, float]:
     cfg = TextConfig.for_estimator("grpo", task="addition", updates=updates, seed=seed, eval_every=10,
-                                   stop_at_accuracy=target, prompts=16, group=8, lr=3e-4, checkpoint_every=0)
+                                   stop_at_accuracy=target, prompts=16, group=8, lr=3e-4, epochs=ITERATIONS,
+                                   checkpoint_every=0)
     result = train_text(cfg, out, init=policy)
     with open(out / "updates.csv") as f:
         rows = list(csv.DictReader(f))
@@ -117,16 +119,19 @@ def run_trl(policy: HFPolicy, hf_tok: object, seed: int, target: float, minutes:
     state = {"reached": None, "accuracy": 0.0, "steps": 0, "train_seconds": 0.0, "start": time.perf_counter()}
 
     class Evaluate(TrainerCallback):
-        # the clock includes the evaluations, as ascent's does (the same function, as often)
+        # the clock includes the evaluations, as ascent's does: the same function, as often per batch
+        # of completions (TRL takes `num_iterations` = 2 optimizer steps on each batch, ascent's
+        # `eval_every` counts batches)
         def on_step_end(self, args, trainer_state, control, **kwargs):  # type: ignore[no-untyped-def]
             state["steps"] = trainer_state.global_step
-            if trainer_state.global_step % 10 == 0:
+            due = trainer_state.global_step % (10 * ITERATIONS) == 0
+            if due:
                 was_training = policy.training
                 policy.eval()
                 state["accuracy"] = accuracy(policy, tok, task, held_out)
                 policy.train(was_training)
             state["train_seconds"] = time.perf_counter() - state["start"]
-            if trainer_state.global_step % 10 == 0 and state["accuracy"] >= target and state["reached"] is None:
+            if due and state["accuracy"] >= target and state["reached"] is None:
                 state["reached"] = state["train_seconds"]
                 control.should_training_stop = True
             if state["train_seconds"] > minutes * 60:
@@ -136,7 +141,7 @@ def run_trl(policy: HFPolicy, hf_tok: object, seed: int, target: float, minutes:
     args = GRPOConfig(output_dir=str(out), use_cpu=True, bf16=False, report_to="none", save_strategy="no",
                       logging_steps=10_000, seed=seed, learning_rate=3e-4, lr_scheduler_type="constant",
                       warmup_steps=0, weight_decay=0.0, max_grad_norm=1.0, per_device_train_batch_size=128,
-                      num_generations=8, gradient_accumulation_steps=1, num_iterations=2, epsilon=0.2, beta=0.04,
+                      num_generations=8, gradient_accumulation_steps=1, num_iterations=ITERATIONS, epsilon=0.2, beta=0.04,
                       loss_type="grpo", scale_rewards="group", temperature=1.0, top_k=0, top_p=1.0,
                       max_completion_length=task.max_new, max_steps=20_000, dataloader_num_workers=0,
                       disable_tqdm=True)
@@ -185,7 +190,7 @@ def main() -> None:
                  (f"> {args.minutes * 60 / a_reached:.1f}×" if a_reached else "—"))
         row = (f"| {seed} | {start_acc:.1%} | {_seconds(a_reached)} | {a_acc:.1%} ({a_steps} updates, "
                f"{a_train:.0f} s) | "
-               f"{_seconds(t_reached)} | {t_acc:.1%} ({t_steps // 2} batches, {t_steps} optimizer steps, "
+               f"{_seconds(t_reached)} | {t_acc:.1%} ({t_steps // ITERATIONS} batches, {t_steps} optimizer steps, "
                f"{t_train:.0f} s) | {ratio} |")
         print(row, flush=True)
         rows.append(row)
