@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 import torch
@@ -136,7 +137,8 @@ class RunningNorm(nn.Module):
                 self._update(x)
 
     def _update(self, x: torch.Tensor) -> None:
-        buffers = self._buffers  # direct: nn.Module's attribute lookup costs more than the arithmetic here
+        buffers = cast("dict[str, torch.Tensor]", self._buffers)  # direct: nn.Module's attribute lookup
+        # costs more than the arithmetic here
         mean, var, count = buffers["mean"], buffers["var"], buffers["count"]
         if x.device.type == "cpu" and mean.device.type == "cpu":
             # on NumPy views of the same memory: the collector calls this every env step, where a
@@ -159,7 +161,7 @@ class RunningNorm(nn.Module):
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         if not self.enabled:
             return x
-        buffers = self._buffers
+        buffers = cast("dict[str, torch.Tensor]", self._buffers)
         if x.device.type == "cpu" and buffers["mean"].device.type == "cpu" and not x.requires_grad:
             # the same float32 operations, each correctly rounded in NumPy as in torch (np.clip's
             # argument handling costs several times its arithmetic: maximum then minimum, in place)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -89,7 +89,7 @@ class RewardScaler:
             self.norm.update(self.ret)
             ret[done.numpy()] = 0.0
             r = reward.numpy()
-            std_r = np.sqrt(self.norm._buffers["var"].numpy() + 1e-8).astype(r.dtype)
+            std_r = np.sqrt(cast(torch.Tensor, self.norm._buffers["var"]).numpy() + 1e-8).astype(r.dtype)
             out = r / std_r
             np.maximum(out, -self.clip, out=out)  # np.clip, without its argument handling's cost
             np.minimum(out, self.clip, out=out)
