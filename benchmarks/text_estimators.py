@@ -115,12 +115,15 @@ def main() -> None:
             print(f"{name} seed {seed}: {result['accuracy_before']:.1%} -> {result['accuracy']:.1%} (best {best:.1%}) "
                   f"in {result['seconds']:.0f} s", flush=True)
     figure = "text_estimators.png" if args.task == "addition" else f"text_estimators-{args.task}.png"
+    if overrides:  # a changed setting draws beside the default settings' figure, not over it
+        figure = figure.replace(".png", "-set.png")
     draw(curves, task.name, HERE / "results" / figure)
 
     def fmt(x: float | None) -> str:
         return "—" if x is None else f"{x:.0f}"
 
-    lines = [f"\n## {time.strftime('%Y-%m-%d %H:%M')} — {task.name}, {args.updates} updates of 16 prompts x 8, "
+    lines = [f"\n## {time.strftime('%Y-%m-%d %H:%M')} — {task.name}, {args.updates} updates of "
+             f"{overrides.get('prompts', TextConfig.prompts)} prompts x {overrides.get('group', TextConfig.group)}, "
              f"warm-up to {args.warmup_until:.0%} (at most {args.warmup_steps} steps), {args.seeds} seed(s)\n",
              f"`python benchmarks/text_estimators.py --task {args.task} --updates {args.updates} --seeds {args.seeds} "
              f"--warmup-steps {args.warmup_steps} --warmup-until {args.warmup_until} --estimators {' '.join(args.estimators)}"
