@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["mlp", "ACTIVATIONS", "RunningNorm", "ImageEncoder", "image_layout"]
+__all__ = ["mlp", "ACTIVATIONS", "RunningNorm", "ImageEncoder", "image_layout", "clip_in_place"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
@@ -111,6 +111,14 @@ def _merged_moments(mean, var, count, batch_mean, batch_var, n):  # type: ignore
     return mean + delta * n / total, (var * count + batch_var * n + delta**2 * count * n / total) / total, total
 
 
+def clip_in_place(a: np.ndarray, bound: float) -> np.ndarray:
+    """``np.clip(a, -bound, bound)`` written into ``a``: as maximum then minimum, since np.clip's
+    argument handling costs several times its arithmetic on the rows of one env step."""
+    np.maximum(a, -bound, out=a)
+    np.minimum(a, bound, out=a)
+    return a
+
+
 class RunningNorm(nn.Module):
     """Running mean and variance (parallel Welford update), saved with the model as buffers.
 
@@ -163,15 +171,11 @@ class RunningNorm(nn.Module):
             return x
         buffers = cast("dict[str, torch.Tensor]", self._buffers)
         if x.device.type == "cpu" and buffers["mean"].device.type == "cpu" and not x.requires_grad:
-            # the same float32 operations, each correctly rounded in NumPy as in torch (np.clip's
-            # argument handling costs several times its arithmetic: maximum then minimum, in place)
+            # the same float32 operations, each correctly rounded in NumPy as in torch
             xs = x.numpy()
             mean_x = buffers["mean"].numpy().astype(xs.dtype)
             std_x = np.sqrt(buffers["var"].numpy().astype(xs.dtype) + 1e-8)
-            out = (xs - mean_x) / std_x
-            np.maximum(out, -self.clip, out=out)
-            np.minimum(out, self.clip, out=out)
-            return torch.from_numpy(out.astype(xs.dtype, copy=False))
+            return torch.from_numpy(clip_in_place((xs - mean_x) / std_x, self.clip).astype(xs.dtype, copy=False))
         mean = self.mean.to(x.dtype)
         std = torch.sqrt(self.var.to(x.dtype) + 1e-8)
         return ((x - mean) / std).clamp(-self.clip, self.clip)

@@ -13,9 +13,9 @@ completions per step, 2 clipped epochs per batch (epsilon 0.2), KL 0.04 to the f
 model, per-sequence means (TRL's ``loss_type="grpo"``, ascent's ``norm="sequence"``), Adam at a
 constant 3e-4, gradient norm clipped at 1, temperature 1, completions of at most 4 tokens. Both
 are scored by the same held-out exact match (greedy, the 200 prompts ascent's run holds out), every
-10 batches of completions (20 of TRL's optimizer steps), and stop at ``--target`` (ascent also after ``--updates``, TRL after ``--minutes`` of
-training). Reported: training seconds
-to the target for each, and their ratio. Appends to benchmarks/results/text_trl.md.
+10 batches of completions (20 of TRL's optimizer steps), and stop at ``--target`` (ascent also
+after ``--updates``, TRL after ``--minutes`` of training). Reported: training seconds to the
+target for each, and their ratio. Appends to benchmarks/results/text_trl.md.
 """
 
 from __future__ import annotations

@@ -44,6 +44,7 @@ def test_workers_run_at_the_drivers_priority():
     cfg = make_config("ppo", "CartPole-v1", {"backend": "ray", "workers": 2, "num_envs": 2, "minibatch_size": 64})
     env = make_env("CartPole-v1", 1)
     collector = RayCollector(cfg, build_policy(cfg, env.obs_dim, env.action), workers=2)
+    env.close()
     driver = os.getpriority(os.PRIO_PROCESS, 0)
     assert [os.getpriority(os.PRIO_PROCESS, pid) for pid in collector.pids()] == [driver, driver]
     assert "RAY_worker_niceness" not in os.environ  # the driver's own environment is left as it was

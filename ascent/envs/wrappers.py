@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
 
-from ascent.networks import RunningNorm
+from ascent.networks import RunningNorm, clip_in_place
 
 __all__ = ["EpisodeTracker", "RewardScaler"]
 
@@ -89,11 +89,8 @@ class RewardScaler:
             self.norm.update(self.ret)
             ret[done.numpy()] = 0.0
             r = reward.numpy()
-            std_r = np.sqrt(cast(torch.Tensor, self.norm._buffers["var"]).numpy() + 1e-8).astype(r.dtype)
-            out = r / std_r
-            np.maximum(out, -self.clip, out=out)  # np.clip, without its argument handling's cost
-            np.minimum(out, self.clip, out=out)
-            return torch.from_numpy(out.astype(r.dtype, copy=False))
+            std_r = np.sqrt(self.norm.var.numpy() + 1e-8).astype(r.dtype)
+            return torch.from_numpy(clip_in_place(r / std_r, self.clip).astype(r.dtype, copy=False))
         self.ret = self.ret * self.gamma + reward
         self.norm.update(self.ret)
         self.ret[done] = 0.0
