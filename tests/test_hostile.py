@@ -330,14 +330,14 @@ FAULT_ARGS = dict(steps=6144, seed=3, target=1e9, preset=None, progress=False,
                              "checkpoint_every": 1})
 
 
-def _train(out: str) -> None:
+def _train(out: str, curves: bool = True) -> None:
     torch.set_num_threads(1)
-    ascent.train("ppo", "CartPole-v1", out=out, **FAULT_ARGS)  # type: ignore[arg-type]
+    ascent.train("ppo", "CartPole-v1", out=out, curves=curves, **FAULT_ARGS)  # type: ignore[arg-type]
 
 
-def _resume(out: str) -> None:
+def _resume(out: str, curves: bool = True) -> None:
     torch.set_num_threads(1)
-    ascent.train("ppo", resume=out, progress=False)
+    ascent.train("ppo", resume=out, progress=False, curves=curves)
 
 
 def _comparable(d: Path) -> dict[str, object]:
@@ -364,7 +364,9 @@ def test_sigkill_at_twenty_moments_then_resume_gives_the_uninterrupted_files(tmp
 
     def run(target, out: Path, kill_at: float | None = None) -> tuple[float, float]:
         """(seconds until the first checkpoint, until the end), or kill at ``kill_at``."""
-        p = fork.Process(target=target, args=(str(out),))
+        # no curves.png: it is drawn from the CSVs compared here, and drawing it would be most
+        # of each short run's time
+        p = fork.Process(target=target, args=(str(out), False))
         t0 = time.perf_counter()
         p.start()
         first = None
