@@ -166,6 +166,14 @@ class RunningNorm(nn.Module):
         for tensor, value in zip(tensors, _merged_moments(*tensors, x.mean(0), x.var(0, unbiased=False), x.shape[0])):
             tensor[...] = value
 
+    def numpy_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """NumPy views of the (mean, var, count) buffers, writing through to them (for a compiled
+        update, ``ascent.kernels``), or None where they are not on the CPU."""
+        buffers = cast("dict[str, torch.Tensor]", self._buffers)
+        if buffers["mean"].device.type != "cpu":
+            return None
+        return buffers["mean"].numpy(), buffers["var"].numpy(), buffers["count"].numpy()
+
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         if not self.enabled:
             return x

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ascent import kernels
 from ascent.envs import BatchedEnv
 from ascent.envs.wrappers import EpisodeTracker, RewardScaler
 from ascent.policy import ActorCritic
@@ -196,18 +197,30 @@ class Collector:
         raw_obs = np.empty((n, self.env.obs_dim), dtype=np.float32) if norm.enabled else None
         raw_next = np.empty((steps, n, self.env.obs_dim), dtype=np.float32) if norm.enabled else next_obs
         raw_rewards = np.empty((steps, n), dtype=np.float32) if scaler is not None else rewards
+        # one env: the same normalising and scaling in one compiled call each, where NumPy's cost
+        # per call on one row is most of a MuJoCo step (None: the code below)
+        norm_step = scale_step = None
+        if n == 1 and raw_obs is not None and (moments := norm.numpy_moments()) is not None:
+            norm_step = kernels.obs_norm_stepper(moments, norm.clip, raw_obs, raw_next, obs, next_obs)
+        if n == 1 and scaler is not None and (state := scaler.numpy_state()) is not None:
+            scale_step = kernels.reward_scale_stepper(state[0], state[1], scaler.gamma, scaler.clip, raw_rewards,
+                                                      terminated, truncated, rewards)
         t = 0
         try:
             for t in range(steps):
                 sample(t)
                 step_into(actions[t], obs[t + 1] if raw_obs is None else raw_obs, raw_next[t], raw_rewards[t],
                           terminated[t], truncated[t], check=False)
-                if raw_obs is not None:
+                if norm_step is not None:
+                    norm_step(t)
+                elif raw_obs is not None:
                     new = torch.from_numpy(raw_obs)
                     norm.update(new)
                     obs[t + 1] = norm.normalize(new).numpy()
                     next_obs[t] = norm.normalize(torch.from_numpy(raw_next[t])).numpy()
-                if scaler is not None:
+                if scale_step is not None:
+                    scale_step(t)
+                elif scaler is not None:
                     done = torch.from_numpy(terminated[t] | truncated[t])
                     rewards[t] = scaler(torch.from_numpy(raw_rewards[t]), done).numpy()
         except Exception:

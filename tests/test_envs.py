@@ -1,5 +1,8 @@
 """Episode ends: same-step autoreset with the true final observation, and truncation bootstrapping."""
 
+from collections.abc import Callable
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -150,30 +153,43 @@ def test_sync_step_equals_gymnasium_sync_vector_env(env_id):
     ref.close()
 
 
-@pytest.mark.parametrize(("env_id", "normalize"), [("CartPole-v1", False), ("FrozenLake-v1", False),
-                                                   ("ascent/Endless-v0", False), ("CartPole-v1", True),
-                                                   ("Pendulum-v1", False), ("Pendulum-v1", True)])
-def test_numpy_buffer_rollouts_equal_per_step_tensor_rollouts(env_id, normalize, monkeypatch):
+def _counted(calls: list[str], name: str, method: Callable[..., Any]) -> Callable[..., Any]:
+    """``method``, noting ``name`` in ``calls`` each time it runs."""
+    return lambda *a: calls.append(name) or method(*a)
+
+
+@pytest.mark.parametrize(("env_id", "normalize", "num_envs"), [
+    ("CartPole-v1", False, 6), ("FrozenLake-v1", False, 6), ("ascent/Endless-v0", False, 6), ("CartPole-v1", True, 6),
+    ("Pendulum-v1", False, 6), ("Pendulum-v1", True, 6), ("CartPole-v1", True, 1), ("Pendulum-v1", True, 1)])
+def test_numpy_buffer_rollouts_equal_per_step_tensor_rollouts(env_id, normalize, num_envs, monkeypatch):
     """The collector's NumPy-buffer path (Gymnasium sync envs, the compiled sampler) gives the
     rollouts the per-step tensor path gives from the same seeds, field for field and episode for
     episode, through terminations (CartPole, FrozenLake), flattened Discrete observations
     (FrozenLake), truncations (Endless' 20-step limit, Pendulum's 200), Gaussian actions
-    (Pendulum), and observation normalising with reward scaling in between (``normalize``)."""
+    (Pendulum), and observation normalising with reward scaling in between (``normalize``): for
+    one env, by the compiled per-step normalising and scaling, which must then be what ran."""
+    from ascent.envs.wrappers import RewardScaler
     from ascent.kernels import load
+    from ascent.networks import RunningNorm
 
     if load() is None:
         pytest.skip("no C compiler: the NumPy-buffer path needs the compiled sampler")
     rollouts = {}
     for buffers in (True, False):
         torch.manual_seed(0)
-        env = make_env(env_id, 6)
+        env = make_env(env_id, num_envs)
         env.writes_arrays = buffers  # type: ignore[attr-defined]
         policy = ActorCritic(env.obs_dim, env.action, hidden=(16,), normalize_obs=normalize)
         collector = Collector(env, policy, seed=1, gamma=0.99, scale_rewards=normalize)
         with monkeypatch.context() as m:
             if buffers:  # the per-step path must not run: the comparison would prove nothing
                 m.setattr(Collector, "_run", lambda *a, **k: pytest.fail("took the per-step path"))
+            numpy_calls: list[str] = []
+            if buffers and num_envs == 1:  # nor, for one env, the NumPy normalising past the first reset
+                m.setattr(RunningNorm, "_update", _counted(numpy_calls, "update", RunningNorm._update))
+                m.setattr(RewardScaler, "__call__", _counted(numpy_calls, "scale", RewardScaler.__call__))
             rollouts[buffers] = [collector.collect(k) for k in (1, 37, 64, 64, 64, 200)]
+            assert numpy_calls == (["update"] if buffers and num_envs == 1 else []), numpy_calls
         env.close()
     ends = 0
     for fast, slow in zip(rollouts[True], rollouts[False]):

@@ -409,3 +409,32 @@ def test_torch_threads_applies_to_a_text_run(tmp_path) -> None:
         torch.set_num_threads(before)
     with pytest.raises(AscentError, match="torch_threads"):
         TextConfig(torch_threads=-1)
+
+
+def test_anneal_lr_decays_linearly_and_a_resumed_run_keeps_the_schedule(tmp_path, monkeypatch) -> None:
+    """``anneal_lr``: update k of U trains at lr * (1 - (k - 1) / U), recorded in updates.csv, and a
+    run killed in update 3 resumes from its update-2 checkpoint on the same schedule, to the same files."""
+    import ascent.text.train as text_train
+    from ascent.text import resume_text
+
+    cfg = TextConfig.for_estimator("rloo", **{**SHORT, "updates": 4, "lr": 1e-3, "anneal_lr": True})
+    whole = train_text(cfg, tmp_path / "whole")["run_dir"]
+    rows = list(csv.DictReader(open(whole / "updates.csv")))
+    assert [float(r["train/lr"]) for r in rows] == pytest.approx([1e-3, 7.5e-4, 5e-4, 2.5e-4], rel=1e-12)
+    flat = train_text(TextConfig.for_estimator("rloo", **{**SHORT, "updates": 4, "lr": 1e-3}), tmp_path / "flat")
+    assert {float(r["train/lr"]) for r in csv.DictReader(open(flat["run_dir"] / "updates.csv"))} == {1e-3}
+
+    real, calls = text_train.accuracy, []
+
+    def killed_at_the_fourth_evaluation(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:  # the starting accuracy, then one per update: update 3
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(text_train, "accuracy", killed_at_the_fourth_evaluation)
+    with pytest.raises(KeyboardInterrupt):
+        train_text(cfg, tmp_path / "cut")
+    monkeypatch.setattr(text_train, "accuracy", real)
+    resume_text(tmp_path / "cut")
+    assert _rows(whole / "updates.csv", "time") == _rows(tmp_path / "cut" / "updates.csv", "time")

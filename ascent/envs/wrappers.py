@@ -79,6 +79,14 @@ class RewardScaler:
         self.ret = torch.zeros(num_envs, dtype=torch.float64, device=device)
         self.norm = RunningNorm((), clip=clip).to(device)
 
+    def numpy_state(self) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+        """NumPy views of the running return and its norm's moments, writing through (for a compiled
+        step, ``ascent.kernels``), or None where they are not on the CPU."""
+        moments = self.norm.numpy_moments()
+        if moments is None or self.ret.device.type != "cpu":
+            return None
+        return self.ret.numpy(), moments
+
     def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
         if reward.device.type == "cpu" and self.ret.device.type == "cpu":
             # NumPy on views of the same memory, the same float64 and float32 operations: this runs

@@ -1,5 +1,7 @@
 """Compiled CPU kernels (``actor_critic_step.c``): an actor-critic's whole minibatch gradient
-(Categorical or diagonal-Gaussian head), the collector's Categorical and Gaussian samples, CartPole-v1's step and the flat optimisers' update, each in one call.
+(Categorical or diagonal-Gaussian head), the collector's Categorical and Gaussian samples, one
+env's observation normalising and reward scaling, CartPole-v1's step and the flat optimisers'
+update, each in one call.
 
 The C source is compiled on first use with the system's C compiler into a per-user cache
 (``$ASCENT_KERNEL_CACHE``, default ``~/.cache/ascent/kernels``) and loaded with ctypes; its
@@ -28,7 +30,7 @@ import torch
 from torch import nn
 
 __all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "GaussianSampleKernel", "MLPForwardKernel", "ValueStepKernel", "gae",
-           "cartpole_step", "library"]
+           "cartpole_step", "obs_norm_stepper", "reward_scale_stepper", "library"]
 
 _SOURCE = Path(__file__).with_name("actor_critic_step.c")
 # no fused multiply-adds: the CartPole step must round as Gymnasium's Python floats do
@@ -212,6 +214,10 @@ def load() -> tuple[ctypes.CDLL, int | None] | None:
         f = ctypes.c_float
         lib.ascent_rmsprop.argtypes = [ctypes.c_int64, _P, _P, _P, f, f, f, f]
         lib.ascent_rmsprop.restype = None
+        lib.ascent_obs_norm_step.argtypes = [ctypes.c_int, _P, _P, _P, _P, _P, ctypes.c_float, _P, _P]
+        lib.ascent_obs_norm_step.restype = None
+        lib.ascent_reward_scale_step.argtypes = [_P, _P, _P, _P, ctypes.c_double, ctypes.c_float, _P, _P, _P, _P]
+        lib.ascent_reward_scale_step.restype = None
         _loaded = (lib, _torch_sgemm())
     return _loaded
 
@@ -221,6 +227,59 @@ def cartpole_step() -> Any | None:
     CartPole-v1's step over raw buffers (see actor_critic_step.c), or None without the library."""
     loaded = load()
     return None if loaded is None else loaded[0].ascent_cartpole_step
+
+
+def _float64_views(*arrays: np.ndarray) -> bool:
+    return all(a.dtype == np.float64 and a.flags.c_contiguous for a in arrays)
+
+
+def obs_norm_stepper(moments: tuple[np.ndarray, np.ndarray, np.ndarray], clip: float, raw_obs: np.ndarray,
+                     raw_next: np.ndarray, obs: np.ndarray, next_obs: np.ndarray) -> Callable[[int], None] | None:
+    """``step(t)``: for one env, ``RunningNorm.update`` with ``raw_obs``, then ``obs[t + 1]`` and
+    ``next_obs[t]`` set to ``raw_obs`` and ``raw_next[t]`` normalised, in one compiled call, equal to
+    the bit to RunningNorm's own code. ``moments`` are NumPy views of its (mean, var, count)
+    buffers, updated in place. None where this does not apply (more than one env, other dtypes)
+    or no library can be had."""
+    loaded = load()
+    mean, var, count = moments
+    d = mean.size
+    floats = (raw_obs, raw_next, obs, next_obs)
+    if (loaded is None or not _float64_views(mean, var, count) or count.size != 1 or var.size != d
+            or any(a.dtype != np.float32 or not a.flags.c_contiguous for a in floats)
+            or raw_obs.shape != (1, d) or raw_next.shape[1:] != (1, d) or obs.shape[1:] != (1, d)
+            or next_obs.shape[1:] != (1, d)):
+        return None
+    fn, row = loaded[0].ascent_obs_norm_step, 4 * d
+    m, v, c = mean.ctypes.data, var.ctypes.data, count.ctypes.data
+    src, nxt, out, out_next = (a.ctypes.data for a in floats)
+
+    def step(t: int) -> None:
+        fn(d, src, nxt + t * row, m, v, c, clip, out + (t + 1) * row, out_next + t * row)
+
+    return step
+
+
+def reward_scale_stepper(ret: np.ndarray, moments: tuple[np.ndarray, np.ndarray, np.ndarray], gamma: float,
+                         clip: float, raw_rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
+                         rewards: np.ndarray) -> Callable[[int], None] | None:
+    """``step(t)``: for one env, ``RewardScaler`` on ``raw_rewards[t]`` (the episode ended where
+    ``terminated[t]`` or ``truncated[t]``) into ``rewards[t]``, in one compiled call, equal to the
+    bit to its own code; ``ret`` and ``moments`` are NumPy views of its return and its running
+    norm's buffers. None where this does not apply or no library can be had."""
+    loaded = load()
+    if (loaded is None or not _float64_views(ret, *moments) or ret.size != 1 or any(m.size != 1 for m in moments)
+            or raw_rewards.dtype != np.float32 or rewards.dtype != np.float32 or raw_rewards.shape[1:] != (1,)
+            or rewards.shape[1:] != (1,) or terminated.dtype != np.bool_ or truncated.dtype != np.bool_
+            or not all(a.flags.c_contiguous for a in (raw_rewards, terminated, truncated, rewards))):
+        return None
+    fn = loaded[0].ascent_reward_scale_step
+    r, (m, v, c) = ret.ctypes.data, (a.ctypes.data for a in moments)
+    src, term, trunc, out = (a.ctypes.data for a in (raw_rewards, terminated, truncated, rewards))
+
+    def step(t: int) -> None:
+        fn(r, m, v, c, gamma, clip, src + 4 * t, term + t, trunc + t, out + 4 * t)
+
+    return step
 
 
 def library() -> ctypes.CDLL | None:

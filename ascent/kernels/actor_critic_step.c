@@ -625,3 +625,49 @@ void ascent_rmsprop(int64_t n, float *param, const float *grad, float *square_av
         param[i] = param[i] + (-lr * g) / (sqrtf(v) + eps);
     }
 }
+
+/* One env's observation normalising for one step, in place (the collector's path for a single
+ * env, where NumPy's per-call cost on rows of ~10 floats is most of a MuJoCo step): RunningNorm's
+ * update with the row the env continues from, then both rows normalised with the new moments,
+ * operation for operation as its NumPy code for one row (ascent/networks.py: _merged_moments with
+ * n = 1 and a zero batch variance in double; the normalising in float, clipped as maximum then
+ * minimum, so a NaN passes through as NumPy's does). */
+void ascent_obs_norm_step(int d, const float *raw_obs, const float *raw_next, double *mean, double *var,
+                          double *count, float clip, float *out_obs, float *out_next) {
+    const double c = *count, total = c + 1.0;
+    for (int j = 0; j < d; j++) {
+        const double delta = (double)raw_obs[j] - mean[j];
+        const double new_mean = mean[j] + delta * 1.0 / total;
+        var[j] = (var[j] * c + 0.0 + delta * delta * c * 1.0 / total) / total;
+        mean[j] = new_mean;
+    }
+    *count = total;
+    for (int j = 0; j < d; j++) {
+        const float m = (float)mean[j], s = sqrtf((float)var[j] + 1e-8f);
+        float a = (raw_obs[j] - m) / s, b = (raw_next[j] - m) / s;
+        a = a < -clip ? -clip : a;
+        a = a > clip ? clip : a;
+        b = b < -clip ? -clip : b;
+        b = b > clip ? clip : b;
+        out_obs[j] = a;
+        out_next[j] = b;
+    }
+}
+
+/* One env's reward scaling for one step, as RewardScaler's NumPy code (ascent/envs/wrappers.py):
+ * the discounted return in double, its running variance updated as above, the return reset where
+ * the episode ended, and the reward divided by the float std of that return, clipped. */
+void ascent_reward_scale_step(double *ret, double *mean, double *var, double *count, double gamma, float clip,
+                              const float *reward, const uint8_t *terminated, const uint8_t *truncated,
+                              float *out) {
+    const double r = ret[0] * gamma + (double)reward[0];
+    const double c = *count, total = c + 1.0, delta = r - mean[0];
+    const double new_mean = mean[0] + delta * 1.0 / total;
+    var[0] = (var[0] * c + 0.0 + delta * delta * c * 1.0 / total) / total;
+    mean[0] = new_mean;
+    *count = total;
+    ret[0] = terminated[0] || truncated[0] ? 0.0 : r;
+    float x = reward[0] / (float)sqrt(var[0] + 1e-8);
+    x = x < -clip ? -clip : x;
+    out[0] = x > clip ? clip : x;
+}

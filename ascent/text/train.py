@@ -61,6 +61,9 @@ class TextConfig:
     group: int = field(default=8, metadata={"doc": "G, completions sampled per prompt"})
     temperature: float = 1.0
     lr: float = 3e-4
+    anneal_lr: bool = field(default=False, metadata={"doc": "decay lr linearly from lr at the first update to "
+                                                            "lr/updates at the last, as the control algorithms' "
+                                                            "anneal_lr"})
     epochs: int = field(default=1, metadata={"doc": "passes over each batch (GRPO: several, clipped)"})
     clip: float = field(default=0.0, metadata={"doc": "ratio clip epsilon (0: the unclipped REINFORCE form)"})
     kl_coef: float = field(default=0.0, metadata={"doc": "weight of the KL to the frozen reference policy"})
@@ -265,6 +268,12 @@ def _result(run_dir: Path, meta: dict[str, Any], cfg: TextConfig) -> dict[str, A
             "samples": int(meta["update"]) * cfg.prompts * cfg.group}
 
 
+def _lr_at(cfg: TextConfig, update: int) -> float:
+    """The learning rate of update ``update`` (1-based): ``lr``, or with ``anneal_lr`` the linear
+    decay ``lr * (1 - (update - 1) / updates)``."""
+    return cfg.lr * (1.0 - (update - 1) / cfg.updates) if cfg.anneal_lr else cfg.lr
+
+
 @dataclass
 class _TextRun:
     """Everything a text run carries from one update to the next, and so everything it checkpoints."""
@@ -360,6 +369,9 @@ class _TextRun:
                 adv = advantages(rewards.reshape(cfg.prompts, cfg.group), cfg, self.baseline, values)
                 batch = sequence.SequenceBatch(s.mask, s.log_probs, ref_lp, adv)
                 model.train()
+                lr = _lr_at(cfg, update)
+                for group in self.opt.param_groups:  # set every update: a resumed run's lr is its update's
+                    group["lr"] = lr
                 for _ in range(cfg.epochs):
                     lp = token_log_probs(model, s.tokens, s.prompt_len)
                     loss, metrics = sequence.loss(lp, batch, cfg.clip, cfg.kl_coef, cfg.norm)
@@ -378,7 +390,7 @@ class _TextRun:
                 self.seconds = time.perf_counter() - start
                 row = {"update": update, "samples": update * cfg.prompts * cfg.group, "time": round(self.seconds, 3),
                        "reward/mean": float(rewards.mean()), **{k: float(v) for k, v in metrics.items()},
-                       "grad/norm": grad_norm, "eval/accuracy": self.accuracy}
+                       "grad/norm": grad_norm, "train/lr": lr, "eval/accuracy": self.accuracy}
                 if up_writer is None:
                     up_writer = csv.DictWriter(up_file, fieldnames=list(row))
                     if not resuming:
