@@ -184,3 +184,21 @@ def test_every_shipped_preset_is_a_valid_config_found_by_its_name() -> None:
         assert preset_path(algo, env_id) == Path(str(path)), path.name
         cfg = make_config(algo, env_id)  # raises on an unknown field or a bad value
         assert cfg.algo == algo and cfg.env_id == env_id
+
+
+def test_a_presets_env_kwargs_reach_the_env() -> None:
+    """Ant-v5's presets leave the contact forces out of the observation (v4's 27 values, what the
+    published Ant figures trained on): the preset's [env_kwargs] table is what gym.make gets."""
+    pytest.importorskip("mujoco")
+    from ascent.config import make_config
+    from ascent.envs import make_env
+
+    for algo in ("ppo", "trpo"):
+        cfg = make_config(algo, "Ant-v5")
+        assert cfg.env_kwargs == {"include_cfrc_ext_in_observation": False}
+        env = make_env("Ant-v5", 1, env_kwargs=cfg.env_kwargs)
+        assert env.obs_dim == 27
+        env.close()
+    default = make_env("Ant-v5", 1)
+    assert default.obs_dim == 105
+    default.close()
