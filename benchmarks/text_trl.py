@@ -30,39 +30,16 @@ import time
 from pathlib import Path
 
 import torch
-from torch import nn
 
 from ascent.text import TASKS, CharTokenizer, TextConfig, supervised_warmup, train_text
+from ascent.text.hf import HFCausalLM
 from ascent.text.tasks import accuracy
 
 HERE = Path(__file__).resolve().parent
 ITERATIONS = 2  # clipped steps per batch on both sides (TRL's num_iterations, ascent's epochs)
 
 
-class HFPolicy(nn.Module):
-    """A ``transformers`` causal LM as ascent's text loop calls a model: ``model(tokens)`` gives the
-    logits ``[B, L, V]``, with padding masked out of attention and pinned far below every token."""
-
-    def __init__(self, lm: nn.Module) -> None:
-        super().__init__()
-        self.lm = lm
-
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        logits = self.lm(input_ids=tokens, attention_mask=(tokens != CharTokenizer.PAD).long()).logits
-        return logits.index_fill(-1, torch.tensor([CharTokenizer.PAD]), -1e9)
-
-    def next_token_logits(self, tokens: torch.Tensor, cache: object) -> tuple[torch.Tensor, object]:
-        """The sampler's incremental step with the model's KV cache, as ``generate`` (and so TRL)
-        samples: the prefix once, then one new token per call. Positions count the padding, as
-        ``forward`` does, so the logits are ``forward``'s (``check_cache`` holds them to it)."""
-        mask = (tokens != CharTokenizer.PAD).long()
-        step = tokens if cache is None else tokens[:, -1:]
-        out = self.lm(input_ids=step, attention_mask=mask, cache=cache, use_cache=True)
-        logits = out.logits[:, -1].index_fill(-1, torch.tensor([CharTokenizer.PAD]), -1e9)
-        return logits, out.cache  # transformers 5 names the returned KV cache `cache`
-
-
-def check_cache(policy: HFPolicy, prompts: list[list[int]]) -> None:
+def check_cache(policy: HFCausalLM, prompts: list[list[int]]) -> None:
     """The cached sampler draws what the uncached one draws, with the same log-probs."""
     from ascent.text import sample
 
@@ -74,7 +51,7 @@ def check_cache(policy: HFPolicy, prompts: list[list[int]]) -> None:
         raise SystemExit("the KV-cached sampler disagrees with the uncached one; not measuring")
 
 
-def build(task_alphabet: str, seed: int) -> tuple[HFPolicy, object]:
+def build(task_alphabet: str, seed: int) -> tuple[HFCausalLM, object]:
     from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers
     from transformers import GPT2Config, GPT2LMHeadModel, PreTrainedTokenizerFast
 
@@ -87,10 +64,10 @@ def build(task_alphabet: str, seed: int) -> tuple[HFPolicy, object]:
     torch.manual_seed(seed)
     config = GPT2Config(vocab_size=len(vocab), n_positions=24, n_embd=64, n_layer=2, n_head=4, resid_pdrop=0.0,
                         embd_pdrop=0.0, attn_pdrop=0.0, bos_token_id=1, eos_token_id=1, pad_token_id=0)
-    return HFPolicy(GPT2LMHeadModel(config)), hf_tok
+    return HFCausalLM(GPT2LMHeadModel(config), CharTokenizer.PAD, CharTokenizer.EOS), hf_tok
 
 
-def run_ascent(policy: HFPolicy, seed: int, target: float, updates: int, out: Path
+def run_ascent(policy: HFCausalLM, seed: int, target: float, updates: int, out: Path
                ) -> tuple[float | None, float, int, float]:
     cfg = TextConfig.for_estimator("grpo", task="addition", updates=updates, seed=seed, eval_every=10,
                                    stop_at_accuracy=target, prompts=16, group=8, lr=3e-4, epochs=ITERATIONS,
@@ -102,7 +79,7 @@ def run_ascent(policy: HFPolicy, seed: int, target: float, updates: int, out: Pa
     return reached, float(result["accuracy"]), int(rows[-1]["update"]), float(result["seconds"])
 
 
-def run_trl(policy: HFPolicy, hf_tok: object, seed: int, target: float, minutes: float, out: Path,
+def run_trl(policy: HFCausalLM, hf_tok: object, seed: int, target: float, minutes: float, out: Path,
             held_out: list[str]) -> tuple[float | None, float, int, float]:
     from datasets import Dataset
     from transformers import TrainerCallback
@@ -150,7 +127,8 @@ def run_trl(policy: HFPolicy, hf_tok: object, seed: int, target: float, minutes:
     trainer = GRPOTrainer(model=str(out / "warm"), reward_funcs=reward, args=args,
                           train_dataset=Dataset.from_dict({"prompt": prompts}), processing_class=hf_tok,
                           callbacks=[Evaluate()])
-    policy = HFPolicy(trainer.model)  # the model TRL trains, scored through the same wrapper
+    # the model TRL trains, scored through the same wrapper
+    policy = HFCausalLM(trainer.model, CharTokenizer.PAD, CharTokenizer.EOS)
     state["start"] = time.perf_counter()
     trainer.train()
     return state["reached"], state["accuracy"], state["steps"], state["train_seconds"]

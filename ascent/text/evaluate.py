@@ -36,7 +36,7 @@ def evaluate_text(run_dir: str | Path, prompts: int = 200, show: int = 5, greedy
     shown = held_out[:show]
 
     def answers(m: Any) -> list[str]:
-        out = sample(m, [tok.encode(p) for p in shown], 1, task.max_new, temperature=1e-4)
+        out = sample(m, [tok.encode(p) for p in shown], 1, task.max_new, temperature=1e-4, pad=tok.PAD, eos=tok.EOS)
         return [tok.decode(row) for row in out.tokens[:, out.prompt_len:].tolist()]
 
     return {"task": task_name, "prompts": prompts,

@@ -11,11 +11,26 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from torch import nn
 
-__all__ = ["CharTokenizer", "TinyCausalLM", "Samples", "sample", "token_log_probs"]
+__all__ = ["Tokenizer", "CharTokenizer", "TinyCausalLM", "Samples", "sample", "token_log_probs"]
+
+
+class Tokenizer(Protocol):
+    """What the text loop asks of a tokenizer (``CharTokenizer``, ``ascent.text.hf.HFTokenizer``)."""
+
+    PAD: int
+    EOS: int
+
+    @property
+    def vocab_size(self) -> int: ...
+
+    def encode(self, text: str) -> list[int]: ...
+
+    def decode(self, ids: list[int]) -> str: ...
 
 
 class CharTokenizer:
@@ -103,8 +118,9 @@ def _left_pad(prompts: list[list[int]], pad: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def sample(model: TinyCausalLM, prompts: list[list[int]], group: int, max_new: int, temperature: float = 1.0,
-           generator: torch.Generator | None = None) -> Samples:
+def sample(model: nn.Module, prompts: list[list[int]], group: int, max_new: int, temperature: float = 1.0,
+           generator: torch.Generator | None = None, pad: int = CharTokenizer.PAD,
+           eos: int = CharTokenizer.EOS) -> Samples:
     """``group`` completions of up to ``max_new`` tokens for each prompt, drawn token by token from
     softmax(logits / temperature); a completion ends at its first EOS. Prompts are left-padded so
     that every completion starts at the same position. The log-probs kept are the model's own at
@@ -113,10 +129,11 @@ def sample(model: TinyCausalLM, prompts: list[list[int]], group: int, max_new: i
     A model may offer ``next_token_logits(tokens, cache) -> (logits [B, V], cache)``, called with
     the whole sequence so far and what it returned the step before (None at the first): a KV
     cache there saves recomputing the prefix for every new token. Its logits must be those of
-    ``model(tokens)[:, -1]``; without it, that is what runs."""
+    ``model(tokens)[:, -1]``; without it, that is what runs. ``pad`` and ``eos`` are the
+    tokenizer's ids (the same id for both, as GPT-2's, works too)."""
     if temperature <= 0:
         raise ValueError(f"temperature={temperature} must be positive")
-    base = _left_pad(prompts, CharTokenizer.PAD).repeat_interleave(group, 0)
+    base = _left_pad(prompts, pad).repeat_interleave(group, 0)
     tokens = base
     done = torch.zeros(base.shape[0], dtype=torch.bool)
     chosen = []  # log pi(y_t | x, y_<t) at temperature 1, from the logits each draw used
@@ -129,24 +146,33 @@ def sample(model: TinyCausalLM, prompts: list[list[int]], group: int, max_new: i
         else:
             logits = model(tokens)[:, -1].float()
         nxt = torch.multinomial(torch.softmax(logits / temperature, -1), 1, generator=generator).squeeze(1)
-        nxt = torch.where(done, torch.full_like(nxt, CharTokenizer.PAD), nxt)
+        nxt = torch.where(done, torch.full_like(nxt, pad), nxt)
         # causal attention: these are the logits a teacher-forced pass gives at this position, so
         # no second forward pass is needed for the log-probs the losses compare against
         chosen.append(torch.log_softmax(logits, -1).gather(-1, nxt[:, None]).squeeze(1))
         tokens = torch.cat([tokens, nxt[:, None]], 1)
-        done |= nxt == CharTokenizer.EOS
+        done |= nxt == eos
         if bool(done.all()):
             break
     completion = tokens[:, base.shape[1]:]
-    ended_before = torch.cumsum((completion == CharTokenizer.EOS).long(), 1) - (completion == CharTokenizer.EOS).long()
-    mask = (ended_before == 0) & (completion != CharTokenizer.PAD)
+    mask = _up_to_first(completion, eos)
     log_probs = torch.where(mask, torch.stack(chosen, 1), 0.0)
     return Samples(tokens, base.shape[1], mask, log_probs, group)
 
 
-def token_log_probs(model: TinyCausalLM, tokens: torch.Tensor, prompt_len: int) -> torch.Tensor:
-    """log pi(y_t | x, y_<t) ``[B, Lc]`` of each completion token (teacher-forced, differentiable)."""
+def _up_to_first(completion: torch.Tensor, eos: int) -> torch.Tensor:
+    """``[B, Lc]`` bool: the tokens up to and including each row's first EOS. Everything after it
+    is padding the sampler filled in (the padding id is never drawn: its logit is pinned, or it
+    is EOS itself), so this is the mask whether or not the tokenizer pads with EOS."""
+    is_eos = (completion == eos).long()
+    return (torch.cumsum(is_eos, 1) - is_eos) == 0
+
+
+def token_log_probs(model: nn.Module, tokens: torch.Tensor, prompt_len: int, eos: int = CharTokenizer.EOS
+                    ) -> torch.Tensor:
+    """log pi(y_t | x, y_<t) ``[B, Lc]`` of each completion token (teacher-forced, differentiable);
+    0 after a completion's EOS, where the sampler only padded."""
     logits = model(tokens[:, :-1])[:, prompt_len - 1:]
     targets = tokens[:, prompt_len:]
     log_probs = torch.log_softmax(logits.float(), -1).gather(-1, targets[..., None]).squeeze(-1)
-    return log_probs.masked_fill(targets == CharTokenizer.PAD, 0.0)  # the padding after an EOS: no token
+    return log_probs.masked_fill(~_up_to_first(targets, eos), 0.0)

@@ -13,8 +13,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from torch import nn
 
-from ascent.text.model import CharTokenizer, TinyCausalLM
+from ascent.text.model import Tokenizer
 
 __all__ = ["Task", "addition", "reverse", "custom", "partial_credit", "TASKS", "supervised_warmup", "accuracy"]
 
@@ -119,7 +120,7 @@ TASKS: dict[str, Callable[[], Task]] = {
 }
 
 
-def supervised_warmup(model: TinyCausalLM, tok: CharTokenizer, task: Task, steps: int, *, batch: int = 64,
+def supervised_warmup(model: nn.Module, tok: Tokenizer, task: Task, steps: int, *, batch: int = 64,
                       lr: float = 3e-3, seed: int = 0, until: float = 0.0, check_every: int = 25) -> int:
     """Cross-entropy on the task's own prompt + answer + EOS, answer tokens only, for at most
     ``steps`` steps; with ``until`` > 0, stop once the greedy exact match on 200 training prompts
@@ -149,7 +150,7 @@ def supervised_warmup(model: TinyCausalLM, tok: CharTokenizer, task: Task, steps
 
 
 @torch.no_grad()
-def accuracy(model: TinyCausalLM, tok: CharTokenizer, task: Task, prompts: list[str], greedy: bool = True,
+def accuracy(model: nn.Module, tok: Tokenizer, task: Task, prompts: list[str], greedy: bool = True,
              seed: int = 0) -> float:
     """Exact-match accuracy (``Task.correct``) of one completion per prompt: the greedy one
     (temperature -> 0), or a sample."""
@@ -157,6 +158,6 @@ def accuracy(model: TinyCausalLM, tok: CharTokenizer, task: Task, prompts: list[
 
     gen = torch.Generator().manual_seed(seed)
     out = sample(model, [tok.encode(p) for p in prompts], 1, task.max_new, temperature=1e-4 if greedy else 1.0,
-                 generator=gen)
+                 generator=gen, pad=tok.PAD, eos=tok.EOS)
     texts = [tok.decode(row) for row in out.tokens[:, out.prompt_len:].tolist()]
     return sum(task.correct(p, c) for p, c in zip(prompts, texts)) / len(prompts)

@@ -24,6 +24,7 @@ from typing import Any
 
 import tomllib
 import torch
+from torch import nn
 
 from ascent.algos import sequence
 from ascent.checkpoint import (
@@ -38,7 +39,7 @@ from ascent.errors import AscentError
 from ascent.files import atomic_write
 from ascent.logging import truncate_csv
 from ascent.returns import group_normalized_advantages, leave_one_out_advantages
-from ascent.text.model import CharTokenizer, TinyCausalLM, sample, token_log_probs
+from ascent.text.model import CharTokenizer, TinyCausalLM, Tokenizer, sample, token_log_probs
 from ascent.text.tasks import TASKS, Task, accuracy, supervised_warmup
 
 __all__ = ["TextConfig", "train_text", "resume_text", "load_text_model", "ESTIMATORS", "advantages", "is_text_run"]
@@ -82,6 +83,9 @@ class TextConfig:
     max_grad_norm: float = 1.0
     d_model: int = 64
     layers: int = 2
+    model_path: str = field(default="", metadata={"doc": "a local Hugging Face causal LM directory (save_pretrained: "
+                                                         "model and tokenizer) to train instead of the built-in "
+                                                         "transformer (d_model, layers); needs ascent[text]"})
     checkpoint_every: int = field(default=25, metadata={"doc": "updates between checkpoints (0: only at the end)"})
     torch_threads: int = field(default=0, metadata={"doc": "torch intra-op threads (0: torch's default, every core; "
                                                            "2 is ~20% faster than 1 for this model alone, 1 is right "
@@ -141,12 +145,12 @@ def advantages(rewards: torch.Tensor, cfg: TextConfig, state: dict[str, float], 
     return adv.reshape(-1)
 
 
-def _values(model: TinyCausalLM, tokens: torch.Tensor, prompt_len: int) -> torch.Tensor:
+def _values(model: Any, tokens: torch.Tensor, prompt_len: int) -> torch.Tensor:
     """V(x) ``[B]`` from the last prompt position (which sees the prompt only)."""
     return model.value_head(model.hidden(tokens[:, :prompt_len])[:, -1]).squeeze(-1)
 
 
-def train_text(cfg: TextConfig, out: str | Path, *, task: Task | None = None, init: TinyCausalLM | None = None,
+def train_text(cfg: TextConfig, out: str | Path, *, task: Task | None = None, init: nn.Module | None = None,
                progress: bool = False) -> dict[str, Any]:
     """Train by ``cfg``; ``task`` replaces the named one (a user reward), ``init`` starts from that
     model instead of a fresh warm-up (the same warm-up checkpoint for every estimator compared).
@@ -209,13 +213,12 @@ def is_text_run(run_dir: str | Path) -> bool:
         return False
 
 
-def load_text_model(run_dir: str | Path) -> tuple[TinyCausalLM, CharTokenizer, TextConfig, str]:
+def load_text_model(run_dir: str | Path) -> tuple[nn.Module, Tokenizer, TextConfig, str]:
     """(the trained model, its tokenizer, the run's config, its task's name) from a text run."""
     run_dir = Path(run_dir)
     cfg, task_name = _read_config(run_dir)
     tensors, meta = load_tensors(run_dir / "model", "text-model")
-    tok = CharTokenizer(str(meta["alphabet"]))
-    model = _new_model(cfg, tok)
+    model, tok = _new_model(cfg, str(meta["alphabet"]))
     try:
         model.load_state_dict(tensors)
     except RuntimeError as e:
@@ -258,8 +261,15 @@ def _use_threads(cfg: TextConfig) -> None:
         torch.set_num_threads(cfg.torch_threads)
 
 
-def _new_model(cfg: TextConfig, tok: CharTokenizer) -> TinyCausalLM:
-    return TinyCausalLM(tok.vocab_size, max_len=24, d_model=cfg.d_model, layers=cfg.layers)
+def _new_model(cfg: TextConfig, alphabet: str) -> tuple[nn.Module, Tokenizer]:
+    """A fresh policy and its tokenizer: the built-in transformer over the task's characters, or
+    the local Hugging Face model ``cfg.model_path`` names, as saved there."""
+    if cfg.model_path:
+        from ascent.text.hf import load_pretrained
+
+        return load_pretrained(cfg.model_path)
+    tok = CharTokenizer(alphabet)
+    return TinyCausalLM(tok.vocab_size, max_len=24, d_model=cfg.d_model, layers=cfg.layers), tok
 
 
 def _result(run_dir: Path, meta: dict[str, Any], cfg: TextConfig) -> dict[str, Any]:
@@ -280,9 +290,9 @@ class _TextRun:
 
     cfg: TextConfig
     task: Task
-    tok: CharTokenizer
-    model: TinyCausalLM
-    reference: TinyCausalLM
+    tok: Tokenizer
+    model: nn.Module
+    reference: nn.Module
     opt: torch.optim.Optimizer
     rng: random.Random  # the training prompts
     gen: torch.Generator  # the sampled completions
@@ -293,13 +303,13 @@ class _TextRun:
     seconds: float = 0.0
 
     @classmethod
-    def start(cls, cfg: TextConfig, task: Task, init: TinyCausalLM | None) -> _TextRun:
+    def start(cls, cfg: TextConfig, task: Task, init: nn.Module | None) -> _TextRun:
         torch.manual_seed(cfg.seed)
-        tok = CharTokenizer(task.alphabet)
-        if init is not None:
-            model = copy.deepcopy(init)
+        tok: Tokenizer
+        if init is not None:  # a model of the task's character ids (benchmarks/text_trl.py builds one)
+            model, tok = copy.deepcopy(init), CharTokenizer(task.alphabet)
         else:
-            model = _new_model(cfg, tok)
+            model, tok = _new_model(cfg, task.alphabet)
             supervised_warmup(model, tok, task, cfg.warmup_steps, seed=cfg.seed, until=cfg.warmup_until)
         reference = copy.deepcopy(model).requires_grad_(False)  # pi_ref: the policy RL starts from
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -311,8 +321,8 @@ class _TextRun:
     @classmethod
     def restore(cls, cfg: TextConfig, task: Task, tensors: dict[str, torch.Tensor], meta: dict[str, Any],
                 run_dir: Path) -> _TextRun:
-        tok = CharTokenizer(task.alphabet)
-        model, reference = _new_model(cfg, tok), _new_model(cfg, tok).requires_grad_(False)
+        model, tok = _new_model(cfg, task.alphabet)
+        reference = copy.deepcopy(model).requires_grad_(False)  # its weights come from the checkpoint below
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         gen = torch.Generator()
         rng = random.Random()
@@ -358,13 +368,14 @@ class _TextRun:
                 pairs = task.batch(cfg.prompts, self.rng)
                 prompts = [p for p, _ in pairs]
                 model.eval()
-                s = sample(model, [tok.encode(p) for p in prompts], cfg.group, task.max_new, cfg.temperature, self.gen)
+                s = sample(model, [tok.encode(p) for p in prompts], cfg.group, task.max_new, cfg.temperature, self.gen,
+                           pad=tok.PAD, eos=tok.EOS)
                 texts = [tok.decode(row) for row in s.tokens[:, s.prompt_len:].tolist()]
                 rewards = torch.tensor([task.reward(prompts[i // cfg.group], t) for i, t in enumerate(texts)])
                 for i, (t, r) in enumerate(zip(texts, rewards.tolist())):
                     episodes.writerow([update, prompts[i // cfg.group], t, r])
                 with torch.no_grad():
-                    ref_lp = token_log_probs(self.reference, s.tokens, s.prompt_len)
+                    ref_lp = token_log_probs(self.reference, s.tokens, s.prompt_len, tok.EOS)
                     values = _values(model, s.tokens, s.prompt_len) if cfg.estimator == "reinforce_value" else None
                 adv = advantages(rewards.reshape(cfg.prompts, cfg.group), cfg, self.baseline, values)
                 batch = sequence.SequenceBatch(s.mask, s.log_probs, ref_lp, adv)
@@ -373,7 +384,7 @@ class _TextRun:
                 for group in self.opt.param_groups:  # set every update: a resumed run's lr is its update's
                     group["lr"] = lr
                 for _ in range(cfg.epochs):
-                    lp = token_log_probs(model, s.tokens, s.prompt_len)
+                    lp = token_log_probs(model, s.tokens, s.prompt_len, tok.EOS)
                     loss, metrics = sequence.loss(lp, batch, cfg.clip, cfg.kl_coef, cfg.norm)
                     if cfg.estimator == "reinforce_value":
                         value_loss = (_values(model, s.tokens, s.prompt_len) - rewards).square().mean()
