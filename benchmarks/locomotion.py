@@ -195,7 +195,7 @@ def report(args: argparse.Namespace) -> None:
             if axes[row][col].has_data():
                 axes[row][col].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(HERE / "results" / "locomotion.png", dpi=100)
+    fig.savefig(args.figure, dpi=100)
     text = "\n".join(lines) + "\n"
     print(text)
     with open(HERE / "results" / "locomotion.md", "a") as f:  # a dated section per report: earlier runs stay on record
@@ -219,6 +219,8 @@ def main() -> None:
     b.add_argument("--runs", default=str(HERE / "runs" / "loco"))
     r = sub.add_parser("report")
     r.add_argument("--runs", default=str(HERE / "runs" / "loco"))
+    r.add_argument("--figure", type=Path, default=HERE / "results" / "locomotion.png",
+                   help="where the curves go (a report of some runs only: another file, to keep the full figure)")
     args = ap.parse_args()
     {"train": train, "sb3": sb3, "report": report}[args.cmd](args)
 

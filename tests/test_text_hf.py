@@ -76,6 +76,11 @@ def test_a_local_model_samples_what_its_teacher_forced_pass_scores_and_its_cache
     assert float(metrics["policy/kl_ref"]) == pytest.approx(0.0, abs=1e-6)
     assert float(metrics["policy/approx_kl"]) == pytest.approx(0.0, abs=1e-5)
     assert tok.decode(tok.encode("12+3") + [tok.EOS, *tok.encode("9")]) == "12+3"
+    # left padding moves neither the positions nor the answer: a prompt alone and in a batch agree
+    with torch.no_grad():
+        alone = model(torch.tensor([tok.encode("7+4=")]))[0, -1]
+        padded = model(torch.tensor([tok.encode("123+45="), [tok.PAD] * 3 + tok.encode("7+4=")]))[1, -1]
+    assert torch.allclose(alone, padded, atol=1e-5)
 
 
 def test_a_local_model_trains_resumes_and_evaluates_from_the_cli(gpt2_eos_dir, tmp_path) -> None:

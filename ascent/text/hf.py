@@ -67,23 +67,34 @@ class HFCausalLM(nn.Module):
     def _mask(self, tokens: torch.Tensor) -> torch.Tensor:
         return (tokens != self.pad).long()
 
+    @staticmethod
+    def _positions(mask: torch.Tensor) -> torch.Tensor:
+        """Positions that start at each row's first real token, as ``generate`` counts them: a
+        left-padded prompt sits where the model saw text in pre-training, whatever the batch."""
+        return (mask.cumsum(-1) - 1).clamp(min=0)
+
     def _pin_pad(self, logits: torch.Tensor) -> torch.Tensor:
         if self.pad == self.eos:
             return logits
         return logits.index_fill(-1, torch.tensor([self.pad], device=logits.device), -1e9)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        return self._pin_pad(self.lm(input_ids=tokens, attention_mask=self._mask(tokens)).logits)
+        mask = self._mask(tokens)
+        return self._pin_pad(self.lm(input_ids=tokens, attention_mask=mask, position_ids=self._positions(mask)).logits)
 
     def hidden(self, tokens: torch.Tensor) -> torch.Tensor:
-        out = self.lm(input_ids=tokens, attention_mask=self._mask(tokens), output_hidden_states=True)
+        mask = self._mask(tokens)
+        out = self.lm(input_ids=tokens, attention_mask=mask, position_ids=self._positions(mask),
+                      output_hidden_states=True)
         return out.hidden_states[-1]
 
     def next_token_logits(self, tokens: torch.Tensor, cache: object) -> tuple[torch.Tensor, object]:
         """The sampler's incremental step with the model's KV cache: the prefix once, then one
         token per call (``model(tokens)[:, -1]``'s logits; tests/test_text_hf.py holds them to it)."""
         step = tokens if cache is None else tokens[:, -1:]
-        out = self.lm(input_ids=step, attention_mask=self._mask(tokens), use_cache=True, **{self._cache_arg: cache})
+        mask = self._mask(tokens)
+        out = self.lm(input_ids=step, attention_mask=mask, position_ids=self._positions(mask)[:, -step.shape[1]:],
+                      use_cache=True, **{self._cache_arg: cache})
         return self._pin_pad(out.logits[:, -1]), getattr(out, self._cache_arg)
 
 
