@@ -91,6 +91,7 @@ def load(run_dir: str | Path) -> Agent:
             meta["obs_dim"], action, hidden=cfg.hidden_sizes, activation=cfg.activation,
             critic=getattr(cfg, "baseline", "value") != "none", log_std_init=cfg.log_std_init,
             normalize_obs=cfg.normalize_obs, image=meta.get("image"), share_encoder=cfg.share_encoder,
+            image_encoder=cfg.image_encoder,
         )
         policy.load_state_dict(tensors)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:

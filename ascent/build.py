@@ -30,6 +30,9 @@ def check_observations(cfg: Config, image: dict | None) -> None:
     if image is not None and cfg.normalize_obs:
         raise AscentError(f"{cfg.env_id} has image observations, which are scaled by 1/255; "
                           "set normalize_obs=false")
+    if cfg.image_encoder != "cnn" and image is None:
+        raise AscentError(f"image_encoder={cfg.image_encoder!r} is for image observations, and {cfg.env_id}'s are "
+                          "vectors; leave image_encoder at 'cnn'")
     if cfg.share_encoder and image is None:
         raise AscentError(f"share_encoder=true is for image observations, and {cfg.env_id}'s are vectors; "
                           "set share_encoder=false")
@@ -52,6 +55,7 @@ def build_policy(cfg: Config, obs_dim: int, action: Any, image: dict | None = No
         image=image,
         share_encoder=cfg.share_encoder,
         orthogonal_init=cfg.ortho_init,
+        image_encoder=cfg.image_encoder,
     )
 
 

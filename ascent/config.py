@@ -73,6 +73,9 @@ class Config:
         "orthogonal initialisation (gain sqrt 2; 0.01 policy and 1 value outputs); false: PyTorch's default"))
     share_encoder: bool = field(default=False, metadata=_doc(
         "image observations: one CNN for actor and critic (the value loss then shapes the policy's features)"))
+    image_encoder: str = field(default="cnn", metadata=_doc(
+        "image observations: 'cnn' (convolutions sized to the frame), or 'flatten' (the scaled frame straight "
+        "to the MLP, as gymnax-blines' MinAtar agents)"))
     scale_rewards: bool = field(default=False, metadata=_doc("divide rewards by running std of the return"))
     ent_coef: float = field(default=0.0, metadata=_doc("entropy bonus coefficient"))
     vf_coef: float = field(default=0.5, metadata=_doc("value-loss coefficient"))
@@ -114,6 +117,7 @@ class Config:
                 f"env_backend={self.env_backend!r}: use 'gymnasium' or 'torch'",
             ),
             (self.activation in ("tanh", "relu", "elu"), f"activation={self.activation!r}: use tanh, relu or elu"),
+            (self.image_encoder in ("cnn", "flatten"), f"image_encoder={self.image_encoder!r}: use 'cnn' or 'flatten'"),
             (all(h >= 1 for h in self.hidden_sizes),  # []: the heads straight on the inputs (or a CNN's features)
              f"hidden_sizes={self.hidden_sizes} must be a list of positive widths"),
             (self.ent_coef >= 0, f"ent_coef={self.ent_coef} must be >= 0"),

@@ -57,10 +57,11 @@ class ImageEncoder(nn.Module):
 
     Images of at least 36 px a side get the Nature-DQN stack (8x8/4, 4x4/2, 3x3/1, 512 units),
     as in SB3 and CleanRL; smaller ones, which that stack would shrink to nothing, get two 3x3
-    convolutions and 128 units.
+    convolutions and 128 units. ``kind="flatten"`` has no parameters: the scaled frame itself,
+    flattened, is the feature vector (for frames as small as MinAtar's 10 x 10).
     """
 
-    def __init__(self, shape: Sequence[int], layout: str = "HWC", scale: float = 255.0) -> None:
+    def __init__(self, shape: Sequence[int], layout: str = "HWC", scale: float = 255.0, kind: str = "cnn") -> None:
         super().__init__()
         self.scale = float(scale)  # 255 for pixels, 1 for binary planes
         shape = tuple(int(d) for d in shape)
@@ -68,6 +69,12 @@ class ImageEncoder(nn.Module):
             shape = (*shape, 1)
         self.layout = layout
         self.shape = shape
+        self.kind = kind
+        if kind == "flatten":
+            self.features = int(math.prod(shape))
+            return
+        if kind != "cnn":
+            raise ValueError(f"image encoder {kind!r}: use 'cnn' or 'flatten'")
         c = shape[-1] if layout == "HWC" else shape[0]
         h, w = (shape[0], shape[1]) if layout == "HWC" else (shape[1], shape[2])
         relu = nn.ReLU
@@ -87,6 +94,8 @@ class ImageEncoder(nn.Module):
         self.project = nn.Sequential(_init(nn.Linear(flat, self.features), math.sqrt(2)), relu())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.kind == "flatten":
+            return x.reshape(x.shape[0], -1) / self.scale
         x = x.reshape(x.shape[0], *self.shape)
         if self.layout == "HWC":
             x = x.permute(0, 3, 1, 2)  # NCHW in shape, NHWC in memory: channels-last already

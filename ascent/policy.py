@@ -45,8 +45,10 @@ class ActorCritic(nn.Module):
         image: dict | None = None,
         share_encoder: bool = False,
         orthogonal_init: bool = True,
+        image_encoder: str = "cnn",
     ) -> None:
         super().__init__()
+        self._image_encoder = image_encoder
         self._orthogonal = orthogonal_init
         if image is not None and normalize_obs:
             raise ValueError("normalize_obs is for vector observations; image pixels are scaled by 1/255")
@@ -68,7 +70,8 @@ class ActorCritic(nn.Module):
 
     def _encoder(self) -> ImageEncoder:
         assert self.image is not None
-        return ImageEncoder(self.image["shape"], self.image["layout"], self.image.get("scale", 255.0))
+        return ImageEncoder(self.image["shape"], self.image["layout"], self.image.get("scale", 255.0),
+                            self._image_encoder)
 
     def _net(self, hidden: Sequence[int], out_dim: int, activation: str, out_gain: float) -> nn.Sequential:
         if self.encoder is not None:

@@ -304,3 +304,29 @@ def test_share_encoder_is_refused_where_it_does_not_apply(tmp_path, algo, env_id
     with pytest.raises(AscentError, match=message):
         ascent.train(algo, env_id, steps=64, out=tmp_path / "x", progress=False, overrides={"share_encoder": True})
     assert not (tmp_path / "x").exists()
+
+
+def test_a_flattened_frame_goes_straight_to_the_mlp_and_learns(tmp_path):
+    """image_encoder='flatten': no convolutions; the actor's first layer reads the scaled frame's
+    H*W*C values; a run trains, reloads with the same encoder and evaluates; vectors refuse it."""
+    from ascent.errors import AscentError
+
+    policy = ActorCritic(8 * 8, ActionSpec("discrete", 3), hidden=(16,),
+                         image={"shape": [8, 8, 1], "layout": "HWC", "scale": 255.0}, image_encoder="flatten")
+    encoder = policy.actor[0]
+    assert isinstance(encoder, ImageEncoder) and list(encoder.parameters()) == [] and encoder.features == 64
+    obs = torch.randint(0, 256, (5, 64)).float()
+    assert torch.equal(encoder(obs), obs / 255.0)
+    run = ascent.train("ppo", "ascent/PixelCue-v0", seed=0, steps=4096, out=tmp_path / "f", progress=False,
+                       overrides={"num_envs": 8, "num_steps": 16, "minibatch_size": 64, "lr": 1e-3,
+                                  "image_encoder": "flatten"})
+    assert ascent.evaluate(run.run_dir, episodes=100, seed=3)["mean_return"] >= 0.9
+    loaded = ascent.load(run.run_dir).policy.actor[0]
+    assert isinstance(loaded, ImageEncoder) and loaded.kind == "flatten"
+    with pytest.raises(AscentError, match="image_encoder='flatten' is for image observations"):
+        ascent.train("ppo", "CartPole-v1", steps=64, out=tmp_path / "v", progress=False,
+                     overrides={"image_encoder": "flatten"})
+    with pytest.raises(AscentError, match="use 'cnn' or 'flatten'"):
+        ascent.train("ppo", "ascent/PixelCue-v0", steps=64, out=tmp_path / "w", progress=False,
+                     overrides={"image_encoder": "mlp"})
+    assert not (tmp_path / "v").exists() and not (tmp_path / "w").exists()
