@@ -220,9 +220,9 @@ def test_many_seeds_train_every_kind_of_space(tmp_path):
     assert all((d / "model.safetensors").exists() for d in result.seed_dirs)
 
 
-def test_minatar_frames_are_binary_planes_for_the_small_cnn(tmp_path):
-    """MinAtar's bool 10x10xC frames go to the CNN as images scaled by 1 (not 1/255), through the
-    shipped preset; a short run trains, checkpoints, reloads and evaluates."""
+def test_minatar_frames_are_binary_planes_for_the_policy(tmp_path):
+    """MinAtar's bool 10x10xC frames reach the policy as images scaled by 1 (not 1/255), through the
+    shipped preset (flattened into its MLP); a short run trains, checkpoints, reloads and evaluates."""
     pytest.importorskip("minatar")
     from ascent.envs import make_env
 
@@ -233,8 +233,8 @@ def test_minatar_frames_are_binary_planes_for_the_small_cnn(tmp_path):
                        overrides={"num_envs": 4, "num_steps": 256})
     agent = ascent.load(run.run_dir)
     encoder = agent.policy.actor[0]
-    assert encoder.scale == 1.0 and encoder.features == 128  # the encoder for frames under 36 px
-    assert run.config.hidden_sizes == [64] and run.config.ent_coef == 0.01  # the MinAtar preset
+    assert encoder.scale == 1.0 and encoder.kind == "flatten" and encoder.features == 400  # the preset's
+    assert run.config.hidden_sizes == [256, 256] and run.config.gamma == 0.999  # gymnax-blines' settings
     assert ascent.evaluate(run.run_dir, episodes=3, seed=5)["mean_return"] >= 0.0
     frame, _ = gym.make("MinAtar/Breakout-v1").reset(seed=0)  # one frame in the env's own (10, 10, 4) shape
     assert np.asarray(agent.act(frame)).shape == () and agent.act(np.stack([frame, frame])).shape == (2,)
