@@ -385,14 +385,20 @@ def test_sigkill_at_twenty_moments_then_resume_gives_the_uninterrupted_files(tmp
     first, end = run(_train, full)
     want = _comparable(full)
     rng = random.Random(20)
-    moments = sorted(rng.uniform(first, end) for _ in range(20))
-    interrupted = 0
-    for k, moment in enumerate(moments):
+    moments = sorted(rng.uniform(first, end) for _ in range(20))  # every phase, the last writes included
+    interrupted, k = 0, 0
+    while k < len(moments):
+        moment = moments[k]
         cut = tmp_path / f"cut{k}"
+        k += 1
         run(_train, cut, kill_at=moment)
         if not (cut / "checkpoint.safetensors").exists():
             continue  # killed before its first checkpoint (timing): nothing to resume
         interrupted += not json.loads((cut / "checkpoint.json").read_text())["counters"].get("finished")
         run(_resume, cut)
         assert _comparable(cut) == want, f"kill at {moment:.3f} s of {end:.3f} s"
-    assert interrupted >= 10  # most kills landed mid-run, not after it had finished
+        if k == len(moments) and interrupted < 10 and len(moments) < 60:
+            # a busy machine stretches each run differently from the one timed: more kills, in the
+            # first half, until ten have landed mid-run (so the test is about resuming, not timing)
+            moments.append(rng.uniform(first, (first + end) / 2))
+    assert interrupted >= 10  # ten kills landed mid-run, not after it had finished
