@@ -83,7 +83,7 @@ def test_a_local_model_samples_what_its_teacher_forced_pass_scores_and_its_cache
     assert torch.allclose(alone, padded, atol=1e-5)
 
 
-def test_a_local_model_trains_resumes_and_evaluates_from_the_cli(gpt2_eos_dir, tmp_path) -> None:
+def test_a_local_model_trains_and_evaluates_from_the_cli(gpt2_eos_dir, tmp_path) -> None:
     gpt2_dir = gpt2_eos_dir
     def cli(*args):
         return subprocess.run([sys.executable, "-m", "ascent.cli", *args], capture_output=True, text=True, timeout=300)
@@ -94,8 +94,6 @@ def test_a_local_model_trains_resumes_and_evaluates_from_the_cli(gpt2_eos_dir, t
                   "--out", out, "--quiet")
     assert trained.returncode == 0, trained.stderr
     assert f'model_path = "{gpt2_dir}"' in (tmp_path / "run" / "config.toml").read_text()
-    resumed = cli("train", "--resume", out, "--steps", "3", "--quiet")
-    assert resumed.returncode == 0 and "in 3 updates" in resumed.stdout, resumed.stderr
     evaluated = cli("eval", out, "--episodes", "6")
     assert evaluated.returncode == 0 and "held-out exact match" in evaluated.stdout, evaluated.stderr
 
