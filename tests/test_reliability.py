@@ -155,6 +155,30 @@ def test_sigterm_saves_and_resumes(tmp_path, cli_env):
     assert 0 < meta["counters"]["steps"] < 400_000
 
 
+def test_sigterm_to_the_whole_process_group_with_async_envs_saves_and_resumes(tmp_path, cli_env):
+    """kill -- -PGID (a scheduler's stop) reaches the env worker processes too: they leave it to
+    the trainer, which checkpoints and closes them, instead of dying and breaking the env mid-step."""
+    out = tmp_path / "g"
+    proc = subprocess.Popen([ascent_bin(), "train", "ppo", "CartPole-v1", "--steps", "2000000", "--quiet",
+                             "--target", "none", "--set", "env_backend=gymnasium", "--set", "vector_mode=async",
+                             "--set", "num_envs=2", "--set", "minibatch_size=64", "--out", str(out)],
+                            env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while not (out / "updates.csv").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in stderr, stderr
+    assert "checkpoint saved" in stderr and (out / "checkpoint.safetensors").exists()
+    steps = json.loads((out / "checkpoint.json").read_text())["counters"]["steps"]
+    assert 0 < steps < 2_000_000
+    resumed = subprocess.run([ascent_bin(), "train", "--resume", str(out), "--steps", str(steps + 640), "--quiet"],
+                             env=cli_env, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+
+
 def test_resume_without_copyable_env_state_starts_fresh_episodes(tmp_path, capsys):
     sets = {"env_backend": "gymnasium", "vector_mode": "async", "num_envs": 2, "num_steps": 128, "minibatch_size": 128,
             "epochs": 1}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
 import sys
 from typing import Any, Callable
 
@@ -219,8 +220,18 @@ class GymnasiumVecEnv:
             env = make_one()
             return gym.wrappers.FlattenObservation(env) if flatten else env
 
-        vector_cls = gym.vector.SyncVectorEnv if vector_mode == "sync" else gym.vector.AsyncVectorEnv
-        self.vec: Any = vector_cls([make_flat] * num_envs, autoreset_mode=AutoresetMode.SAME_STEP)
+        def make_in_worker() -> gym.Env:
+            # A SIGTERM to the whole process group (kill -- -PGID, a scheduler's stop) must reach
+            # the trainer only: it checkpoints, then closes the workers. A worker killed by it
+            # first would break the env's pipe mid-step and lose everything since the last
+            # checkpoint. A worker still ends when the trainer dies: its pipe closes.
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            return make_flat()
+
+        if vector_mode == "sync":
+            self.vec: Any = gym.vector.SyncVectorEnv([make_flat] * num_envs, autoreset_mode=AutoresetMode.SAME_STEP)
+        else:
+            self.vec = gym.vector.AsyncVectorEnv([make_in_worker] * num_envs, autoreset_mode=AutoresetMode.SAME_STEP)
         self.vector_mode = vector_mode
         self.writes_arrays = vector_mode == "sync"  # offers step_into
         # one observation's shape as the sub-envs return it (flattened where they flatten)
