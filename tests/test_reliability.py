@@ -155,6 +155,16 @@ def test_sigterm_saves_and_resumes(tmp_path, cli_env):
     assert 0 < meta["counters"]["steps"] < 400_000
 
 
+def test_async_envs_leave_the_trainers_own_sigterm_handling_alone(tmp_path):
+    """Gymnasium builds one env in the trainer to read the spaces: the workers' SIGTERM setting
+    must not stick to the trainer (a Pool that later terminates its forks would hang)."""
+    before = signal.getsignal(signal.SIGTERM)
+    ascent.train("ppo", "CartPole-v1", steps=256, out=tmp_path / "a", progress=False, curves=False,
+                 overrides={"env_backend": "gymnasium", "vector_mode": "async", "num_envs": 2, "num_steps": 64,
+                            "minibatch_size": 64, "epochs": 1})
+    assert signal.getsignal(signal.SIGTERM) == before
+
+
 def test_sigterm_to_the_whole_process_group_with_async_envs_saves_and_resumes(tmp_path, cli_env):
     """kill -- -PGID (a scheduler's stop) reaches the env worker processes too: they leave it to
     the trainer, which checkpoints and closes them, instead of dying and breaking the env mid-step."""

@@ -220,12 +220,16 @@ class GymnasiumVecEnv:
             env = make_one()
             return gym.wrappers.FlattenObservation(env) if flatten else env
 
+        trainer = os.getpid()
+
         def make_in_worker() -> gym.Env:
             # A SIGTERM to the whole process group (kill -- -PGID, a scheduler's stop) must reach
             # the trainer only: it checkpoints, then closes the workers. A worker killed by it
             # first would break the env's pipe mid-step and lose everything since the last
-            # checkpoint. A worker still ends when the trainer dies: its pipe closes.
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            # checkpoint. A worker still ends when the trainer dies: its pipe closes. Gymnasium
+            # also calls this once in the trainer itself (a probe of the spaces): not there.
+            if os.getpid() != trainer:
+                signal.signal(signal.SIGTERM, signal.SIG_IGN)
             return make_flat()
 
         if vector_mode == "sync":
