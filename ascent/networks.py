@@ -178,10 +178,9 @@ class RunningNorm(nn.Module):
     def numpy_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """NumPy views of the (mean, var, count) buffers, writing through to them (for a compiled
         update, ``ascent.kernels``), or None where they are not on the CPU."""
-        buffers = cast("dict[str, torch.Tensor]", self._buffers)
-        if buffers["mean"].device.type != "cpu":
+        if self.mean.device.type != "cpu":
             return None
-        return buffers["mean"].numpy(), buffers["var"].numpy(), buffers["count"].numpy()
+        return self.mean.numpy(), self.var.numpy(), self.count.numpy()
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         if not self.enabled:

@@ -276,28 +276,35 @@ SHORT = {"updates": 6, "warmup_steps": 20, "eval_prompts": 20, "eval_every": 1, 
          "task": "reverse", "prompts": 4, "group": 4}
 
 
+def _train_killed_in_update(cfg: TextConfig, out, update: int, monkeypatch) -> None:
+    """Train ``cfg`` into ``out`` and stop it with a KeyboardInterrupt at update ``update``'s
+    held-out evaluation (after its samples are written, before its row and checkpoint)."""
+    import ascent.text.train as text_train
+
+    real, calls = text_train.accuracy, []
+
+    def killed(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == update + 1:  # the starting accuracy, then one per update
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(text_train, "accuracy", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_text(cfg, out)
+    monkeypatch.setattr(text_train, "accuracy", real)
+
+
 def test_a_text_run_killed_mid_update_resumes_to_the_same_files(tmp_path, monkeypatch) -> None:
     """Killed in the middle of update 5 (its samples already in episodes.csv), the run resumes from
     its update-4 checkpoint and ends with every file as the uninterrupted run has it."""
     from safetensors.torch import load_file
 
-    import ascent.text.train as text_train
     from ascent.text import resume_text
 
     cfg = TextConfig.for_estimator("grpo", **SHORT)
     whole = train_text(cfg, tmp_path / "whole")
-    real, calls = text_train.accuracy, []
-
-    def killed_at_the_fifth_evaluation(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 6:  # the starting accuracy, then one per update: update 5
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(text_train, "accuracy", killed_at_the_fifth_evaluation)
-    with pytest.raises(KeyboardInterrupt):
-        train_text(cfg, tmp_path / "cut")
-    monkeypatch.setattr(text_train, "accuracy", real)
+    _train_killed_in_update(cfg, tmp_path / "cut", 5, monkeypatch)
     assert len(_rows(tmp_path / "cut" / "episodes.csv")) == 1 + 5 * 16  # update 5's samples were written
     resumed = resume_text(tmp_path / "cut")
     assert resumed["updates"] == 6 and resumed["accuracy"] == whole["accuracy"]
@@ -414,7 +421,6 @@ def test_torch_threads_applies_to_a_text_run(tmp_path) -> None:
 def test_anneal_lr_decays_linearly_and_a_resumed_run_keeps_the_schedule(tmp_path, monkeypatch) -> None:
     """``anneal_lr``: update k of U trains at lr * (1 - (k - 1) / U), recorded in updates.csv, and a
     run killed in update 3 resumes from its update-2 checkpoint on the same schedule, to the same files."""
-    import ascent.text.train as text_train
     from ascent.text import resume_text
 
     cfg = TextConfig.for_estimator("rloo", **{**SHORT, "updates": 4, "lr": 1e-3, "anneal_lr": True})
@@ -424,17 +430,6 @@ def test_anneal_lr_decays_linearly_and_a_resumed_run_keeps_the_schedule(tmp_path
     flat = train_text(TextConfig.for_estimator("rloo", **{**SHORT, "updates": 4, "lr": 1e-3}), tmp_path / "flat")
     assert {float(r["train/lr"]) for r in csv.DictReader(open(flat["run_dir"] / "updates.csv"))} == {1e-3}
 
-    real, calls = text_train.accuracy, []
-
-    def killed_at_the_fourth_evaluation(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 4:  # the starting accuracy, then one per update: update 3
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(text_train, "accuracy", killed_at_the_fourth_evaluation)
-    with pytest.raises(KeyboardInterrupt):
-        train_text(cfg, tmp_path / "cut")
-    monkeypatch.setattr(text_train, "accuracy", real)
+    _train_killed_in_update(cfg, tmp_path / "cut", 3, monkeypatch)
     resume_text(tmp_path / "cut")
     assert _rows(whole / "updates.csv", "time") == _rows(tmp_path / "cut" / "updates.csv", "time")
