@@ -25,7 +25,7 @@ from typing import Any
 import torch
 
 from ascent.algos import sequence
-from ascent.text.model import CharTokenizer, TinyCausalLM, sample, token_log_probs
+from ascent.text.model import CharTokenizer, TinyCausalLM, sample_texts, token_log_probs
 from ascent.text.tasks import Task
 from ascent.text.train import TextConfig, _values, advantages
 
@@ -38,8 +38,7 @@ def _batch(model: TinyCausalLM, tok: CharTokenizer, task: Task, prompts: int, gr
            gen: torch.Generator) -> tuple[Any, torch.Tensor, list[str]]:
     pairs = task.batch(prompts, rng)
     texts_prompts = [p for p, _ in pairs]
-    s = sample(model, [tok.encode(p) for p in texts_prompts], group, task.max_new, 1.0, gen)
-    texts = [tok.decode(row) for row in s.tokens[:, s.prompt_len:].tolist()]
+    s, texts = sample_texts(model, tok, texts_prompts, group, task.max_new, 1.0, gen)
     rewards = torch.tensor([task.reward(texts_prompts[i // group], t) for i, t in enumerate(texts)])
     return s, rewards.reshape(prompts, group), texts_prompts
 

@@ -10,7 +10,7 @@ from typing import Any
 
 from ascent.checkpoint import load_tensors
 from ascent.errors import AscentError
-from ascent.text.model import sample
+from ascent.text.model import sample_texts
 from ascent.text.tasks import TASKS, accuracy
 from ascent.text.train import load_text_model
 
@@ -36,8 +36,7 @@ def evaluate_text(run_dir: str | Path, prompts: int = 200, show: int = 5, greedy
     shown = held_out[:show]
 
     def answers(m: Any) -> list[str]:
-        out = sample(m, [tok.encode(p) for p in shown], 1, task.max_new, temperature=1e-4, pad=tok.PAD, eos=tok.EOS)
-        return [tok.decode(row) for row in out.tokens[:, out.prompt_len:].tolist()]
+        return sample_texts(m, tok, shown, 1, task.max_new, temperature=1e-4)[1]
 
     return {"task": task_name, "prompts": prompts,
             "accuracy": accuracy(model, tok, task, held_out, greedy=greedy, seed=seed),

@@ -16,7 +16,7 @@ from typing import Protocol
 import torch
 from torch import nn
 
-__all__ = ["Tokenizer", "CharTokenizer", "TinyCausalLM", "Samples", "sample", "token_log_probs"]
+__all__ = ["Tokenizer", "CharTokenizer", "TinyCausalLM", "Samples", "sample", "sample_texts", "token_log_probs"]
 
 
 class Tokenizer(Protocol):
@@ -158,6 +158,15 @@ def sample(model: nn.Module, prompts: list[list[int]], group: int, max_new: int,
     mask = _up_to_first(completion, eos)
     log_probs = torch.where(mask, torch.stack(chosen, 1), 0.0)
     return Samples(tokens, base.shape[1], mask, log_probs, group)
+
+
+def sample_texts(model: nn.Module, tok: Tokenizer, prompts: list[str], group: int, max_new: int,
+                 temperature: float = 1.0, generator: torch.Generator | None = None) -> tuple[Samples, list[str]]:
+    """``sample`` on text: the prompts encoded by ``tok``, the completions drawn with its padding
+    and EOS ids, and decoded (prompt-major, ``group`` per prompt)."""
+    s = sample(model, [tok.encode(p) for p in prompts], group, max_new, temperature, generator, pad=tok.PAD,
+               eos=tok.EOS)
+    return s, [tok.decode(row) for row in s.tokens[:, s.prompt_len:].tolist()]
 
 
 def _up_to_first(completion: torch.Tensor, eos: int) -> torch.Tensor:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from ascent.text.model import Tokenizer
+from ascent.text.model import Tokenizer, sample_texts
 
 __all__ = ["Task", "addition", "reverse", "custom", "partial_credit", "TASKS", "supervised_warmup", "accuracy"]
 
@@ -154,10 +154,6 @@ def accuracy(model: nn.Module, tok: Tokenizer, task: Task, prompts: list[str], g
              seed: int = 0) -> float:
     """Exact-match accuracy (``Task.correct``) of one completion per prompt: the greedy one
     (temperature -> 0), or a sample."""
-    from ascent.text.model import sample
-
     gen = torch.Generator().manual_seed(seed)
-    out = sample(model, [tok.encode(p) for p in prompts], 1, task.max_new, temperature=1e-4 if greedy else 1.0,
-                 generator=gen, pad=tok.PAD, eos=tok.EOS)
-    texts = [tok.decode(row) for row in out.tokens[:, out.prompt_len:].tolist()]
+    _, texts = sample_texts(model, tok, prompts, 1, task.max_new, 1e-4 if greedy else 1.0, gen)
     return sum(task.correct(p, c) for p, c in zip(prompts, texts)) / len(prompts)

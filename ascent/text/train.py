@@ -39,7 +39,7 @@ from ascent.errors import AscentError
 from ascent.files import atomic_write
 from ascent.logging import truncate_csv
 from ascent.returns import group_normalized_advantages, leave_one_out_advantages
-from ascent.text.model import CharTokenizer, TinyCausalLM, Tokenizer, sample, token_log_probs
+from ascent.text.model import CharTokenizer, TinyCausalLM, Tokenizer, sample_texts, token_log_probs
 from ascent.text.tasks import TASKS, Task, accuracy, supervised_warmup
 
 __all__ = ["TextConfig", "train_text", "resume_text", "load_text_model", "ESTIMATORS", "advantages", "is_text_run"]
@@ -368,9 +368,7 @@ class _TextRun:
                 pairs = task.batch(cfg.prompts, self.rng)
                 prompts = [p for p, _ in pairs]
                 model.eval()
-                s = sample(model, [tok.encode(p) for p in prompts], cfg.group, task.max_new, cfg.temperature, self.gen,
-                           pad=tok.PAD, eos=tok.EOS)
-                texts = [tok.decode(row) for row in s.tokens[:, s.prompt_len:].tolist()]
+                s, texts = sample_texts(model, tok, prompts, cfg.group, task.max_new, cfg.temperature, self.gen)
                 rewards = torch.tensor([task.reward(prompts[i // cfg.group], t) for i, t in enumerate(texts)])
                 for i, (t, r) in enumerate(zip(texts, rewards.tolist())):
                     episodes.writerow([update, prompts[i // cfg.group], t, r])
