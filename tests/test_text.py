@@ -138,6 +138,24 @@ def test_samples_stop_at_their_end_of_sequence_and_mask_after_it() -> None:
         tok.encode("abc")
 
 
+def test_the_samplers_entropy_is_the_policys_own_at_each_drawn_position() -> None:
+    """Against a teacher-forced pass over the finished samples: -sum p log p of softmax(logits)
+    at temperature 1 (whatever temperature drew them), 0 after each EOS."""
+    torch.manual_seed(0)
+    tok = CharTokenizer("ab")
+    model = TinyCausalLM(tok.vocab_size, max_len=12, d_model=16, layers=1)
+    s = sample(model, [tok.encode("ab"), tok.encode("b")], 4, 6, temperature=1.7,
+               generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        logits = model(s.tokens[:, :-1])[:, s.prompt_len - 1:]
+    for b in range(s.tokens.shape[0]):
+        for t in range(s.mask.shape[1]):
+            p = [math.exp(x) for x in torch.log_softmax(logits[b, t].double(), -1).tolist()]
+            expected = -sum(q * math.log(q) for q in p if q > 0) if bool(s.mask[b, t]) else 0.0
+            assert float(s.entropy[b, t]) == pytest.approx(expected, abs=1e-5)
+    assert float(s.entropy[s.mask].min()) > 0
+
+
 class _CachingLM(TinyCausalLM):
     """A model with the sampler's incremental step: its "cache" is the prefix seen so far, so the
     test can check what the sampler hands back to it each call."""
@@ -217,7 +235,8 @@ def test_grpo_improves_a_warmed_up_model_on_addition(tmp_path) -> None:
         assert sum(1 for _ in csv.DictReader(f)) == 60 * 8 * 8
     with open(tmp_path / "g" / "updates.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 60 and {"policy/kl_ref", "policy/clip_fraction", "eval/accuracy"} <= set(rows[0])
+    assert len(rows) == 60 and {"policy/kl_ref", "policy/clip_fraction", "policy/entropy", "eval/accuracy"} <= set(rows[0])
+    assert 0 < float(rows[0]["policy/entropy"]) < math.log(CharTokenizer(TASKS["addition"]().alphabet).vocab_size)
     with pytest.raises(AscentError, match="not empty"):
         train_text(cfg, tmp_path / "g")
 

@@ -110,6 +110,7 @@ class Samples:
     mask: torch.Tensor  # [B, Lc] bool: the completion's tokens up to and including its EOS
     log_probs: torch.Tensor  # [B, Lc] log pi of each completion token at sampling time (0 where masked)
     group: int  # G
+    entropy: torch.Tensor  # [B, Lc] H(pi(. | x, y_<t)) at temperature 1 where each token was drawn (0 where masked)
 
 
 def _left_pad(prompts: list[list[int]], pad: int) -> torch.Tensor:
@@ -137,6 +138,7 @@ def sample(model: nn.Module, prompts: list[list[int]], group: int, max_new: int,
     tokens = base
     done = torch.zeros(base.shape[0], dtype=torch.bool)
     chosen = []  # log pi(y_t | x, y_<t) at temperature 1, from the logits each draw used
+    entropies = []  # the exact entropy of that distribution: the logits are at hand, so no estimate is needed
     incremental = getattr(model, "next_token_logits", None)
     cache = None
     for _ in range(max_new):
@@ -149,7 +151,9 @@ def sample(model: nn.Module, prompts: list[list[int]], group: int, max_new: int,
         nxt = torch.where(done, torch.full_like(nxt, pad), nxt)
         # causal attention: these are the logits a teacher-forced pass gives at this position, so
         # no second forward pass is needed for the log-probs the losses compare against
-        chosen.append(torch.log_softmax(logits, -1).gather(-1, nxt[:, None]).squeeze(1))
+        log_pi = torch.log_softmax(logits, -1)
+        chosen.append(log_pi.gather(-1, nxt[:, None]).squeeze(1))
+        entropies.append(torch.special.entr(log_pi.exp()).sum(-1))
         tokens = torch.cat([tokens, nxt[:, None]], 1)
         done |= nxt == eos
         if bool(done.all()):
@@ -157,7 +161,8 @@ def sample(model: nn.Module, prompts: list[list[int]], group: int, max_new: int,
     completion = tokens[:, base.shape[1]:]
     mask = _up_to_first(completion, eos)
     log_probs = torch.where(mask, torch.stack(chosen, 1), 0.0)
-    return Samples(tokens, base.shape[1], mask, log_probs, group)
+    entropy = torch.where(mask, torch.stack(entropies, 1), 0.0)
+    return Samples(tokens, base.shape[1], mask, log_probs, group, entropy)
 
 
 def sample_texts(model: nn.Module, tok: Tokenizer, prompts: list[str], group: int, max_new: int,

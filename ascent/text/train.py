@@ -4,7 +4,7 @@ It is the control loop with sequences for episodes: ``collect`` is ``model.sampl
 is the task's reward, ``estimate`` is the estimator's baseline (``ascent.returns``), ``update`` is
 ``ascent.algos.sequence.loss`` by autograd. A run directory holds ``config.toml``,
 ``episodes.csv`` (one row per sampled completion: its prompt, text and reward), ``updates.csv``
-(losses, KL to the reference, clip fraction, held-out accuracy), ``model.safetensors``,
+(losses, KL to the reference, the policy's per-token entropy, clip fraction, held-out accuracy), ``model.safetensors``,
 ``curves.png`` and ``checkpoint.safetensors``, from which ``resume_text`` continues the run
 exactly (every file as the uninterrupted run writes it, but for the time column).
 """
@@ -399,6 +399,7 @@ class _TextRun:
                 self.seconds = time.perf_counter() - start
                 row = {"update": update, "samples": update * cfg.prompts * cfg.group, "time": round(self.seconds, 3),
                        "reward/mean": float(rewards.mean()), **{k: float(v) for k, v in metrics.items()},
+                       "policy/entropy": float(sequence.reduce_tokens(s.entropy, s.mask, "token")),
                        "grad/norm": grad_norm, "train/lr": lr, "eval/accuracy": self.accuracy}
                 if up_writer is None:
                     up_writer = csv.DictWriter(up_file, fieldnames=list(row))
