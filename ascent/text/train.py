@@ -115,10 +115,15 @@ class TextConfig:
     @classmethod
     def for_estimator(cls, estimator: str, **overrides: Any) -> TextConfig:
         """The estimator's usual settings: GRPO with 2 clipped epochs, KL 0.04 and per-sequence
-        means (as DeepSeekMath); the others one unclipped pass with REINFORCE's token sum."""
+        means (as DeepSeekMath); RLOO one unclipped pass with REINFORCE's token sum and the same KL
+        penalty to the reference (Ahmadian et al. and TRL's RLOOTrainer penalise the KL too:
+        without it the policy's entropy collapsed on the prompts it still failed, and one seed of
+        three stalled at 92% on addition); the REINFORCE baselines one unclipped pass, no KL."""
         preset: dict[str, Any] = {"estimator": estimator}
         if estimator == "grpo":
             preset.update(epochs=2, clip=0.2, kl_coef=0.04, norm="sequence")
+        elif estimator == "rloo":
+            preset.update(kl_coef=0.04)
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(overrides) - known)
         if unknown:
