@@ -336,7 +336,17 @@ def _diagnose(args: argparse.Namespace) -> int:
         if name not in TASKS:
             raise AscentError(f"unknown text task {name!r}; use one of {', '.join(TASKS)}")
         out = Path(args.out or f"runs/diagnose-text-{name}-s{args.seed}")
-        sets = {k: int(v) for k, v in _parse_sets(args.set).items() if k == "warmup_steps"}
+        sets: dict[str, Any] = _parse_sets(args.set)
+        unknown = sorted(set(sets) - {"warmup_steps", "model_path"})
+        if unknown:
+            raise AscentError(f"diagnose text:{name} takes --set warmup_steps=N and --set model_path=DIR, "
+                              f"not {', '.join(unknown)}")
+        if "warmup_steps" in sets:
+            if not str(sets["warmup_steps"]).isdigit():
+                raise AscentError(f"--set warmup_steps={sets['warmup_steps']}: give a whole number of steps")
+            sets["warmup_steps"] = int(sets["warmup_steps"])
+        if "model_path" in sets:
+            sets["model_path"] = str(sets["model_path"])
         print(format_rows(diagnose_task(TASKS[name](), out, batches=args.batches, seed=args.seed, **sets)))
     elif len(args.target) == 1:
         run_dir = Path(args.target[0])

@@ -125,3 +125,20 @@ def test_a_model_path_that_is_not_a_model_is_one_clear_error(tmp_path) -> None:
                           f"model_path={tmp_path / 'empty'}", "--out", str(tmp_path / "c")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "cannot load" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_diagnose_takes_a_local_model_and_refuses_a_field_it_would_ignore(gpt2_eos_dir, tmp_path) -> None:
+    """``ascent diagnose text:TASK --set model_path=DIR``: every estimator's statistics at the local
+    model (the reference's EOS is the tokenizer's, not the built-in one's), and a --set field that
+    diagnose does not use is one line, not silently dropped."""
+    from ascent.text import TASKS
+    from ascent.text.diagnose import DIAGNOSED, diagnose_task
+
+    out = tmp_path / "d"  # partial credit: an untrained model's samples earn something, so no gradient is all zeros
+    rows = diagnose_task(TASKS["addition-partial"](), out, warmup_steps=20, batches=2, prompts=2, group=4, model_path=str(gpt2_eos_dir))
+    assert [r["estimator"] for r in rows] == list(DIAGNOSED)
+    assert all(r["variance"] > 0 and -1 <= r["cosine"] <= 1 for r in rows)
+    assert (out / "diagnostics.csv").exists() and (out / "diagnostics.png").exists()
+    bad = subprocess.run([sys.executable, "-m", "ascent.cli", "diagnose", "text:addition", "--set", "lr=0.1",
+                          "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "model_path" in bad.stderr and "lr" in bad.stderr and "Traceback" not in bad.stderr

@@ -12,7 +12,10 @@ unbiased, over ``reference_batches`` batches), this reports per estimator:
   normalisation reweights prompts, so its expectation is not the gradient of E[R]).
 
 Every estimate is the gradient of ``ascent.algos.sequence.loss`` with the estimator's advantages,
-at ratio 1 and no KL (its first step), so the comparison is of the baselines alone.
+at ratio 1 and no KL (its first step), so the comparison is of the baselines alone. The policy is
+the built-in transformer, or a local Hugging Face causal LM (``model_path``, as for training);
+the estimates are kept as float64 vectors, at most ``reference_batches`` of them at once (3 x
+``batches`` from ``diagnose_task``), so that many times 8 bytes per parameter must fit in memory.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from typing import Any
 import torch
 
 from ascent.algos import sequence
-from ascent.text.model import CharTokenizer, TinyCausalLM, sample_texts, token_log_probs
+from ascent.text.model import CharTokenizer, TinyCausalLM, Tokenizer, sample_texts, token_log_probs
 from ascent.text.tasks import Task
 from ascent.text.train import TextConfig, _values, advantages
 
@@ -34,7 +37,7 @@ __all__ = ["gradient_statistics", "diagnose_task", "format_rows", "DIAGNOSED"]
 DIAGNOSED = ("reinforce", "reinforce_ma", "reinforce_value", "rloo", "grpo")
 
 
-def _batch(model: TinyCausalLM, tok: CharTokenizer, task: Task, prompts: int, group: int, rng: random.Random,
+def _batch(model: torch.nn.Module, tok: Tokenizer, task: Task, prompts: int, group: int, rng: random.Random,
            gen: torch.Generator) -> tuple[Any, torch.Tensor, list[str]]:
     pairs = task.batch(prompts, rng)
     texts_prompts = [p for p, _ in pairs]
@@ -43,16 +46,16 @@ def _batch(model: TinyCausalLM, tok: CharTokenizer, task: Task, prompts: int, gr
     return s, rewards.reshape(prompts, group), texts_prompts
 
 
-def _gradient(model: TinyCausalLM, s: Any, adv: torch.Tensor, norm: str) -> torch.Tensor:
+def _gradient(model: torch.nn.Module, s: Any, adv: torch.Tensor, norm: str, eos: int) -> torch.Tensor:
     params = [p for n, p in model.named_parameters() if not n.startswith("value_head")]
-    lp = token_log_probs(model, s.tokens, s.prompt_len)
+    lp = token_log_probs(model, s.tokens, s.prompt_len, eos)
     batch = sequence.SequenceBatch(s.mask, lp.detach(), lp.detach(), adv)
     loss, _ = sequence.loss(lp, batch, clip=0.0, kl_coef=0.0, norm=norm)
     grads = torch.autograd.grad(-loss, params)  # ascent direction: the gradient of J
     return torch.cat([g.reshape(-1) for g in grads]).double()
 
 
-def _fit_value_head(model: TinyCausalLM, tok: CharTokenizer, task: Task, prompts: int, group: int, steps: int,
+def _fit_value_head(model: Any, tok: Tokenizer, task: Task, prompts: int, group: int, steps: int,
                     rng: random.Random, gen: torch.Generator) -> None:
     """V(x) regressed on the rewards of fresh samples, the transformer frozen (only the head moves)."""
     opt = torch.optim.Adam(model.value_head.parameters(), lr=1e-2)
@@ -66,18 +69,19 @@ def _fit_value_head(model: TinyCausalLM, tok: CharTokenizer, task: Task, prompts
         opt.step()
 
 
-def gradient_statistics(model: TinyCausalLM, task: Task, *, estimators: tuple[str, ...] = DIAGNOSED, batches: int = 20,
-                        prompts: int = 8, group: int = 8, reference_batches: int = 60, seed: int = 0
-                        ) -> list[dict[str, Any]]:
+def gradient_statistics(model: torch.nn.Module, task: Task, *, estimators: tuple[str, ...] = DIAGNOSED,
+                        batches: int = 20, prompts: int = 8, group: int = 8, reference_batches: int = 60, seed: int = 0,
+                        tok: Tokenizer | None = None) -> list[dict[str, Any]]:
     """One row per estimator: {"estimator", "variance", "snr", "cosine", "bias_cosine", "batches",
-    "samples_per_batch"}, all at ``model``'s parameters (left unchanged)."""
+    "samples_per_batch"}, all at ``model``'s parameters (left unchanged); ``tok`` is the model's
+    tokenizer (default: the built-in one over the task's characters)."""
     model = copy.deepcopy(model)
-    tok = CharTokenizer(task.alphabet)
+    tok = tok or CharTokenizer(task.alphabet)
     rng, gen = random.Random(seed), torch.Generator().manual_seed(seed)
     if "reinforce_value" in estimators:
         _fit_value_head(model, tok, task, prompts, group, max(10, 5 * batches), rng, gen)
     ref_cfg = TextConfig(estimator="rloo", group=max(group, 2))
-    reference = torch.stack([_gradient(model, s, advantages(r, ref_cfg, {}, None), "sum")
+    reference = torch.stack([_gradient(model, s, advantages(r, ref_cfg, {}, None), "sum", tok.EOS)
                              for s, r, _ in (_batch(model, tok, task, prompts, max(group, 2), rng, gen)
                                              for _ in range(reference_batches))]).mean(0)
     rows = []
@@ -92,7 +96,7 @@ def gradient_statistics(model: TinyCausalLM, task: Task, *, estimators: tuple[st
             adv = advantages(rewards, cfg, state, values)
             if name == "reinforce_ma" and k < 10:
                 continue
-            grads.append(_gradient(model, s, adv, cfg.norm))
+            grads.append(_gradient(model, s, adv, cfg.norm, tok.EOS))
         g = torch.stack(grads)
         mean = g.mean(0)
         variance = float((g - mean).square().sum(1).mean())
@@ -105,8 +109,9 @@ def gradient_statistics(model: TinyCausalLM, task: Task, *, estimators: tuple[st
 
 
 def diagnose_task(task: Task, out: str | Path, *, warmup_steps: int = 600, batches: int = 20, prompts: int = 8,
-                  group: int = 8, seed: int = 0) -> list[dict[str, Any]]:
-    """``gradient_statistics`` at a model warmed up on ``task``, written to OUT/diagnostics.csv and
+                  group: int = 8, seed: int = 0, model_path: str = "") -> list[dict[str, Any]]:
+    """``gradient_statistics`` at a model warmed up on ``task`` (the built-in transformer, or the
+    local Hugging Face model ``model_path``), written to OUT/diagnostics.csv and
     OUT/diagnostics.png (SNR and cosine to the reference gradient per estimator)."""
     import csv
 
@@ -114,13 +119,20 @@ def diagnose_task(task: Task, out: str | Path, *, warmup_steps: int = 600, batch
     from ascent.text.tasks import accuracy, supervised_warmup
 
     torch.manual_seed(seed)
-    tok = CharTokenizer(task.alphabet)
-    model = TinyCausalLM(tok.vocab_size, max_len=24)
+    model: torch.nn.Module
+    tok: Tokenizer
+    if model_path:
+        from ascent.text.hf import load_pretrained
+
+        model, tok = load_pretrained(model_path)
+    else:
+        tok = CharTokenizer(task.alphabet)
+        model = TinyCausalLM(tok.vocab_size, max_len=24)
     supervised_warmup(model, tok, task, warmup_steps, seed=seed)
     held = [p for p, _ in task.batch(200, random.Random(10_000 + seed), held_out=True)]
     success = accuracy(model, tok, task, held, greedy=False)
     rows = gradient_statistics(model, task, batches=batches, prompts=prompts, group=group, seed=seed,
-                               reference_batches=max(3 * batches, 10))
+                               reference_batches=max(3 * batches, 10), tok=tok)
     for row in rows:
         row["success_rate"] = success
     out = Path(out)
