@@ -9,6 +9,7 @@ A ``.json`` copy of the metadata is written beside it for people to read; loadin
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
 import random
@@ -280,6 +281,7 @@ def restore(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, Any], co
         raise AscentError(f"checkpoint in {run_dir} does not fit this config ({str(e).splitlines()[0]})") from None
     truncate_csv(run_dir / "episodes.csv", meta["rows"]["episodes"])
     truncate_csv(run_dir / "updates.csv", meta["rows"]["updates"])
+    _drop_evaluations_after(run_dir / "evaluations.csv", counters.steps)
     _set_rng_state(tensors, meta["rng"])
     env_state = meta.get("env")
     done_at = f"update {counters.updates}, step {counters.steps:,}"
@@ -293,3 +295,16 @@ def restore(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, Any], co
     return counters, (f"resumed {run_dir} at {done_at}; this env's state cannot be copied, "
                       "so collection starts fresh episodes (the episode in progress at the checkpoint is dropped)"
                       ), meta.get("gradient")
+
+
+def _drop_evaluations_after(path: Path, steps: int) -> None:
+    """Keep the evaluations made up to the checkpoint's step (``eval_every``): the resumed run
+    makes the later ones again, as the uninterrupted run did."""
+    from ascent.logging import truncate_csv
+
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    kept = sum(1 for row in rows[1:] if len(row) == len(rows[0]) and int(row[0]) <= steps)
+    truncate_csv(path, kept)

@@ -93,6 +93,11 @@ class Config:
     diagnose_every: int = field(default=0, metadata=_doc("gradient diagnostics every N updates (0: off)"))
     diagnose_batches: int = field(default=10, metadata=_doc("batches per diagnosis"))
     diagnose_episodes: int = field(default=8, metadata=_doc("complete episodes per diagnosis batch"))
+    eval_every: int = field(default=0, metadata=_doc("evaluate the policy every N env steps on a fresh env, into "
+                                                     "evaluations.csv; not counted as training time (0: off)"))
+    eval_episodes: int = field(default=10, metadata=_doc("episodes per evaluation (eval_every)"))
+    eval_deterministic: bool = field(default=True, metadata=_doc("evaluate with the policy's mode (false: sampled "
+                                                                 "actions)"))
     torch_threads: int = field(default=1, metadata=_doc("torch intra-op threads; 1 is fastest for small nets"))
     device: str = field(default="cpu", metadata=_doc("'cpu', 'cuda' or 'auto'"))
 
@@ -130,6 +135,8 @@ class Config:
             (self.diagnose_every >= 0, f"diagnose_every={self.diagnose_every} must be >= 0"),
             (self.diagnose_batches >= 2, f"diagnose_batches={self.diagnose_batches} must be >= 2"),
             (self.diagnose_episodes >= 1, f"diagnose_episodes={self.diagnose_episodes} must be >= 1"),
+            (self.eval_every >= 0, f"eval_every={self.eval_every} must be >= 0 (0 turns it off)"),
+            (self.eval_episodes >= 1, f"eval_episodes={self.eval_episodes} must be >= 1"),
             (self.torch_threads >= 1, f"torch_threads={self.torch_threads} must be at least 1"),
             (self.device in ("cpu", "cuda", "auto") or self.device.startswith("cuda:"),
              f"device={self.device!r}: use cpu, cuda or auto"),

@@ -49,6 +49,7 @@ class UpdateEvent:
     mean_return: float | None  # mean of the last (up to) 100 episode returns (None before any)
     metrics: dict[str, float]  # the update's row of updates.csv: losses, entropy, KL, ...
     run_dir: Path
+    evaluation: float | None = None  # the mean return of the evaluation made after this update (eval_every), else None
 
 
 @dataclass
@@ -224,6 +225,9 @@ def train(
     torch.set_num_threads(cfg.torch_threads)
     module = ALGORITHMS[cfg.algo]
     # With Ray the envs live in the workers; the learner keeps one env for its spaces only.
+    if factory is not None and cfg.eval_every:
+        raise AscentError("eval_every makes its own env from the env id; register the factory's env "
+                          "(gymnasium.register) and pass its id, or evaluate from on_update")
     if factory is not None and cfg.backend == "ray":
         raise AscentError("an env factory runs in this process only; register the env (gymnasium.register) "
                           "and pass its id to train on Ray")
@@ -415,6 +419,7 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
         counters.finished = ""
         with _StopFlag() as stop:
             while True:
+                steps_before = counters.steps
                 metrics = _iteration(cfg, module, policy, optimizers, collector, gradient, counters, recorder, start)
                 on_start()  # one update done: from here on the run directory holds a run
                 if not all(math.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
@@ -425,10 +430,14 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
                     )
                 if cfg.diagnose_every and counters.updates % cfg.diagnose_every == 0:
                     start += _diagnose(cfg, policy, run_dir, counters)  # diagnosis is not training time
+                evaluation = None
+                if cfg.eval_every and counters.steps // cfg.eval_every > steps_before // cfg.eval_every:
+                    evaluation, seconds = _evaluate_now(cfg, policy, dev, run_dir, counters)
+                    start += seconds  # nor is evaluation
                 stop_reason = _stop_reason(cfg, counters, recorder.avg100, target, stop_at_steps, stop.signal)
                 if on_update is not None and on_update(UpdateEvent(
                         counters.updates, counters.steps, counters.episodes, counters.train_seconds, recorder.avg100,
-                        recorder.recent_mean(), metrics, run_dir)) is False and not stop_reason:
+                        recorder.recent_mean(), metrics, run_dir, evaluation)) is False and not stop_reason:
                     stop_reason = "stopped by on_update"
                 if stop_reason.startswith("reached") and cfg.target_return is None:
                     stop_reason += (f" ({cfg.env_id}'s registered reward threshold; --target none, or "
@@ -489,6 +498,29 @@ def _stop_reason(cfg: Config, counters: Counters, avg100: float | None, target: 
     if signum is not None:
         return f"stopped by {signal.Signals(signum).name}"
     return ""
+
+
+EVALUATION_COLUMNS = ["step", "update", "time", "mean_return", "std_return", "episodes"]
+
+
+def _evaluate_now(cfg: Config, policy: ActorCritic, dev: torch.device, run_dir: Path, counters: Counters
+                  ) -> tuple[float, float]:
+    """``eval_every``: ``eval_episodes`` episodes of the current policy on a fresh env (the seeds
+    ``ascent eval`` uses), a row of evaluations.csv; returns (mean return, seconds it took). The
+    training RNG is set aside, so a run evaluates without changing what it trains."""
+    from ascent.evaluate import run_episodes
+    from ascent.logging import CsvLog
+
+    began = time.perf_counter()
+    with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
+        returns = run_episodes(policy, cfg.env_id, cfg.eval_episodes, deterministic=cfg.eval_deterministic,
+                               env_kwargs=cfg.env_kwargs)
+    mean = float(np.mean(returns))
+    log = CsvLog(run_dir / "evaluations.csv", EVALUATION_COLUMNS)
+    log.write([{"step": counters.steps, "update": counters.updates, "time": round(counters.train_seconds, 4),
+                "mean_return": mean, "std_return": float(np.std(returns)), "episodes": len(returns)}])
+    log.close()
+    return mean, time.perf_counter() - began
 
 
 def _diagnose(cfg: Config, policy: ActorCritic, run_dir: Path, counters: Counters) -> float:

@@ -4,11 +4,14 @@
     python benchmarks/compare.py --algo ppo --env CartPole-v1 --seeds 5
     python benchmarks/compare.py --algo ppo --env CartPole-v1 --seeds 5 --identical
 
-Protocol (both libraries): train in chunks; after each chunk evaluate 20 episodes with the
-stochastic policy on a separate env; "solved" at mean >= 475 (CartPole-v1) or >= -200
-(Pendulum-v1). Reported: env steps and training wall time at the first solve (evaluation
-excluded) and training steps/s. SB3 runs one ``learn()`` over the whole budget with a callback
-that pauses the clock to evaluate, so its learning-rate and clip schedules see the true budget.
+Protocol (both libraries): one run over the whole budget; after each chunk of env steps evaluate
+20 episodes with the stochastic policy on a separate env; "solved" at mean >= 475 (CartPole-v1)
+or >= -200 (Pendulum-v1). Reported: env steps and training wall time at the first solve
+(evaluation excluded) and training steps/s. SB3 runs one ``learn()`` with a callback that pauses
+the clock to evaluate; ascent one ``train()`` with ``eval_every`` (the loop pauses its clock to
+evaluate), so both schedules see the true budget. (Before 2026-12-18 ascent's side stopped and
+resumed its run at every chunk, which charged 20 start-ups to its training time: 12-17% of its
+steps/s on A2C CartPole.)
 ``--identical`` gives ascent the zoo's own settings for a pure implementation-speed ratio, with
 Gymnasium's envs (``--env-backend gymnasium``, the default) or ascent's native batched env of the
 same dynamics (``--env-backend torch``); without it ascent uses its presets. One torch thread each.

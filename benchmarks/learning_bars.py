@@ -1,4 +1,4 @@
-"""Learning bars: train in chunks, evaluate 20 stochastic episodes after each, report the first solve.
+"""Learning bars: train once, evaluate 20 stochastic episodes every --chunk steps from inside the run, report the first solve.
 
     python benchmarks/learning_bars.py --algo ppo --env CartPole-v1 --seeds 3 --budget 100000
     python benchmarks/learning_bars.py --algo ppo --env Pendulum-v1 --seeds 3 --budget 100000 --threshold -200
@@ -9,6 +9,7 @@ Training wall time excludes evaluation. Appends a Markdown row to benchmarks/res
 from __future__ import annotations
 
 import argparse
+import csv
 import statistics
 import tempfile
 import time
@@ -22,24 +23,18 @@ THRESHOLDS = {"CartPole-v1": 475.0, "Pendulum-v1": -200.0, "InvertedPendulum-v5"
 
 
 def solve(algo: str, env: str, seed: int, budget: int, chunk: int, threshold: float, sets: dict) -> dict:
+    """One continuous run, evaluated every ``chunk`` steps from inside the loop (``eval_every``: 20
+    stochastic episodes, not counted as training time), stopped at the first evaluation that
+    reaches ``threshold``: the same measurement SB3's side makes with its callback in one
+    ``learn()``. (This script once stopped and resumed the run at every chunk, which charged each
+    resume's start-up to ascent's training time.)"""
     out = Path(tempfile.mkdtemp()) / "run"
-    run = None
-    first = None
-    evals = []
-    done = 0
-    while done < budget:
-        done = min(done + chunk, budget)
-        if run is None:
-            run = ascent.train(algo, env, seed=seed, steps=budget, target=float("inf"), out=out, progress=False,
-                               overrides=sets, stop_at_steps=done)
-        else:
-            run = ascent.train(algo, resume=out, progress=False, stop_at_steps=done)
-        score = ascent.evaluate(out, episodes=20)["mean_return"]
-        evals.append((run.steps, run.train_seconds, score))
-        if first is None and score >= threshold:
-            first = (run.steps, run.train_seconds)
-            break
-    assert run is not None
+    values = {**sets, "eval_every": chunk, "eval_episodes": 20, "eval_deterministic": False}
+    run = ascent.train(algo, env, seed=seed, steps=budget, target=float("inf"), out=out, progress=False,
+                       overrides=values, on_update=lambda e: e.evaluation is None or e.evaluation < threshold)
+    with open(out / "evaluations.csv") as f:
+        evals = [(int(r["step"]), float(r["time"]), float(r["mean_return"])) for r in csv.DictReader(f)]
+    first = next(((steps, seconds) for steps, seconds, score in evals if score >= threshold), None)
     return {"solved": first is not None, "steps": first[0] if first else None,
             "seconds": first[1] if first else None, "final": evals[-1][2], "sps": run.steps / run.train_seconds,
             "best": max(s for _, _, s in evals), "evals": evals}

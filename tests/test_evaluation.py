@@ -1,0 +1,68 @@
+"""Evaluation during training (``eval_every``): evaluations.csv holds what ``ascent eval`` would
+say of the policy at those steps, the run trains exactly what it trains without them, and a
+resumed run makes the evaluations after its checkpoint again."""
+
+from __future__ import annotations
+
+import csv
+
+import gymnasium as gym
+import pytest
+
+import ascent
+from ascent.errors import AscentError
+
+SHORT = {"env_backend": "gymnasium", "num_envs": 4, "num_steps": 128, "minibatch_size": 128, "epochs": 2}
+
+
+def _rows(path, drop: tuple[str, ...] = ("time",)) -> list[dict[str, str]]:
+    with open(path) as f:
+        return [{k: v for k, v in row.items() if k not in drop} for row in csv.DictReader(f)]
+
+
+def test_evaluations_are_the_policys_at_those_steps_and_leave_training_as_it_was(tmp_path) -> None:
+    events = []
+    run = ascent.train("ppo", "CartPole-v1", seed=1, steps=6000, target=None, out=tmp_path / "det", progress=False,
+                       overrides={**SHORT, "eval_every": 2000, "eval_episodes": 4},
+                       on_update=lambda e: events.append((e.steps, e.evaluation)))
+    rows = _rows(tmp_path / "det" / "evaluations.csv")
+    # one row at the first update past each multiple of 2,000 steps (512 steps per update)
+    assert [int(r["step"]) for r in rows] == [2048, 4096, 6144] and run.steps == 6144
+    assert [(s, e) for s, e in events if e is not None] == [(int(r["step"]), float(r["mean_return"])) for r in rows]
+    assert all(e is None for s, e in events if s not in (2048, 4096, 6144))
+    final = ascent.evaluate(tmp_path / "det", episodes=4, deterministic=True)
+    assert float(rows[-1]["mean_return"]) == final["mean_return"] and int(rows[-1]["episodes"]) == 4
+
+    # sampled evaluation actions come from the training RNG's own generator, set aside: the
+    # episodes and updates are those of the same run without evaluations
+    ascent.train("ppo", "CartPole-v1", seed=1, steps=6000, target=None, out=tmp_path / "sto", progress=False,
+                 overrides={**SHORT, "eval_every": 1000, "eval_episodes": 3, "eval_deterministic": False})
+    ascent.train("ppo", "CartPole-v1", seed=1, steps=6000, target=None, out=tmp_path / "none", progress=False,
+                 overrides=SHORT)
+    assert not (tmp_path / "none" / "evaluations.csv").exists()
+    assert _rows(tmp_path / "sto" / "episodes.csv") == _rows(tmp_path / "none" / "episodes.csv")
+    timing = ("time", "train/steps_per_second")
+    assert _rows(tmp_path / "sto" / "updates.csv", timing) == _rows(tmp_path / "none" / "updates.csv", timing)
+
+
+def test_a_resumed_run_drops_the_evaluations_after_its_checkpoint_and_makes_them_again(tmp_path) -> None:
+    values = {**SHORT, "eval_every": 1024, "eval_episodes": 2}
+    ascent.train("ppo", "CartPole-v1", seed=2, steps=4096, target=None, out=tmp_path / "whole", progress=False,
+                 overrides=values)
+    ascent.train("ppo", "CartPole-v1", seed=2, steps=4096, target=None, out=tmp_path / "cut", progress=False,
+                 overrides=values, stop_at_steps=2048)
+    with open(tmp_path / "cut" / "evaluations.csv", "a") as f:  # as if killed after an evaluation the checkpoint missed
+        f.write("3072,6,0.5,123.0,0.0,2\n")
+    ascent.train("ppo", resume=tmp_path / "cut", progress=False)
+    assert _rows(tmp_path / "cut" / "evaluations.csv") == _rows(tmp_path / "whole" / "evaluations.csv")
+    assert [int(r["step"]) for r in _rows(tmp_path / "whole" / "evaluations.csv")] == [1024, 2048, 3072, 4096]
+
+
+def test_eval_every_with_an_env_factory_is_one_clear_error(tmp_path) -> None:
+    with pytest.raises(AscentError, match="register the factory"):
+        ascent.train("ppo", env=lambda: gym.make("CartPole-v1"), steps=1000, out=tmp_path / "f", progress=False,
+                     overrides={"eval_every": 500})
+    assert not (tmp_path / "f").exists()
+    with pytest.raises(AscentError, match="eval_episodes=0"):
+        ascent.train("ppo", "CartPole-v1", steps=1000, out=tmp_path / "g", progress=False,
+                     overrides={"eval_every": 500, "eval_episodes": 0})
