@@ -14,7 +14,7 @@ from ascent.errors import AscentError
 
 __all__ = ["RUN_FILES", "RUN_DIRS", "prepare", "RunLock", "is_run_file", "remove_failed_start"]
 
-RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "model.safetensors", "model.json",
+RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "evaluations.csv", "model.safetensors", "model.json",
              "checkpoint.safetensors", "checkpoint.json", "run.json", "curves.png", "diagnostics.csv",
              "diagnostics.png", ".lock")
 """Every file a run writes into its directory (and its temporary files, ``.NAME.tmp``)."""

@@ -66,3 +66,14 @@ def test_eval_every_with_an_env_factory_is_one_clear_error(tmp_path) -> None:
     with pytest.raises(AscentError, match="eval_episodes=0"):
         ascent.train("ppo", "CartPole-v1", steps=1000, out=tmp_path / "g", progress=False,
                      overrides={"eval_every": 500, "eval_episodes": 0})
+
+
+def test_force_clears_an_evaluated_run_as_one_of_its_own(tmp_path) -> None:
+    """evaluations.csv is a run file: ``force`` starts the run afresh over it (a file ascent did
+    not write would make it refuse), and the new run's evaluations replace the old ones."""
+    values = {**SHORT, "eval_every": 1024, "eval_episodes": 2}
+    ascent.train("ppo", "CartPole-v1", seed=3, steps=2048, target=None, out=tmp_path / "r", progress=False,
+                 overrides=values)
+    ascent.train("ppo", "CartPole-v1", seed=3, steps=1024, target=None, out=tmp_path / "r", progress=False,
+                 overrides=values, force=True)
+    assert [int(r["step"]) for r in _rows(tmp_path / "r" / "evaluations.csv")] == [1024]
