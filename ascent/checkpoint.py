@@ -305,6 +305,6 @@ def _drop_evaluations_after(path: Path, steps: int) -> None:
     if not path.exists():
         return
     with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    kept = sum(1 for row in rows[1:] if len(row) == len(rows[0]) and int(row[0]) <= steps)
+        # a row cut short by a kill has no later cells (None): it is dropped with those after it
+        kept = sum(1 for row in csv.DictReader(f) if None not in row.values() and int(row["step"]) <= steps)
     truncate_csv(path, kept)

@@ -342,11 +342,9 @@ def _diagnose(args: argparse.Namespace) -> int:
             raise AscentError(f"diagnose text:{name} takes --set warmup_steps=N and --set model_path=DIR, "
                               f"not {', '.join(unknown)}")
         if "warmup_steps" in sets:
-            if not str(sets["warmup_steps"]).isdigit():
+            if not sets["warmup_steps"].isdigit():
                 raise AscentError(f"--set warmup_steps={sets['warmup_steps']}: give a whole number of steps")
             sets["warmup_steps"] = int(sets["warmup_steps"])
-        if "model_path" in sets:
-            sets["model_path"] = str(sets["model_path"])
         print(format_rows(diagnose_task(TASKS[name](), out, batches=args.batches, seed=args.seed, **sets)))
     elif len(args.target) == 1:
         run_dir = Path(args.target[0])

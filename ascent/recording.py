@@ -1,5 +1,5 @@
-"""Everything a run records, behind one object: episodes.csv, updates.csv, the progress line and,
-optionally, TensorBoard. The loop hands it finished episodes and each update's metrics."""
+"""Everything a run records, behind one object: episodes.csv, updates.csv, evaluations.csv (with
+``eval_every``), the progress line and, optionally, TensorBoard and W&B. The loop hands it finished episodes and each update's metrics."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ascent.checkpoint import Counters
 from ascent.errors import AscentError
 from ascent.logging import CsvLog, Progress, read_csv
@@ -15,6 +17,7 @@ from ascent.logging import CsvLog, Progress, read_csv
 __all__ = ["Recorder"]
 
 EPISODE_COLUMNS = ["step", "episode", "return", "length", "time"]
+EVALUATION_COLUMNS = ["step", "update", "time", "mean_return", "std_return", "episodes"]
 
 
 class Recorder:
@@ -30,6 +33,8 @@ class Recorder:
         self.avg100: float | None = self._average()
         self.episodes = CsvLog(run_dir / "episodes.csv", EPISODE_COLUMNS)
         self.updates = CsvLog(run_dir / "updates.csv")
+        self.run_dir = run_dir
+        self.evaluations: CsvLog | None = None  # opened at the first evaluation: a run without them has no file
         self.bar = Progress(enabled=show_progress)
         self.tb = _tensorboard(run_dir) if cfg.tensorboard else None
         self.wandb = _wandb(run_dir, cfg, resuming) if cfg.wandb else None
@@ -76,10 +81,28 @@ class Recorder:
                 row["episode/return"] = sum(r["return"] for r in rows) / len(rows)
             self.wandb.log(row, step=counters.steps)
 
+    def record_evaluation(self, counters: Counters, returns: list[float]) -> float:
+        """One evaluation of the policy after this update (``eval_every``): a row of
+        evaluations.csv (made at the first one), and eval/mean_return to TensorBoard and W&B;
+        returns the mean return."""
+        mean, std = float(np.mean(returns)), float(np.std(returns))
+        if self.evaluations is None:
+            self.evaluations = CsvLog(self.run_dir / "evaluations.csv", EVALUATION_COLUMNS)
+        self.evaluations.write([{"step": counters.steps, "update": counters.updates,
+                                 "time": round(counters.train_seconds, 4), "mean_return": mean, "std_return": std,
+                                 "episodes": len(returns)}])
+        if self.tb is not None:
+            self.tb.add_scalar("eval/mean_return", mean, counters.steps)
+        if self.wandb is not None:
+            self.wandb.log({"eval/mean_return": mean}, step=counters.steps)
+        return mean
+
     def sync(self) -> None:
-        """Flush both CSVs to disk (before a checkpoint names their row counts)."""
+        """Flush the CSVs to disk (before a checkpoint names their row counts)."""
         self.episodes.sync()
         self.updates.sync()
+        if self.evaluations is not None:
+            self.evaluations.sync()
 
     def close(self, counters: Counters) -> None:
         recent = math.fsum(self.recent) / len(self.recent) if self.recent else None
@@ -94,6 +117,8 @@ class Recorder:
         self.sync()
         self.episodes.close()
         self.updates.close()
+        if self.evaluations is not None:
+            self.evaluations.close()
 
 
 def _tensorboard(run_dir: Path) -> Any:

@@ -432,7 +432,7 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
                     start += _diagnose(cfg, policy, run_dir, counters)  # diagnosis is not training time
                 evaluation = None
                 if cfg.eval_every and counters.steps // cfg.eval_every > steps_before // cfg.eval_every:
-                    evaluation, seconds = _evaluate_now(cfg, policy, dev, run_dir, counters)
+                    evaluation, seconds = _evaluate_now(cfg, policy, dev, counters, recorder)
                     start += seconds  # nor is evaluation
                 stop_reason = _stop_reason(cfg, counters, recorder.avg100, target, stop_at_steps, stop.signal)
                 if on_update is not None and on_update(UpdateEvent(
@@ -500,27 +500,18 @@ def _stop_reason(cfg: Config, counters: Counters, avg100: float | None, target: 
     return ""
 
 
-EVALUATION_COLUMNS = ["step", "update", "time", "mean_return", "std_return", "episodes"]
-
-
-def _evaluate_now(cfg: Config, policy: ActorCritic, dev: torch.device, run_dir: Path, counters: Counters
+def _evaluate_now(cfg: Config, policy: ActorCritic, dev: torch.device, counters: Counters, recorder: Recorder
                   ) -> tuple[float, float]:
     """``eval_every``: ``eval_episodes`` episodes of the current policy on a fresh env (the seeds
-    ``ascent eval`` uses), a row of evaluations.csv; returns (mean return, seconds it took). The
-    training RNG is set aside, so a run evaluates without changing what it trains."""
+    ``ascent eval`` uses), recorded; returns (mean return, seconds it took). The training RNG is
+    set aside, so a run evaluates without changing what it trains."""
     from ascent.evaluate import run_episodes
-    from ascent.logging import CsvLog
 
     began = time.perf_counter()
     with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
         returns = run_episodes(policy, cfg.env_id, cfg.eval_episodes, deterministic=cfg.eval_deterministic,
                                env_kwargs=cfg.env_kwargs)
-    mean = float(np.mean(returns))
-    log = CsvLog(run_dir / "evaluations.csv", EVALUATION_COLUMNS)
-    log.write([{"step": counters.steps, "update": counters.updates, "time": round(counters.train_seconds, 4),
-                "mean_return": mean, "std_return": float(np.std(returns)), "episodes": len(returns)}])
-    log.close()
-    return mean, time.perf_counter() - began
+    return recorder.record_evaluation(counters, returns), time.perf_counter() - began
 
 
 def _diagnose(cfg: Config, policy: ActorCritic, run_dir: Path, counters: Counters) -> float:
