@@ -33,8 +33,12 @@ __all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "Gaussian
            "cartpole_step", "obs_norm_stepper", "reward_scale_stepper", "library"]
 
 _SOURCE = Path(__file__).with_name("actor_critic_step.c")
-# no fused multiply-adds: the CartPole step must round as Gymnasium's Python floats do
-_FLAGS = ["-O3", "-shared", "-fPIC", "-ffp-contract=off", "-fno-math-errno"]
+# no fused multiply-adds: the CartPole step must round as Gymnasium's Python floats do.
+# -fno-trapping-math lets gcc if-convert the clamps and selects of fast_tanh (and the losses'
+# per-sample branches), so their loops vectorise; without it the division a clamped-away lane
+# would also compute might trap, and gcc keeps those loops scalar (fast_tanh was then about a
+# fifth of a CartPole PPO run). It changes no value: each lane does the same IEEE operations.
+_FLAGS = ["-O3", "-shared", "-fPIC", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"]
 # tuned for this CPU (AVX2/AVX-512 for the elementwise loops), so the cache is keyed by the CPU too
 _NATIVE = ["-march=native"]
 _P = ctypes.c_void_p
