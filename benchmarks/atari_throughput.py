@@ -23,6 +23,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from host import describe as describe_host
 from throughput import ascent_rate, sb3_rate
 
 from ascent.envs import atari
@@ -82,7 +83,7 @@ def main() -> None:
             print(f"repeat {r}: {who} {rate:,.0f} steps/s (envs alone {limit[-1]:,.0f})", flush=True)
     ratios = [a / b for a, b in zip(ours, theirs)]
     text = (f"\n## {time.strftime('%Y-%m-%d %H:%M')} — {args.env}, {args.steps:,} steps, {args.repeats} repeats"
-            f"{', ' + args.note if args.note else ''}\n\n"
+            f"{', ' + args.note if args.note else ''}, {describe_host()}\n\n"
             "| envs alone (steps/s) | SB3 | ascent | ascent / SB3 (min–max) |\n|---|---|---|---|\n"
             f"| {statistics.median(limit):,.0f} | {statistics.median(theirs):,.0f} | {statistics.median(ours):,.0f} "
             f"| {statistics.median(ratios):.2f}× ({min(ratios):.2f}–{max(ratios):.2f}) |\n")

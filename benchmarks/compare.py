@@ -36,6 +36,7 @@ import torch
 import ascent  # noqa: F401  (imported before SB3 so both use one torch thread setting)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from host import describe as describe_host  # noqa: E402
 
 THRESHOLD = {"CartPole-v1": 475.0, "Pendulum-v1": -200.0}
 BUDGET = {"CartPole-v1": 100_000, "Pendulum-v1": 100_000}
@@ -190,6 +191,7 @@ def main() -> None:
              f"`python benchmarks/compare.py --algo {args.algo} --env {args.env} --seeds {args.seeds}"
              f"{' --identical' if args.identical else ''}"
              f"{' --env-backend torch' if args.identical and args.env_backend == 'torch' else ''}`", "",
+             f"{time.strftime('%Y-%m-%d %H:%M')}, {describe_host()}", "",
              "| library | solved | env steps at solve, median (min–max) | train s at solve, median (min–max) "
              "| training steps/s, median |", "|---|---|---|---|---|"]
     for name, rows in res.items():

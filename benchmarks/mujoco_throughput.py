@@ -29,6 +29,7 @@ from typing import Any
 
 import gymnasium as gym
 import torch
+from host import describe as describe_host
 from throughput import ascent_rate, sb3_rate
 
 CASES = {
@@ -157,7 +158,7 @@ def main() -> None:
         rows.append((name, statistics.median(limit), statistics.median(theirs), statistics.median(ours),
                      statistics.median(ratio), min(ratio), max(ratio), statistics.median(frac)))
     lines = [f"\n## {time.strftime('%Y-%m-%d %H:%M')} — {args.steps:,} steps, {args.repeats} repeats, "
-             f"torch {torch.__version__}, one thread\n",
+             f"torch {torch.__version__}, one thread, {describe_host()}\n",
              "| case | env only (steps/s) | SB3 | ascent | ascent / SB3 (min–max) | ascent / env only |",
              "|---|---|---|---|---|---|"]
     for name, lim, sb3, ours_, ratio, lo, hi, frac in rows:

@@ -20,6 +20,9 @@ from pathlib import Path
 
 import ascent as ascent_api
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from host import describe as describe_host  # noqa: E402
+
 
 def _wall(args: list[str]) -> float:
     t = time.perf_counter()
@@ -61,7 +64,7 @@ def main() -> None:
             f"{''.join(f' --set {kv}' for kv in args.set)}`")
     print(line)
     with open(Path(__file__).parent / "results" / "multiseed.md", "a") as f:
-        f.write(f"\n{time.strftime('%Y-%m-%d')}: {line}\n")
+        f.write(f"\n{time.strftime('%Y-%m-%d')} ({describe_host()}): {line}\n")
 
 
 if __name__ == "__main__":
