@@ -84,8 +84,9 @@ def sb3(args: argparse.Namespace) -> None:
     if args.algo not in ("ppo", "trpo"):
         raise SystemExit(f"sb3: ppo or trpo, not {args.algo}")
     torch.set_num_threads(1)
-    cfg = make_config(args.algo, args.env)
-    num_envs, kwargs, policy_kwargs, normalize = zoo_case(args.algo, args.env)
+    overrides = dict(s.split("=", 1) for s in args.set)
+    cfg = make_config(args.algo, args.env, overrides)
+    num_envs, kwargs, policy_kwargs, normalize = zoo_case(args.algo, args.env, overrides)
     model = sb3_model(args.algo, args.env, num_envs, policy_kwargs, args.seed, kwargs, normalize, gamma=cfg.gamma)
     start = time.perf_counter()
     model.learn(total_timesteps=args.steps or cfg.total_steps)
@@ -95,7 +96,7 @@ def sb3(args: argparse.Namespace) -> None:
                             norm_reward=False, training=False, gamma=cfg.gamma)
     eval_env.obs_rms = model.get_env().obs_rms
     result = {"algo": args.algo, "env": args.env, "seed": args.seed, "steps": model.num_timesteps,
-              "seconds": seconds, "last100": statistics.mean(last100) if last100 else None}
+              "seconds": seconds, "last100": statistics.mean(last100) if last100 else None, "overrides": overrides}
     for name, det in (("deterministic", True), ("stochastic", False)):
         mean, std = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=det)
         result[name] = [float(mean), float(std)]
@@ -217,6 +218,8 @@ def main() -> None:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--steps", type=int, help="default: the preset's budget (1M)")
     b.add_argument("--runs", default=str(HERE / "runs" / "loco"))
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a preset field changed on both sides' terms, as ascent train --set (e.g. log_std_init=0)")
     r = sub.add_parser("report")
     r.add_argument("--runs", default=str(HERE / "runs" / "loco"))
     r.add_argument("--figure", type=Path, default=HERE / "results" / "locomotion.png",

@@ -54,13 +54,15 @@ SB3_NAMES = {
 }
 
 
-def zoo_case(algo: str, env_id: str) -> tuple[int, dict, dict, tuple[bool, bool]]:
+def zoo_case(algo: str, env_id: str, overrides: dict[str, Any] | None = None
+             ) -> tuple[int, dict, dict, tuple[bool, bool]]:
     """(num_envs, SB3 kwargs, SB3 policy_kwargs, VecNormalize (obs, reward)) from ascent's shipped
     preset for (algo, env), in SB3's terms: the zoo's values, or CleanRL's where the preset says so
-    (a linearly annealed lr is SB3's schedule callable, value clipping its ``clip_range_vf``)."""
+    (a linearly annealed lr is SB3's schedule callable, value clipping its ``clip_range_vf``);
+    ``overrides`` as ``ascent train --set`` gives them, on top of the preset."""
     from ascent.config import make_config
 
-    cfg = make_config(algo, env_id)
+    cfg = make_config(algo, env_id, overrides or {})
     kwargs = {sb3: getattr(cfg, ours) for ours, sb3 in SB3_NAMES[algo].items()}
     if getattr(cfg, "anneal_lr", False):
         kwargs["learning_rate"] = lambda remaining, lr=cfg.lr: lr * remaining  # SB3 passes 1 - progress
