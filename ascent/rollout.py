@@ -197,12 +197,12 @@ class Collector:
         raw_obs = np.empty((n, self.env.obs_dim), dtype=np.float32) if norm.enabled else None
         raw_next = np.empty((steps, n, self.env.obs_dim), dtype=np.float32) if norm.enabled else next_obs
         raw_rewards = np.empty((steps, n), dtype=np.float32) if scaler is not None else rewards
-        # one env: the same normalising and scaling in one compiled call each, where NumPy's cost
-        # per call on one row is most of a MuJoCo step (None: the code below)
+        # the same normalising and scaling in one compiled call each, where NumPy's cost per call
+        # on a few rows is most of a MuJoCo step (None: the code below)
         norm_step = scale_step = None
-        if n == 1 and raw_obs is not None and (moments := norm.numpy_moments()) is not None:
+        if raw_obs is not None and (moments := norm.numpy_moments()) is not None:
             norm_step = kernels.obs_norm_stepper(moments, norm.clip, raw_obs, raw_next, obs, next_obs)
-        if n == 1 and scaler is not None and (state := scaler.numpy_state()) is not None:
+        if scaler is not None and (state := scaler.numpy_state()) is not None:
             scale_step = kernels.reward_scale_stepper(state[0], state[1], scaler.gamma, scaler.clip, raw_rewards,
                                                       terminated, truncated, rewards)
         t = 0

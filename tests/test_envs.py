@@ -160,14 +160,16 @@ def _counted(calls: list[str], name: str, method: Callable[..., Any]) -> Callabl
 
 @pytest.mark.parametrize(("env_id", "normalize", "num_envs"), [
     ("CartPole-v1", False, 6), ("FrozenLake-v1", False, 6), ("ascent/Endless-v0", False, 6), ("CartPole-v1", True, 6),
-    ("Pendulum-v1", False, 6), ("Pendulum-v1", True, 6), ("CartPole-v1", True, 1), ("Pendulum-v1", True, 1)])
+    ("Pendulum-v1", False, 6), ("Pendulum-v1", True, 6), ("CartPole-v1", True, 1), ("Pendulum-v1", True, 1),
+    ("Pendulum-v1", True, 2), ("Pendulum-v1", True, 9)])
 def test_numpy_buffer_rollouts_equal_per_step_tensor_rollouts(env_id, normalize, num_envs, monkeypatch):
     """The collector's NumPy-buffer path (Gymnasium sync envs, the compiled sampler) gives the
     rollouts the per-step tensor path gives from the same seeds, field for field and episode for
     episode, through terminations (CartPole, FrozenLake), flattened Discrete observations
     (FrozenLake), truncations (Endless' 20-step limit, Pendulum's 200), Gaussian actions
-    (Pendulum), and observation normalising with reward scaling in between (``normalize``): for
-    one env, by the compiled per-step normalising and scaling, which must then be what ran."""
+    (Pendulum), and observation normalising with reward scaling in between (``normalize``), by
+    the compiled per-step normalising and scaling, which must then be what ran (the rewards of 8
+    or more envs by NumPy's, which sums their returns pairwise)."""
     from ascent.envs.wrappers import RewardScaler
     from ascent.kernels import load
     from ascent.networks import RunningNorm
@@ -185,11 +187,12 @@ def test_numpy_buffer_rollouts_equal_per_step_tensor_rollouts(env_id, normalize,
             if buffers:  # the per-step path must not run: the comparison would prove nothing
                 m.setattr(Collector, "_run", lambda *a, **k: pytest.fail("took the per-step path"))
             numpy_calls: list[str] = []
-            if buffers and num_envs == 1:  # nor, for one env, the NumPy normalising past the first reset
+            counted = buffers and num_envs < 8
+            if counted:  # nor the NumPy normalising past the first reset
                 m.setattr(RunningNorm, "_update", _counted(numpy_calls, "update", RunningNorm._update))
                 m.setattr(RewardScaler, "__call__", _counted(numpy_calls, "scale", RewardScaler.__call__))
             rollouts[buffers] = [collector.collect(k) for k in (1, 37, 64, 64, 64, 200)]
-            assert numpy_calls == (["update"] if buffers and num_envs == 1 else []), numpy_calls
+            assert numpy_calls == (["update"] if counted and normalize else []), numpy_calls
         env.close()
     ends = 0
     for fast, slow in zip(rollouts[True], rollouts[False]):

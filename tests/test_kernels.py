@@ -198,3 +198,72 @@ def test_compiled_gae_equals_the_numpy_reference_to_the_bit() -> None:
     assert kernels.gae(*args, 0.99, 0.95) is None  # float64: the NumPy reference's job
     strided = torch.randn(2, 4).t()
     assert kernels.gae(strided, strided, strided, args[3], args[4], 0.99, 0.95) is None
+
+
+@pytest.mark.parametrize(("n", "d"), [(1, 11), (2, 11), (5, 27), (16, 17), (64, 3)])
+def test_compiled_observation_normalising_equals_running_norm_to_the_bit(n: int, d: int) -> None:
+    """The collector's compiled normalising for n env rows: the same running moments (updated in
+    place) and the same normalised rows as ``RunningNorm.update`` then ``normalize``, bit for bit,
+    over steps whose values span orders of magnitude (so a changed summation order would show)."""
+    import numpy as np
+
+    from ascent.networks import RunningNorm
+
+    if kernels.load() is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(n * 100 + d)
+    steps = 40
+    raw = (rng.standard_normal((steps + 1, n, d)) * 10.0 ** rng.uniform(-8, 8, (steps + 1, n, d))).astype(np.float32)
+    compiled, reference = RunningNorm((d,), clip=5.0), RunningNorm((d,), clip=5.0)
+    raw_obs = np.empty((n, d), dtype=np.float32)
+    raw_next = np.ascontiguousarray(raw[1:])
+    obs = np.empty((steps + 1, n, d), dtype=np.float32)
+    next_obs = np.empty((steps, n, d), dtype=np.float32)
+    moments = compiled.numpy_moments()
+    assert moments is not None
+    step = kernels.obs_norm_stepper(moments, compiled.clip, raw_obs, raw_next, obs, next_obs)
+    assert step is not None
+    for t in range(steps):
+        raw_obs[...] = raw[t]
+        step(t)
+        reference.update(torch.from_numpy(raw[t].copy()))
+        assert np.array_equal(obs[t + 1], reference.normalize(torch.from_numpy(raw[t].copy())).numpy())
+        assert np.array_equal(next_obs[t], reference.normalize(torch.from_numpy(raw[t + 1].copy())).numpy())
+    for name in ("mean", "var", "count"):
+        assert torch.equal(getattr(compiled, name), getattr(reference, name)), name
+
+
+@pytest.mark.parametrize("n", [1, 2, 7])
+def test_compiled_reward_scaling_equals_the_reward_scaler_to_the_bit(n: int) -> None:
+    """The compiled reward scaling for 1 to 7 envs (episodes ending at random) gives the scaled
+    rewards, returns and running moments ``RewardScaler`` gives, bit for bit; 8 or more envs are
+    left to the scaler itself (NumPy sums 8 or more returns pairwise)."""
+    import numpy as np
+
+    from ascent.envs.wrappers import RewardScaler
+
+    if kernels.load() is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(n)
+    steps = 60
+    raw = (rng.standard_normal((steps, n)) * 10.0 ** rng.uniform(-2, 2, (steps, n))).astype(np.float32)
+    terminated, truncated = rng.random((steps, n)) < 0.05, rng.random((steps, n)) < 0.03
+    compiled, reference = RewardScaler(n, 0.99, torch.device("cpu")), RewardScaler(n, 0.99, torch.device("cpu"))
+    state = compiled.numpy_state()
+    assert state is not None
+    out = np.empty((steps, n), dtype=np.float32)
+    step = kernels.reward_scale_stepper(state[0], state[1], 0.99, compiled.clip, raw, terminated, truncated, out)
+    assert step is not None
+    for t in range(steps):
+        step(t)
+        expected = reference(torch.from_numpy(raw[t].copy()), torch.from_numpy(terminated[t] | truncated[t]))
+        assert np.array_equal(out[t], expected.numpy())
+    assert torch.equal(compiled.ret, reference.ret)
+    for name in ("mean", "var", "count"):
+        assert torch.equal(getattr(compiled.norm, name), getattr(reference.norm, name)), name
+    eight = RewardScaler(8, 0.99, torch.device("cpu"))
+    eight_state = eight.numpy_state()
+    assert eight_state is not None
+    assert kernels.reward_scale_stepper(eight_state[0], eight_state[1], 0.99, 10.0, np.zeros((1, 8), np.float32),
+                                        np.zeros((1, 8), bool), np.zeros((1, 8), bool),
+                                        np.zeros((1, 8), np.float32)) is None

@@ -222,6 +222,11 @@ def load() -> tuple[ctypes.CDLL, int | None] | None:
         lib.ascent_obs_norm_step.restype = None
         lib.ascent_reward_scale_step.argtypes = [_P, _P, _P, _P, ctypes.c_double, ctypes.c_float, _P, _P, _P, _P]
         lib.ascent_reward_scale_step.restype = None
+        lib.ascent_obs_norm_rows.argtypes = [ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, _P, ctypes.c_float, _P, _P]
+        lib.ascent_obs_norm_rows.restype = None
+        lib.ascent_reward_scale_rows.argtypes = [ctypes.c_int, _P, _P, _P, _P, ctypes.c_double, ctypes.c_float, _P, _P,
+                                                 _P, _P]
+        lib.ascent_reward_scale_rows.restype = None
         _loaded = (lib, _torch_sgemm())
     return _loaded
 
@@ -239,51 +244,68 @@ def _float64_views(*arrays: np.ndarray) -> bool:
 
 def obs_norm_stepper(moments: tuple[np.ndarray, np.ndarray, np.ndarray], clip: float, raw_obs: np.ndarray,
                      raw_next: np.ndarray, obs: np.ndarray, next_obs: np.ndarray) -> Callable[[int], None] | None:
-    """``step(t)``: for one env, ``RunningNorm.update`` with ``raw_obs``, then ``obs[t + 1]`` and
-    ``next_obs[t]`` set to ``raw_obs`` and ``raw_next[t]`` normalised, in one compiled call, equal to
-    the bit to RunningNorm's own code. ``moments`` are NumPy views of its (mean, var, count)
-    buffers, updated in place. None where this does not apply (more than one env, other dtypes)
-    or no library can be had."""
+    """``step(t)``: for the n envs' rows, ``RunningNorm.update`` with ``raw_obs``, then ``obs[t + 1]``
+    and ``next_obs[t]`` set to ``raw_obs`` and ``raw_next[t]`` normalised, in one compiled call, equal
+    to the bit to RunningNorm's own code. ``moments`` are NumPy views of its (mean, var, count)
+    buffers, updated in place. None where this does not apply (other dtypes or layouts) or no
+    library can be had."""
     loaded = load()
     mean, var, count = moments
-    d = mean.size
+    d, n = mean.size, raw_obs.shape[0] if raw_obs.ndim == 2 else 0
     floats = (raw_obs, raw_next, obs, next_obs)
-    if (loaded is None or not _float64_views(mean, var, count) or count.size != 1 or var.size != d
+    if (loaded is None or n < 1 or not _float64_views(mean, var, count) or count.size != 1 or var.size != d
             or any(a.dtype != np.float32 or not a.flags.c_contiguous for a in floats)
-            or raw_obs.shape != (1, d) or raw_next.shape[1:] != (1, d) or obs.shape[1:] != (1, d)
-            or next_obs.shape[1:] != (1, d)):
+            or raw_obs.shape != (n, d) or raw_next.shape[1:] != (n, d) or obs.shape[1:] != (n, d)
+            or next_obs.shape[1:] != (n, d)):
         return None
-    fn, row = loaded[0].ascent_obs_norm_step, 4 * d
+    rows = 4 * n * d
     m, v, c = mean.ctypes.data, var.ctypes.data, count.ctypes.data
     src, nxt, out, out_next = (a.ctypes.data for a in floats)
+    if n == 1:  # one row: its own code, the batch variance exactly zero
+        fn = loaded[0].ascent_obs_norm_step
 
-    def step(t: int) -> None:
-        fn(d, src, nxt + t * row, m, v, c, clip, out + (t + 1) * row, out_next + t * row)
+        def step(t: int) -> None:
+            fn(d, src, nxt + t * rows, m, v, c, clip, out + (t + 1) * rows, out_next + t * rows)
 
-    return step
+        return step
+    fn_rows = loaded[0].ascent_obs_norm_rows
+
+    def step_rows(t: int) -> None:
+        fn_rows(n, d, src, nxt + t * rows, m, v, c, clip, out + (t + 1) * rows, out_next + t * rows)
+
+    return step_rows
 
 
 def reward_scale_stepper(ret: np.ndarray, moments: tuple[np.ndarray, np.ndarray, np.ndarray], gamma: float,
                          clip: float, raw_rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
                          rewards: np.ndarray) -> Callable[[int], None] | None:
-    """``step(t)``: for one env, ``RewardScaler`` on ``raw_rewards[t]`` (the episode ended where
+    """``step(t)``: for n envs, ``RewardScaler`` on ``raw_rewards[t]`` (the episode ended where
     ``terminated[t]`` or ``truncated[t]``) into ``rewards[t]``, in one compiled call, equal to the
-    bit to its own code; ``ret`` and ``moments`` are NumPy views of its return and its running
-    norm's buffers. None where this does not apply or no library can be had."""
+    bit to its own code; ``ret`` and ``moments`` are NumPy views of its returns and its running
+    norm's buffers. None where this does not apply (8 or more envs, where NumPy sums the returns
+    pairwise, in another order; other dtypes) or no library can be had."""
     loaded = load()
-    if (loaded is None or not _float64_views(ret, *moments) or ret.size != 1 or any(m.size != 1 for m in moments)
-            or raw_rewards.dtype != np.float32 or rewards.dtype != np.float32 or raw_rewards.shape[1:] != (1,)
-            or rewards.shape[1:] != (1,) or terminated.dtype != np.bool_ or truncated.dtype != np.bool_
+    n = ret.size
+    if (loaded is None or not 1 <= n < 8 or not _float64_views(ret, *moments) or any(m.size != 1 for m in moments)
+            or raw_rewards.dtype != np.float32 or rewards.dtype != np.float32 or raw_rewards.shape[1:] != (n,)
+            or rewards.shape[1:] != (n,) or terminated.dtype != np.bool_ or truncated.dtype != np.bool_
             or not all(a.flags.c_contiguous for a in (raw_rewards, terminated, truncated, rewards))):
         return None
-    fn = loaded[0].ascent_reward_scale_step
     r, (m, v, c) = ret.ctypes.data, (a.ctypes.data for a in moments)
     src, term, trunc, out = (a.ctypes.data for a in (raw_rewards, terminated, truncated, rewards))
+    if n == 1:
+        fn = loaded[0].ascent_reward_scale_step
 
-    def step(t: int) -> None:
-        fn(r, m, v, c, gamma, clip, src + 4 * t, term + t, trunc + t, out + 4 * t)
+        def step(t: int) -> None:
+            fn(r, m, v, c, gamma, clip, src + 4 * t, term + t, trunc + t, out + 4 * t)
 
-    return step
+        return step
+    fn_rows = loaded[0].ascent_reward_scale_rows
+
+    def step_rows(t: int) -> None:
+        fn_rows(n, r, m, v, c, gamma, clip, src + 4 * n * t, term + n * t, trunc + n * t, out + 4 * n * t)
+
+    return step_rows
 
 
 def library() -> ctypes.CDLL | None:

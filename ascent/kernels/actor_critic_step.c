@@ -654,6 +654,77 @@ void ascent_obs_norm_step(int d, const float *raw_obs, const float *raw_next, do
     }
 }
 
+/* n > 1 envs' observation normalising for one step, as RunningNorm's NumPy code for n rows: the
+ * batch mean and (population) variance in double, each a sum over the rows in row order divided
+ * by n, as NumPy reduces axis 0 of a C-contiguous array; merged as _merged_moments does; then every
+ * row of both normalised in float as above. */
+void ascent_obs_norm_rows(int n, int d, const float *raw_obs, const float *raw_next, double *mean, double *var,
+                          double *count, float clip, float *out_obs, float *out_next) {
+    const double c = *count, total = c + (double)n;
+    for (int j = 0; j < d; j++) {
+        double sum = 0.0;
+        for (int i = 0; i < n; i++) sum += (double)raw_obs[(size_t)i * d + j];
+        const double batch_mean = sum / (double)n;
+        double sq = 0.0;
+        for (int i = 0; i < n; i++) {
+            const double dev = (double)raw_obs[(size_t)i * d + j] - batch_mean;
+            sq += dev * dev;
+        }
+        const double batch_var = sq / (double)n;
+        const double delta = batch_mean - mean[j];
+        const double new_mean = mean[j] + delta * (double)n / total;
+        var[j] = (var[j] * c + batch_var * (double)n + delta * delta * c * (double)n / total) / total;
+        mean[j] = new_mean;
+    }
+    *count = total;
+    for (int j = 0; j < d; j++) {
+        const float m = (float)mean[j], s = sqrtf((float)var[j] + 1e-8f);
+        for (int i = 0; i < n; i++) {
+            const size_t k = (size_t)i * d + j;
+            float a = (raw_obs[k] - m) / s, b = (raw_next[k] - m) / s;
+            a = a < -clip ? -clip : a;
+            a = a > clip ? clip : a;
+            b = b < -clip ? -clip : b;
+            b = b > clip ? clip : b;
+            out_obs[k] = a;
+            out_next[k] = b;
+        }
+    }
+}
+
+/* 2 to 7 envs' reward scaling for one step, as RewardScaler's NumPy code: the returns' batch mean
+ * and variance summed in index order (NumPy's summation of fewer than 8 values), merged as above,
+ * the returns reset where the episodes ended, each reward divided by the float std, clipped. */
+void ascent_reward_scale_rows(int n, double *ret, double *mean, double *var, double *count, double gamma,
+                              float clip, const float *reward, const uint8_t *terminated, const uint8_t *truncated,
+                              float *out) {
+    double sum = 0.0;
+    for (int i = 0; i < n; i++) {
+        ret[i] = ret[i] * gamma;
+        ret[i] = ret[i] + (double)reward[i];
+        sum += ret[i];
+    }
+    const double batch_mean = sum / (double)n;
+    double sq = 0.0;
+    for (int i = 0; i < n; i++) {
+        const double dev = ret[i] - batch_mean;
+        sq += dev * dev;
+    }
+    const double batch_var = sq / (double)n;
+    const double c = *count, total = c + (double)n, delta = batch_mean - mean[0];
+    const double new_mean = mean[0] + delta * (double)n / total;
+    var[0] = (var[0] * c + batch_var * (double)n + delta * delta * c * (double)n / total) / total;
+    mean[0] = new_mean;
+    *count = total;
+    const float std = (float)sqrt(var[0] + 1e-8);
+    for (int i = 0; i < n; i++) {
+        if (terminated[i] || truncated[i]) ret[i] = 0.0;
+        float x = reward[i] / std;
+        x = x < -clip ? -clip : x;
+        out[i] = x > clip ? clip : x;
+    }
+}
+
 /* One env's reward scaling for one step, as RewardScaler's NumPy code (ascent/envs/wrappers.py):
  * the discounted return in double, its running variance updated as above, the return reset where
  * the episode ended, and the reward divided by the float std of that return, clipped. */
