@@ -26,8 +26,9 @@ typedef void (*sgemm_fn)(const char *, const char *, const int *, const int *, c
 
 /* tanh as the rational function Eigen and XLA use (odd degree-13 numerator, even degree-6
  * denominator, input clamped to +-7.9988 where it rounds to +-1): a few float ulps from tanhf,
- * branch-free, so the compiler vectorises the loops that call it. libm's tanhf is a scalar call
- * costing about as much as the whole rest of the step. */
+ * branch-free, so the compiler vectorises the loops that call it, given -fno-trapping-math (without
+ * it gcc will not compute the division for a lane the clamp discards, and keeps the loops scalar).
+ * libm's tanhf is a scalar call costing about as much as the whole rest of the step. */
 static inline float fast_tanh(float x) {
     const float c = 7.99881172180175781f;
     const float xc = x < -c ? -c : x > c ? c : x;
