@@ -118,7 +118,8 @@ def run_sb3(algo: str, env_id: str, seed: int, budget: int, chunk: int, threshol
 # The zoo's settings in ascent's field names, for --identical.
 IDENTICAL = {
     ("ppo", "CartPole-v1"): dict(num_envs=8, num_steps=32, minibatch_size=256, gae_lambda=0.8, gamma=0.98, epochs=20,
-                                 ent_coef=0.0, lr=0.001, anneal_lr=True, clip_range=0.2, anneal_clip=True),
+                                 ent_coef=0.0, lr=0.001, anneal_lr=True, clip_range=0.2, anneal_clip=True,
+                                 hidden_sizes=[64, 64]),
     ("a2c", "CartPole-v1"): dict(num_envs=8, num_steps=5, ent_coef=0.0, lr=0.0007, optimizer="rmsprop"),
     ("trpo", "CartPole-v1"): dict(num_envs=2, num_steps=512, minibatch_size=512, cg_damping=0.001, gae_lambda=0.98,
                                   gamma=0.99, lr=0.001, critic_epochs=20, cg_iters=15),
