@@ -1,5 +1,6 @@
 """Everything a run records, behind one object: episodes.csv, updates.csv, evaluations.csv (with
-``eval_every``), the progress line and, optionally, TensorBoard and W&B. The loop hands it finished episodes and each update's metrics."""
+``eval_every``), the progress line and, optionally, TensorBoard and W&B. The loop hands it
+finished episodes and each update's metrics."""
 
 from __future__ import annotations
 

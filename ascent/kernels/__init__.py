@@ -15,6 +15,7 @@ losses), which the tests hold it equal to.
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import platform
@@ -261,19 +262,13 @@ def obs_norm_stepper(moments: tuple[np.ndarray, np.ndarray, np.ndarray], clip: f
     rows = 4 * n * d
     m, v, c = mean.ctypes.data, var.ctypes.data, count.ctypes.data
     src, nxt, out, out_next = (a.ctypes.data for a in floats)
-    if n == 1:  # one row: its own code, the batch variance exactly zero
-        fn = loaded[0].ascent_obs_norm_step
+    # one row has its own entry, as NumPy's one-row path: its batch variance is exactly zero
+    fn = loaded[0].ascent_obs_norm_step if n == 1 else functools.partial(loaded[0].ascent_obs_norm_rows, n)
 
-        def step(t: int) -> None:
-            fn(d, src, nxt + t * rows, m, v, c, clip, out + (t + 1) * rows, out_next + t * rows)
+    def step(t: int) -> None:
+        fn(d, src, nxt + t * rows, m, v, c, clip, out + (t + 1) * rows, out_next + t * rows)
 
-        return step
-    fn_rows = loaded[0].ascent_obs_norm_rows
-
-    def step_rows(t: int) -> None:
-        fn_rows(n, d, src, nxt + t * rows, m, v, c, clip, out + (t + 1) * rows, out_next + t * rows)
-
-    return step_rows
+    return step
 
 
 def reward_scale_stepper(ret: np.ndarray, moments: tuple[np.ndarray, np.ndarray, np.ndarray], gamma: float,
@@ -293,19 +288,12 @@ def reward_scale_stepper(ret: np.ndarray, moments: tuple[np.ndarray, np.ndarray,
         return None
     r, (m, v, c) = ret.ctypes.data, (a.ctypes.data for a in moments)
     src, term, trunc, out = (a.ctypes.data for a in (raw_rewards, terminated, truncated, rewards))
-    if n == 1:
-        fn = loaded[0].ascent_reward_scale_step
+    fn = loaded[0].ascent_reward_scale_step if n == 1 else functools.partial(loaded[0].ascent_reward_scale_rows, n)
 
-        def step(t: int) -> None:
-            fn(r, m, v, c, gamma, clip, src + 4 * t, term + t, trunc + t, out + 4 * t)
+    def step(t: int) -> None:
+        fn(r, m, v, c, gamma, clip, src + 4 * n * t, term + n * t, trunc + n * t, out + 4 * n * t)
 
-        return step
-    fn_rows = loaded[0].ascent_reward_scale_rows
-
-    def step_rows(t: int) -> None:
-        fn_rows(n, r, m, v, c, gamma, clip, src + 4 * n * t, term + n * t, trunc + n * t, out + 4 * n * t)
-
-    return step_rows
+    return step
 
 
 def library() -> ctypes.CDLL | None:

@@ -627,41 +627,65 @@ void ascent_rmsprop(int64_t n, float *param, const float *grad, float *square_av
     }
 }
 
-/* One env's observation normalising for one step, in place (the collector's path for a single
- * env, where NumPy's per-call cost on rows of ~10 floats is most of a MuJoCo step): RunningNorm's
- * update with the row the env continues from, then both rows normalised with the new moments,
- * operation for operation as its NumPy code for one row (ascent/networks.py: _merged_moments with
- * n = 1 and a zero batch variance in double; the normalising in float, clipped as maximum then
- * minimum, so a NaN passes through as NumPy's does). */
-void ascent_obs_norm_step(int d, const float *raw_obs, const float *raw_next, double *mean, double *var,
-                          double *count, float clip, float *out_obs, float *out_next) {
-    const double c = *count, total = c + 1.0;
-    for (int j = 0; j < d; j++) {
-        const double delta = (double)raw_obs[j] - mean[j];
-        const double new_mean = mean[j] + delta * 1.0 / total;
-        var[j] = (var[j] * c + 0.0 + delta * delta * c * 1.0 / total) / total;
-        mean[j] = new_mean;
-    }
-    *count = total;
+/* The collector's per-step observation normalising and reward scaling, in place, where NumPy's
+ * per-call cost on rows of ~10 floats is most of a MuJoCo step: operation for operation the NumPy
+ * code of RunningNorm and RewardScaler (ascent/networks.py, ascent/envs/wrappers.py), so the
+ * results are equal to the bit. */
+
+/* (mean, var) of the data so far, c rows of it, merged with a batch of n rows of mean batch_mean
+ * and population variance batch_var, in double, as _merged_moments does it */
+static inline void merge_moments(double *mean, double *var, double c, double n, double batch_mean, double batch_var) {
+    const double total = c + n, delta = batch_mean - *mean;
+    const double new_mean = *mean + delta * n / total;
+    *var = (*var * c + batch_var * n + delta * delta * c * n / total) / total;
+    *mean = new_mean;
+}
+
+/* clipped as maximum then minimum, so a NaN passes through as NumPy's does */
+static inline float clip_float(float x, float clip) {
+    x = x < -clip ? -clip : x;
+    return x > clip ? clip : x;
+}
+
+/* n rows of both observations normalised in float with the (new) moments */
+static void normalise_rows(int n, int d, const double *mean, const double *var, float clip, const float *raw_obs,
+                           const float *raw_next, float *out_obs, float *out_next) {
     for (int j = 0; j < d; j++) {
         const float m = (float)mean[j], s = sqrtf((float)var[j] + 1e-8f);
-        float a = (raw_obs[j] - m) / s, b = (raw_next[j] - m) / s;
-        a = a < -clip ? -clip : a;
-        a = a > clip ? clip : a;
-        b = b < -clip ? -clip : b;
-        b = b > clip ? clip : b;
-        out_obs[j] = a;
-        out_next[j] = b;
+        for (int i = 0; i < n; i++) {
+            const size_t k = (size_t)i * d + j;
+            out_obs[k] = clip_float((raw_obs[k] - m) / s, clip);
+            out_next[k] = clip_float((raw_next[k] - m) / s, clip);
+        }
     }
 }
 
-/* n > 1 envs' observation normalising for one step, as RunningNorm's NumPy code for n rows: the
- * batch mean and (population) variance in double, each a sum over the rows in row order divided
- * by n, as NumPy reduces axis 0 of a C-contiguous array; merged as _merged_moments does; then every
- * row of both normalised in float as above. */
+/* the rewards divided by the float std of the returns, clipped; each return reset where its
+ * episode ended */
+static void scale_rewards(int n, double var, float clip, const float *reward, const uint8_t *terminated,
+                          const uint8_t *truncated, double *ret, float *out) {
+    const float std = (float)sqrt(var + 1e-8);
+    for (int i = 0; i < n; i++) {
+        if (terminated[i] || truncated[i]) ret[i] = 0.0;
+        out[i] = clip_float(reward[i] / std, clip);
+    }
+}
+
+/* One env: RunningNorm's update with the row the env continues from (NumPy's one-row path: that
+ * row is the batch mean, its variance exactly zero), then both rows normalised. */
+void ascent_obs_norm_step(int d, const float *raw_obs, const float *raw_next, double *mean, double *var,
+                          double *count, float clip, float *out_obs, float *out_next) {
+    const double c = *count;
+    for (int j = 0; j < d; j++) merge_moments(mean + j, var + j, c, 1.0, (double)raw_obs[j], 0.0);
+    *count = c + 1.0;
+    normalise_rows(1, d, mean, var, clip, raw_obs, raw_next, out_obs, out_next);
+}
+
+/* n > 1 envs: the batch mean and (population) variance in double, each a sum over the rows in
+ * row order divided by n, as NumPy reduces axis 0 of a C-contiguous array. */
 void ascent_obs_norm_rows(int n, int d, const float *raw_obs, const float *raw_next, double *mean, double *var,
                           double *count, float clip, float *out_obs, float *out_next) {
-    const double c = *count, total = c + (double)n;
+    const double c = *count;
     for (int j = 0; j < d; j++) {
         double sum = 0.0;
         for (int i = 0; i < n; i++) sum += (double)raw_obs[(size_t)i * d + j];
@@ -671,31 +695,15 @@ void ascent_obs_norm_rows(int n, int d, const float *raw_obs, const float *raw_n
             const double dev = (double)raw_obs[(size_t)i * d + j] - batch_mean;
             sq += dev * dev;
         }
-        const double batch_var = sq / (double)n;
-        const double delta = batch_mean - mean[j];
-        const double new_mean = mean[j] + delta * (double)n / total;
-        var[j] = (var[j] * c + batch_var * (double)n + delta * delta * c * (double)n / total) / total;
-        mean[j] = new_mean;
+        merge_moments(mean + j, var + j, c, (double)n, batch_mean, sq / (double)n);
     }
-    *count = total;
-    for (int j = 0; j < d; j++) {
-        const float m = (float)mean[j], s = sqrtf((float)var[j] + 1e-8f);
-        for (int i = 0; i < n; i++) {
-            const size_t k = (size_t)i * d + j;
-            float a = (raw_obs[k] - m) / s, b = (raw_next[k] - m) / s;
-            a = a < -clip ? -clip : a;
-            a = a > clip ? clip : a;
-            b = b < -clip ? -clip : b;
-            b = b > clip ? clip : b;
-            out_obs[k] = a;
-            out_next[k] = b;
-        }
-    }
+    *count = c + (double)n;
+    normalise_rows(n, d, mean, var, clip, raw_obs, raw_next, out_obs, out_next);
 }
 
-/* 2 to 7 envs' reward scaling for one step, as RewardScaler's NumPy code: the returns' batch mean
- * and variance summed in index order (NumPy's summation of fewer than 8 values), merged as above,
- * the returns reset where the episodes ended, each reward divided by the float std, clipped. */
+/* 2 to 7 envs' reward scaling: the discounted returns in double, their batch mean and variance
+ * summed in index order (NumPy's summation of fewer than 8 values) and merged, then the rewards
+ * scaled. */
 void ascent_reward_scale_rows(int n, double *ret, double *mean, double *var, double *count, double gamma,
                               float clip, const float *reward, const uint8_t *terminated, const uint8_t *truncated,
                               float *out) {
@@ -711,35 +719,19 @@ void ascent_reward_scale_rows(int n, double *ret, double *mean, double *var, dou
         const double dev = ret[i] - batch_mean;
         sq += dev * dev;
     }
-    const double batch_var = sq / (double)n;
-    const double c = *count, total = c + (double)n, delta = batch_mean - mean[0];
-    const double new_mean = mean[0] + delta * (double)n / total;
-    var[0] = (var[0] * c + batch_var * (double)n + delta * delta * c * (double)n / total) / total;
-    mean[0] = new_mean;
-    *count = total;
-    const float std = (float)sqrt(var[0] + 1e-8);
-    for (int i = 0; i < n; i++) {
-        if (terminated[i] || truncated[i]) ret[i] = 0.0;
-        float x = reward[i] / std;
-        x = x < -clip ? -clip : x;
-        out[i] = x > clip ? clip : x;
-    }
+    const double c = *count;
+    merge_moments(mean, var, c, (double)n, batch_mean, sq / (double)n);
+    *count = c + (double)n;
+    scale_rewards(n, var[0], clip, reward, terminated, truncated, ret, out);
 }
 
-/* One env's reward scaling for one step, as RewardScaler's NumPy code (ascent/envs/wrappers.py):
- * the discounted return in double, its running variance updated as above, the return reset where
- * the episode ended, and the reward divided by the float std of that return, clipped. */
+/* One env's reward scaling: its return is the batch mean, the batch variance exactly zero. */
 void ascent_reward_scale_step(double *ret, double *mean, double *var, double *count, double gamma, float clip,
                               const float *reward, const uint8_t *terminated, const uint8_t *truncated,
                               float *out) {
-    const double r = ret[0] * gamma + (double)reward[0];
-    const double c = *count, total = c + 1.0, delta = r - mean[0];
-    const double new_mean = mean[0] + delta * 1.0 / total;
-    var[0] = (var[0] * c + 0.0 + delta * delta * c * 1.0 / total) / total;
-    mean[0] = new_mean;
-    *count = total;
-    ret[0] = terminated[0] || truncated[0] ? 0.0 : r;
-    float x = reward[0] / (float)sqrt(var[0] + 1e-8);
-    x = x < -clip ? -clip : x;
-    out[0] = x > clip ? clip : x;
+    ret[0] = ret[0] * gamma + (double)reward[0];
+    const double c = *count;
+    merge_moments(mean, var, c, 1.0, ret[0], 0.0);
+    *count = c + 1.0;
+    scale_rewards(1, var[0], clip, reward, terminated, truncated, ret, out);
 }
