@@ -158,16 +158,19 @@ def _counted(calls: list[str], name: str, method: Callable[..., Any]) -> Callabl
     return lambda *a: calls.append(name) or method(*a)
 
 
-@pytest.mark.parametrize(("env_id", "normalize", "num_envs"), [
-    ("CartPole-v1", False, 6), ("FrozenLake-v1", False, 6), ("ascent/Endless-v0", False, 6), ("CartPole-v1", True, 6),
-    ("Pendulum-v1", False, 6), ("Pendulum-v1", True, 6), ("CartPole-v1", True, 1), ("Pendulum-v1", True, 1),
-    ("Pendulum-v1", True, 2), ("Pendulum-v1", True, 9)])
-def test_numpy_buffer_rollouts_equal_per_step_tensor_rollouts(env_id, normalize, num_envs, monkeypatch):
+@pytest.mark.parametrize(("env_id", "normalize", "num_envs", "backend"), [
+    *((env_id, normalize, n, "gymnasium") for env_id, normalize, n in [
+        ("CartPole-v1", False, 6), ("FrozenLake-v1", False, 6), ("ascent/Endless-v0", False, 6), ("CartPole-v1", True, 6),
+        ("Pendulum-v1", False, 6), ("Pendulum-v1", True, 6), ("CartPole-v1", True, 1), ("Pendulum-v1", True, 1),
+        ("Pendulum-v1", True, 2), ("Pendulum-v1", True, 9)]),
+    ("CartPole-v1", False, 32, "torch"), ("CartPole-v1", True, 3, "torch")])
+def test_numpy_buffer_rollouts_equal_per_step_tensor_rollouts(env_id, normalize, num_envs, backend, monkeypatch):
     """The collector's NumPy-buffer path (Gymnasium sync envs, the compiled sampler) gives the
     rollouts the per-step tensor path gives from the same seeds, field for field and episode for
     episode, through terminations (CartPole, FrozenLake), flattened Discrete observations
     (FrozenLake), truncations (Endless' 20-step limit, Pendulum's 200), Gaussian actions
-    (Pendulum), and observation normalising with reward scaling in between (``normalize``), by
+    (Pendulum), ascent's own compiled CartPole (``backend="torch"``), and observation normalising
+    with reward scaling in between (``normalize``), by
     the compiled per-step normalising and scaling, which must then be what ran (the rewards of 8
     or more envs by NumPy's, which sums their returns pairwise)."""
     from ascent.envs.wrappers import RewardScaler
@@ -179,7 +182,8 @@ def test_numpy_buffer_rollouts_equal_per_step_tensor_rollouts(env_id, normalize,
     rollouts = {}
     for buffers in (True, False):
         torch.manual_seed(0)
-        env = make_env(env_id, num_envs)
+        env = make_env(env_id, num_envs, backend=backend)
+        assert env.writes_arrays  # type: ignore[attr-defined]
         env.writes_arrays = buffers  # type: ignore[attr-defined]
         policy = ActorCritic(env.obs_dim, env.action, hidden=(16,), normalize_obs=normalize)
         collector = Collector(env, policy, seed=1, gamma=0.99, scale_rewards=normalize)

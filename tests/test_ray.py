@@ -4,7 +4,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
@@ -64,32 +63,40 @@ def busy_cpus():
 
 
 def test_killed_worker_comes_back_on_a_busy_machine(tmp_path, capfd, busy_cpus):
-    test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=12_000, kill_after=0.3)
+    test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=12_000)
     err = capfd.readouterr().err
     assert "is lost" not in err
 
 
-def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=40_000, kill_after=0.5):
+def test_killed_worker_is_restarted_and_the_run_goes_on(tmp_path, capfd, steps=40_000):
     from ascent.distributed import ray_collector
 
-    killed = []
+    pids: list[int] = []
+    killed: list[int] = []
     original = ray_collector.RayCollector.__init__
 
-    def init_and_schedule_kill(self, *a, **kw):
+    def init_and_note_pid(self, *a, **kw):
         original(self, *a, **kw)
-        pid = self.pids()[1]
+        pids.append(self.pids()[1])
 
-        def kill():
-            time.sleep(kill_after)
-            os.kill(pid, signal.SIGKILL)
-            killed.append(pid)
+    def kill_after_first_update(event):
+        # killed between updates, so the next collection meets the dead worker however fast or
+        # slow this machine is (a timer could fire after a short run had already finished)
+        if event.update == 1:
+            os.kill(pids[0], signal.SIGKILL)
+            killed.append(pids[0])
+            for _ in range(200):  # until the process is gone
+                try:
+                    os.kill(pids[0], 0)
+                except ProcessLookupError:
+                    break
+                time.sleep(0.01)
 
-        threading.Thread(target=kill, daemon=True).start()
-
-    ray_collector.RayCollector.__init__ = init_and_schedule_kill
+    ray_collector.RayCollector.__init__ = init_and_note_pid
     try:
         run = ascent.train("ppo", "CartPole-v1", seed=1, steps=steps, out=tmp_path / "k", progress=False,
-                           target=float("inf"), overrides={"backend": "ray", "workers": 2})
+                           target=float("inf"), overrides={"backend": "ray", "workers": 2},
+                           on_update=kill_after_first_update)
     finally:
         ray_collector.RayCollector.__init__ = original
     assert killed and run.steps >= steps

@@ -33,6 +33,11 @@ class Batch:
     def __getitem__(self, idx: torch.Tensor) -> Batch:
         return Batch(*(t[idx] for t in (self.obs, self.actions, self.log_probs, self.advantages, self.returns, self.values)))
 
+    def rows(self, start: int, stop: int) -> Batch:
+        """Rows ``start:stop`` as views (no copy)."""
+        return Batch(*(t[start:stop] for t in (self.obs, self.actions, self.log_probs, self.advantages, self.returns,
+                                               self.values)))
+
 
 def make_batch(rollout: Rollout, advantages: torch.Tensor, returns: torch.Tensor) -> Batch:
     m = rollout.valid
@@ -98,8 +103,13 @@ def rmsprop(params: Iterable[nn.Parameter], lr: float, alpha: float = 0.99, eps:
     return torch.optim.RMSprop(params, lr=lr, alpha=alpha, eps=eps, foreach=True)
 
 
-def minibatches(n: int, size: int, device: torch.device) -> Iterator[torch.Tensor]:
-    """Shuffled index tensors of ``size`` covering ``range(n)`` (the last may be shorter)."""
-    perm = torch.randperm(n, device=device)
-    for start in range(0, n, size):
-        yield perm[start : start + size]
+def minibatches(batch: Batch, size: int) -> Iterator[Batch]:
+    """One epoch of shuffled minibatches of ``size`` covering the batch (the last may be shorter):
+    the batch gathered once in a random order, then cut into consecutive rows, which hold what
+    gathering each minibatch's indices would, at one gather an epoch instead of one a minibatch."""
+    perm = torch.randperm(len(batch), device=batch.obs.device)
+    # index_select: what batch[perm] gathers, at half the cost of advanced indexing on the CPU
+    shuffled = Batch(*(t.index_select(0, perm) for t in (batch.obs, batch.actions, batch.log_probs, batch.advantages,
+                                                          batch.returns, batch.values)))
+    for start in range(0, len(batch), size):
+        yield shuffled.rows(start, start + size)

@@ -66,8 +66,7 @@ def update(
     steps, stopped = 0, False
     whole = cfg.minibatch_size >= len(batch)  # one minibatch: the whole batch, no shuffled copy
     for _ in range(cfg.epochs):
-        for idx in [None] if whole else minibatches(len(batch), cfg.minibatch_size, batch.obs.device):
-            mb = batch if idx is None else batch[idx]
+        for mb in [batch] if whole else minibatches(batch, cfg.minibatch_size):
             opt.zero_grad(set_to_none=True)
             metrics = gradient(mb, progress)
             if cfg.target_kl > 0 and float(metrics["policy/approx_kl"]) > 1.5 * cfg.target_kl:

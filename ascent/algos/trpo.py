@@ -126,9 +126,9 @@ def update(
     vf_sum: torch.Tensor | float = 0.0  # summed as a tensor where autograd gives one, read once
     n = 0
     for _ in range(cfg.critic_epochs):
-        for idx in minibatches(len(batch), cfg.minibatch_size, batch.obs.device):
+        for mb in minibatches(batch, cfg.minibatch_size):
             critic_opt.zero_grad(set_to_none=False)  # (an accelerator adds into existing gradients)
-            vf_sum = vf_sum + gradient(batch[idx], progress)["loss/value"]
+            vf_sum = vf_sum + gradient(mb, progress)["loss/value"]
             critic_opt.step()
             n += 1
     with torch.no_grad():

@@ -174,11 +174,37 @@ class CartPoleTorch(_NativeEnv):
         terminated = (xp.abs(new[:, 0]) > self.x_threshold) | (xp.abs(new[:, 2]) > self.theta_threshold)
         return new, xp.ones_like(x), terminated
 
-    def step(self, actions: torch.Tensor) -> Step:
+    def __init__(self, num_envs: int, device: torch.device | str = "cpu", max_episode_steps: int = 0) -> None:
+        super().__init__(num_envs, device, max_episode_steps)
+        # with the compiled step, fixed-length rollouts are written straight into the collector's
+        # NumPy buffers (``step_into``): no tensor is made per step, as for Gymnasium's sync envs
+        self.writes_arrays = bool(self._step_kernel())
+
+    def _step_kernel(self) -> Any:
         if self._kernel is None:
             self._kernel = (cartpole_step() if self.on_cpu else None) or False  # False: none to be had
-        kernel = self._kernel
-        if not kernel:
+        return self._kernel
+
+    def _compiled_step(self, actions: int, next_obs: int, terminated: np.ndarray, truncated: np.ndarray) -> int:
+        """The compiled step on the addresses of int64 actions and float32 [N, 4] ``next_obs``, in
+        place on the state; returns how many envs ended, whose state it leaves for the reset."""
+        if self._bound is None or self._bound[0] is not self.state or self._bound[1] is not self.steps:
+            # the kernel writes through raw pointers: the arrays must be what it reads them as
+            self.state = np.ascontiguousarray(self.state, dtype=np.float64)
+            self.steps = np.ascontiguousarray(self.steps, dtype=np.int64)
+            self._bound = (self.state, self.steps, self.state.ctypes.data, self.steps.ctypes.data)
+        return self._kernel(self.num_envs, self._bound[2], actions, self._bound[3], self.max_episode_steps,
+                            next_obs, terminated.ctypes.data, truncated.ctypes.data)
+
+    def _reset_ended(self, done: int, terminated: np.ndarray, truncated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ended = terminated | truncated
+        fresh = self._draw(done)
+        self.state[ended] = fresh
+        self.steps[ended] = 0
+        return ended, fresh
+
+    def step(self, actions: torch.Tensor) -> Step:
+        if not self._step_kernel():
             return super().step(actions)
         # the same step in one compiled call (ascent.kernels), in place on the state: on a few envs
         # the NumPy version's thirty array ops cost more than the collector's policy
@@ -187,25 +213,41 @@ class CartPoleTorch(_NativeEnv):
         if acts.numel() != n:
             raise ValueError(f"{acts.numel()} actions for {n} envs")
         next_obs = torch.empty(n, 4)
-        terminated = torch.empty(n, dtype=torch.bool)
-        truncated = torch.empty(n, dtype=torch.bool)
-        if self._bound is None or self._bound[0] is not self.state or self._bound[1] is not self.steps:
-            # the kernel writes through raw pointers: the arrays must be what it reads them as
-            self.state = np.ascontiguousarray(self.state, dtype=np.float64)
-            self.steps = np.ascontiguousarray(self.steps, dtype=np.int64)
-            self._bound = (self.state, self.steps, self.state.ctypes.data, self.steps.ctypes.data)
-        done = kernel(n, self._bound[2], acts.data_ptr(), self._bound[3], self.max_episode_steps,
-                      next_obs.data_ptr(), terminated.data_ptr(), truncated.data_ptr())
+        terminated = np.empty(n, dtype=bool)
+        truncated = np.empty(n, dtype=bool)
+        done = self._compiled_step(acts.data_ptr(), next_obs.data_ptr(), terminated, truncated)
         obs = next_obs
         if done:
-            ended = terminated.numpy() | truncated.numpy()
-            fresh = self._draw(done)
-            self.state[ended] = fresh
-            self.steps[ended] = 0
+            ended, fresh = self._reset_ended(done, terminated, truncated)
             reset_obs = next_obs.numpy().copy()
             reset_obs[ended] = fresh  # cast to float32 as the observation is
             obs = torch.from_numpy(reset_obs)
-        return Step(obs=obs, next_obs=next_obs, reward=torch.ones(n), terminated=terminated, truncated=truncated)
+        return Step(obs=obs, next_obs=next_obs, reward=torch.ones(n), terminated=torch.from_numpy(terminated),
+                    truncated=torch.from_numpy(truncated))
+
+    def step_into(self, actions: np.ndarray, obs: np.ndarray, next_obs: np.ndarray, reward: np.ndarray,
+                  terminated: np.ndarray, truncated: np.ndarray, check: bool = True) -> None:
+        """``step`` written into NumPy rows (``actions`` int64 [N], ``obs``/``next_obs`` float32
+        [N, 4], the rest [N]), value for value; CPU with the compiled step only (``writes_arrays``).
+        CartPole's state stays finite, so ``check`` has nothing to check."""
+        if not self.writes_arrays:
+            raise RuntimeError("step_into needs the compiled CartPole step on the CPU")
+        n = self.num_envs
+        rows = ((actions, np.int64, (n,)), (obs, np.float32, (n, 4)), (next_obs, np.float32, (n, 4)),
+                (terminated, np.bool_, (n,)), (truncated, np.bool_, (n,)))
+        for a, dtype, shape in rows:
+            if a.dtype != dtype or a.shape != shape or not a.flags.c_contiguous:
+                raise ValueError(f"step_into takes C-contiguous {np.dtype(dtype).name} rows of shape {shape}, "
+                                 f"got {a.dtype} {a.shape}")
+        done = self._compiled_step(actions.ctypes.data, next_obs.ctypes.data, terminated, truncated)
+        obs[:] = next_obs
+        if done:
+            ended, fresh = self._reset_ended(done, terminated, truncated)
+            obs[ended] = fresh  # cast to float32 as the observation is
+        reward[:] = 1.0
+
+    def check_rows(self, next_obs: np.ndarray, rewards: np.ndarray) -> None:
+        """Nothing to check: CartPole's observations and rewards are finite by construction."""
 
 
 class PendulumTorch(_NativeEnv):
