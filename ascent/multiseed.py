@@ -6,8 +6,9 @@ algorithm (TRPO included) and every option (``target_kl``, ``normalize_obs``, im
 works with many seeds, and ``seeds=[s]`` reproduces the single run with seed ``s`` bit for bit.
 The runs share the machine through a pool of worker processes, one per core by default, forked
 from this one after torch is imported, so no run pays the import again. The seeds' curves are drawn
-once, all in one figure, ``OUT/curves.png`` (against env steps); ``ascent plot OUT/seed_k`` draws
-any one seed's own. Resume a multi-seed run
+once, all in one figure, ``OUT/curves.png`` (against env steps), by a helper process that warms up
+at a low priority while the runs train; ``ascent plot OUT/seed_k`` draws any one seed's own.
+Resume a multi-seed run
 as a whole (``train_seeds(..., resume=OUT)``: every unfinished seed continues from its own
 checkpoint) or one seed at a time (``ascent train --resume OUT/seed_k``).
 """
@@ -24,7 +25,7 @@ from typing import Any
 
 from ascent.config import make_config
 from ascent.errors import AscentError
-from ascent.plots import save_curves
+from ascent.plots import CurvesDrawer
 
 __all__ = ["train_seeds", "MultiSeedResult"]
 
@@ -105,26 +106,35 @@ def train_seeds(
     width = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
     start = time.perf_counter()
     results: list[dict[str, Any]] = []
-    if width == 1:
-        results = [_one(job) for job in jobs]
-    else:
-        # fork: the workers inherit the imported torch and ascent, so a run costs no second import
-        with multiprocessing.get_context("fork").Pool(width) as pool:
-            for job, result in zip(jobs, pool.imap(_one, jobs)):
-                results.append(result)
-                if progress and "error" not in result:
-                    print(f"{Path(job.get('out') or job['resume']).name}: {result['stop']}; {result['steps']:,} steps",
-                          file=sys.stderr)
-    errors = [r["error"] for r in results if "error" in r]
-    if errors:
-        raise AscentError(f"{len(errors)} of {len(jobs)} seeds failed; the first: {errors[0]}")
-    all_seeds = [run_dir / f"seed_{s}" for s in json.loads((run_dir / "seeds.json").read_text())["seeds"]]
-    # one figure of every seed, drawn here once the cores are free, instead of one per seed: a
-    # figure costs about a quarter of a short CartPole run's training, which K seeds would pay K times
+    # one figure of every seed at the end, instead of one per seed. Its helper process imports
+    # matplotlib and lays out a first figure (half of a figure's ~1 s) at a low priority while the
+    # runs train, so only the drawing is left once they end (at nice 19 it starved, and its
+    # import was left to the end; at 10 the 16-seed CartPole runs took no longer than at 0)
+    drawer: CurvesDrawer | None = None
     try:
-        save_curves([d for d in all_seeds if (d / "episodes.csv").exists()], run_dir / "curves.png", x="steps")
-    except Exception as e:  # noqa: BLE001 - a plot must never cost the runs
-        print(f"warning: could not draw {run_dir / 'curves.png'}: {e}", file=sys.stderr)
+        if width == 1:
+            drawer = CurvesDrawer(nice=10)
+            results = [_one(job) for job in jobs]
+        else:
+            # fork: the workers inherit the imported torch and ascent, so a run costs no second import
+            with multiprocessing.get_context("fork").Pool(width) as pool:
+                drawer = CurvesDrawer(nice=10)  # after the fork: no worker holds the helper's pipe
+                for job, result in zip(jobs, pool.imap(_one, jobs)):
+                    results.append(result)
+                    if progress and "error" not in result:
+                        print(f"{Path(job.get('out') or job['resume']).name}: {result['stop']}; "
+                              f"{result['steps']:,} steps", file=sys.stderr)
+        errors = [r["error"] for r in results if "error" in r]
+        if errors:
+            raise AscentError(f"{len(errors)} of {len(jobs)} seeds failed; the first: {errors[0]}")
+        all_seeds = [run_dir / f"seed_{s}" for s in json.loads((run_dir / "seeds.json").read_text())["seeds"]]
+        try:
+            drawer.draw([d for d in all_seeds if (d / "episodes.csv").exists()], run_dir / "curves.png", x="steps")
+        except Exception as e:  # noqa: BLE001 - a plot must never cost the runs
+            print(f"warning: could not draw {run_dir / 'curves.png'}: {e}", file=sys.stderr)
+    finally:
+        if drawer is not None:
+            drawer.close()  # (a no-op once it has drawn)
     seconds = time.perf_counter() - start
     return MultiSeedResult(run_dir, seed_list, [r["avg100"] for r in results], seconds,
                            [r["steps"] for r in results])

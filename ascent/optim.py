@@ -22,6 +22,7 @@ If something outside the optimiser rebinds a parameter's storage or gradient (``
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Iterable
 
 import torch
@@ -31,6 +32,9 @@ from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimize
 from ascent.kernels import library
 
 __all__ = ["FlatAdam", "FlatRMSprop", "clip_and_step", "clip_grads", "flat_optimizer_supported"]
+
+_data_ptr = torch.Tensor.data_ptr
+_grad_of = operator.attrgetter("grad")
 
 
 def flat_optimizer_supported(params: Iterable[nn.Parameter]) -> bool:
@@ -90,10 +94,14 @@ class _FlatOptimizer(torch.optim.Optimizer):
                 offset += n
 
     def _ensure_bound(self) -> None:
-        for p, pp, gp in zip(self._params, self._param_ptrs, self._grad_ptrs):
-            if p.data_ptr() != pp or p.grad is None or p.grad.data_ptr() != gp:
-                self._bind()
-                break
+        # map: C loops over the parameters, as this runs twice a minibatch step
+        try:
+            bound = (list(map(_data_ptr, self._params)) == self._param_ptrs
+                     and list(map(_data_ptr, map(_grad_of, self._params))) == self._grad_ptrs)
+        except TypeError:  # a gradient set to None
+            bound = False
+        if not bound:
+            self._bind()
         self._bound_since_step = True
 
     def _ensure_bound_once(self) -> None:

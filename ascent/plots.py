@@ -203,7 +203,9 @@ class CurvesDrawer:
     ``train`` returns. Where the helper cannot start or fails, ``draw`` draws in this process.
     """
 
-    def __init__(self, enabled: bool = True) -> None:
+    def __init__(self, enabled: bool = True, nice: int = 0) -> None:
+        """``nice``: how much lower than this process's the helper's CPU priority is (a helper
+        started beside busy workers warms up on the cycles they leave idle, without slowing them)."""
         self._proc: subprocess.Popen[bytes] | None = None
         self.enabled = enabled
         if not BACKGROUND or not enabled:
@@ -218,6 +220,12 @@ class CurvesDrawer:
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "MPLBACKEND": "Agg"})
         except OSError:
             self._proc = None
+            return
+        if nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, self._proc.pid, min(os.getpriority(os.PRIO_PROCESS, 0) + nice, 19))
+            except (OSError, AttributeError):  # not permitted, or no such call here: it runs at ours
+                pass
 
     def draw(self, runs: Sequence[Path], out: Path, x: str = "episodes") -> Path | None:
         """The figure of ``runs`` into ``out``; None when this drawer is disabled."""

@@ -8,6 +8,7 @@ buffer; ``stacked_views`` finds the views over that buffer (None where the layou
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -89,9 +90,16 @@ class StackedViews:
     key: tuple[int, ...]  # where every tensor lived when the views were made
 
 
+_data_ptr = torch.Tensor.data_ptr
+_grad_of = operator.attrgetter("grad")
+
+
 def storage_key(params: list[nn.Parameter]) -> tuple[int, ...]:
     """Where each parameter and gradient lives: views stay valid while this is unchanged."""
-    return tuple([p.data_ptr() for p in params] + [0 if p.grad is None else p.grad.data_ptr() for p in params])
+    try:  # map: C loops, as this is checked at every minibatch
+        return (*map(_data_ptr, params), *map(_data_ptr, map(_grad_of, params)))
+    except TypeError:  # some gradient is None
+        return (*map(_data_ptr, params), *(0 if p.grad is None else p.grad.data_ptr() for p in params))
 
 
 def stacked_views(actor: nn.Sequential, critic: nn.Sequential | None) -> StackedViews | None:

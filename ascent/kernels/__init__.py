@@ -306,7 +306,7 @@ def _as(t: torch.Tensor, dtype: torch.dtype, numel: int) -> torch.Tensor:
     """``t`` as a contiguous CPU tensor of ``dtype`` whose memory the kernel may read."""
     if t.numel() != numel:
         raise ValueError(f"a tensor of shape {tuple(t.shape)} where the kernel expects {numel} elements")
-    if t.dtype is not dtype or t.device.type != "cpu" or not t.is_contiguous():
+    if t.dtype is not dtype or not t.is_cpu or not t.is_contiguous():
         t = t.to("cpu", dtype).contiguous()
     return t
 
