@@ -232,10 +232,13 @@ def test_a_config_field_the_accelerator_does_not_know_sends_the_run_to_autograd(
     assert acc is None and "kl_coef" in reason
 
 
+_PPO_LOSS = ppo.loss  # as written (a test below puts edited versions in its place)
+
+
 def _kl_penalised_loss(policy: ActorCritic, mb: Batch, cfg: Any, progress: float = 0.0
                        ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """ppo.loss with one more term, as an edit to ppo.loss would add it (no config field changed)."""
-    total, metrics = ppo.loss(policy, mb, cfg, progress)
+    total, metrics = _PPO_LOSS(policy, mb, cfg, progress)
     log_probs, _, _ = policy.evaluate_actions(mb.obs, mb.actions)
     return total + 0.5 * (log_probs - mb.log_probs).square().mean(), metrics
 
@@ -276,6 +279,56 @@ def test_self_check_keeps_an_accelerator_that_matches() -> None:
         _assert_close([p.grad for p in parameter_order(policy)], want)
     assert gradient.accelerator is not None and not notices
     assert gradient.record()["self_check"].startswith("passed")
+
+
+@pytest.mark.parametrize("acc", ACCELERATED, ids=lambda a: a.name)
+@pytest.mark.parametrize("case", range(8))
+def test_the_self_check_passes_every_accelerator_on_the_differential_cases(acc: Any, case: int) -> None:
+    """The self-check's tolerance against the float32 arithmetic of the randomised cases (heads,
+    sizes, activations, coefficients), at the point itself and at the perturbed one: no false alarm."""
+    rng = random.Random(1000 * case + 7)
+    torch.manual_seed(case)
+    kind = "box" if case % 2 else "discrete"
+    n_actions = rng.randint(1 if kind == "box" else 2, 5)
+    policy = _randomised_policy(rng, obs_dim=rng.randint(1, 9), n_actions=n_actions, kind=kind)
+    cfg = _randomised_config(rng, acc.algo)
+    adam(parameter_order(policy), lr=1e-3)
+    if acc.supports(policy, cfg) is not None:
+        pytest.skip(f"{acc.name}: {acc.supports(policy, cfg)}")
+    notices: list[str] = []
+    gradient = Gradient(_minibatch_loss(acc.algo), policy, cfg, accelerate=True, notice=notices.append)
+    assert gradient.accelerator is acc
+    gradient(_batch(policy, n_actions, torch.Generator().manual_seed(case)), rng.random())
+    assert not notices and gradient.record()["self_check"].startswith("passed"), notices
+
+
+def _entropy_bonus_loss(policy: ActorCritic, mb: Batch, cfg: Any, progress: float = 0.0
+                        ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """ppo.loss with an entropy bonus written in by hand (the preset's ent_coef stays 0)."""
+    total, metrics = _PPO_LOSS(policy, mb, cfg, progress)
+    _, entropy, _ = policy.evaluate_actions(mb.obs, mb.actions)
+    return total - 0.01 * entropy.mean(), metrics
+
+
+@pytest.mark.parametrize("edited", [_entropy_bonus_loss, _kl_penalised_loss])
+def test_self_check_sees_a_term_whose_gradient_vanishes_at_a_runs_first_minibatch(
+        edited: Any, tmp_path: Any, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """At a run's first minibatch the policy is its own old policy (r = 1) and nearly uniform (the
+    actor's last layer starts at gain 0.01): neither an entropy bonus nor a penalty on log r has a
+    gradient there, so a check at that point alone passes an edited loss. The perturbed point
+    tells both apart, and the run goes on with the edited loss."""
+    if kernels.load() is None:
+        pytest.skip("no C compiler here")
+    monkeypatch.setattr(ppo, "loss", edited)
+    result = train("ppo", "CartPole-v1", steps=2048, out=tmp_path / "run", progress=False)
+    record = json.loads((result.run_dir / "run.json").read_text())["gradient"]
+    assert record["path"] == "autograd" and record["self_check"].startswith("failed"), record
+    assert "at a perturbed point" in record["self_check"]
+    assert "disagrees with autograd" in capsys.readouterr().err
+    monkeypatch.undo()  # the loss as written: the same run keeps the accelerator
+    result = train("ppo", "CartPole-v1", steps=2048, out=tmp_path / "plain", progress=False)
+    record = json.loads((result.run_dir / "run.json").read_text())["gradient"]
+    assert record["path"].startswith("compiled") and record["self_check"].startswith("passed"), record
 
 
 @pytest.mark.parametrize("algo", ["ppo", "a2c", "reinforce", "trpo"])

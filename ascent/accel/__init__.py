@@ -7,17 +7,18 @@ policies it covers and an explicit allow-list of the config fields it knows: a f
 know, a head or a network it does not cover, and the run takes autograd of ``loss()`` by itself.
 
 ``Gradient`` is what the algorithms call for a minibatch's gradient. At its first call in a run it
-computes both the accelerator's gradient and autograd's on the same minibatch and compares them;
-on a mismatch the run goes on with autograd and says so in one line. An edited ``loss()`` can
+computes both the accelerator's gradient and autograd's on the same minibatch and compares them,
+there and at a perturbed copy of that point (parameters moved, old log-probabilities shifted),
+where no term's gradient vanishes as some do at a fresh policy; on a mismatch the run goes on
+with autograd and says so in one line. An edited ``loss()`` can
 therefore never be ignored silently, even where no config field changed.
 """
 
 from __future__ import annotations
 
-import math
 import sys
 from collections.abc import Callable
-from dataclasses import fields
+from dataclasses import fields, is_dataclass, replace
 from typing import Any, Protocol
 
 import torch
@@ -32,9 +33,10 @@ Metrics = dict[str, Any]  # detached tensors (autograd) or floats (a kernel), by
 LossFn = Callable[..., "tuple[torch.Tensor, Metrics]"]
 """``loss(policy, batch, cfg, progress) -> (loss to minimise, detached metrics)``."""
 
-SELF_CHECK_RTOL = 1e-3
-"""How far (relative L2 norm) an accelerator's gradient may stray from autograd's at the self-check:
-float32 reassociation gives ~1e-6; a missing or changed loss term gives far more."""
+SELF_CHECK_RTOL = 1e-4
+"""How far an accelerator's gradient may stray from autograd's at the self-check, in each tensor
+relative to that tensor's largest entry: float32 reassociation gives ~1e-6; a missing or changed
+loss term gives far more."""
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,
@@ -166,8 +168,11 @@ class Gradient:
         if acc is None:
             return self.autograd(batch, progress)
         if not self.checked:
+            probe = _probe_batch(batch)
             return self._checked_call(lambda: acc.gradient(self.policy, batch, self.cfg, progress),
-                                      lambda: self.autograd(batch, progress))
+                                      lambda: self.autograd(batch, progress),
+                                      (lambda: acc.gradient(self.policy, probe, self.cfg, progress),
+                                       lambda: self.autograd(probe, progress)))
         metrics = acc.gradient(self.policy, batch, self.cfg, progress)
         return self.autograd(batch, progress) if metrics is None else metrics
 
@@ -185,45 +190,45 @@ class Gradient:
             return fused(self.policy, rollout, self.cfg, progress)
 
         if not self.checked:
-            return self._checked_call(fast, reference)
+            return self._checked_call(fast, reference, (fast, reference))
         got = fast()
         return reference() if got is None else got
 
-    def _checked_call(self, fast: Callable[[], Any], reference: Callable[[], Any]) -> Any:
+    def _checked_call(self, fast: Callable[[], Any], reference: Callable[[], Any],
+                      probe: tuple[Callable[[], Any], Callable[[], Any]]) -> Any:
         """Run ``fast`` and ``reference`` (each accumulating gradients and returning the metrics, or a
         tuple whose first item they are) from the same gradients. Where they agree, leave ``fast``'s
-        gradients and return its result; where not, drop the accelerator and keep the reference's."""
+        gradients and return its result; where not, drop the accelerator and keep the reference's.
+
+        They are first compared at a generic point, ``probe`` (the same pair on a copy of the
+        minibatch whose old log-probabilities are shifted) with every parameter moved by a fixed
+        random amount, then put back: at the first minibatch of a run the policy is its own old
+        policy (r = 1) and nearly uniform, where the gradient of a term on the ratio or of an
+        entropy bonus vanishes, so an edit adding one would pass a check there alone."""
         params = [p for p in self.policy.parameters() if p.requires_grad]
         before = [None if p.grad is None else p.grad.clone() for p in params]
-        got = fast()
-        if got is None:  # it could not run on this call: try again at the next
+        problems: list[str] = []
+        saved = [p.detach().clone() for p in params]
+        noise = torch.Generator().manual_seed(0)  # its own stream: the run's draws are not touched
+        with torch.no_grad():
+            for p in params:
+                p.add_(0.1 * torch.randn(p.shape, generator=noise, dtype=p.dtype).to(p.device))
+        try:
+            compared = self._compare(*probe, params, before)
+        finally:
+            with torch.no_grad():
+                for p, s in zip(params, saved):
+                    p.copy_(s)
+            _restore_grads(params, before)
+        probe_rel = None
+        if compared is not None:
+            problems += [f"{line} (at a perturbed point)" for line in compared[0]]
+            probe_rel = compared[4]
+        compared = self._compare(fast, reference, params, before)
+        if compared is None:  # it could not run on this call: try again at the next
             return reference()
-        got_metrics = got if isinstance(got, dict) else got[0]
-        got_grads = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in params]
-        for p, b in zip(params, before):
-            if b is None:
-                p.grad = None
-            else:
-                p.grad.copy_(b)  # type: ignore[union-attr]
-        want = reference()
-        want_metrics = want if isinstance(want, dict) else want[0]
-        diffs, norms = [], []
-        for p, b, g in zip(params, before, got_grads):
-            ref = torch.zeros_like(p) if p.grad is None else p.grad - (0 if b is None else b)
-            fast_g = g - (0 if b is None else b)
-            diffs.append(float((fast_g.double() - ref.double()).square().sum()))
-            norms.append(float(ref.double().square().sum()))
-        rel = math.sqrt(sum(diffs)) / max(math.sqrt(sum(norms)), 1e-12)
-        problems = []
-        if not rel <= SELF_CHECK_RTOL:
-            problems.append(f"gradient off by {rel:.2e} (relative)")
-        if set(got_metrics) != set(want_metrics):
-            problems.append(f"reports {sorted(got_metrics)} where loss() reports {sorted(want_metrics)}")
-        else:
-            for key, w in want_metrics.items():
-                a, b_ = float(got_metrics[key]), float(w)
-                if not abs(a - b_) <= 1e-3 * abs(b_) + 1e-5:
-                    problems.append(f"{key} {a:.6g} where loss() gives {b_:.6g}")
+        real_problems, got, want, got_grads, rel = compared
+        problems += real_problems
         self.checked = True
         assert self.accelerator is not None
         if problems:
@@ -234,7 +239,8 @@ class Gradient:
             self.reason = f"{self.accelerator.name} failed its self-check"
             self.accelerator = None
             return want
-        self.check_result = f"passed (gradient within {rel:.1e} relative)"  # checkpointed: a resume keeps it
+        at_probe = "" if probe_rel is None else f"; {probe_rel:.1e} at a perturbed point"
+        self.check_result = f"passed (gradient within {rel:.1e} relative{at_probe})"  # checkpointed: a resume keeps it
         # the accelerator's own gradients go on, so that a run's trajectory does not depend on
         # which update was its first (a resumed run checks again)
         for p, g in zip(params, got_grads):
@@ -243,3 +249,56 @@ class Gradient:
             else:
                 p.grad.copy_(g)
         return got
+
+    def _compare(self, fast: Callable[[], Any], reference: Callable[[], Any], params: list[torch.Tensor],
+                 before: list[torch.Tensor | None]) -> tuple[list[str], Any, Any, list[torch.Tensor], float] | None:
+        """``fast`` then ``reference`` from the gradients ``before``: (what differs, fast's result,
+        the reference's, fast's gradients, their relative distance), the reference's gradients left
+        in place; None where ``fast`` could not run."""
+        got = fast()
+        if got is None:
+            return None
+        got_metrics = got if isinstance(got, dict) else got[0]
+        got_grads = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in params]
+        _restore_grads(params, before)
+        want = reference()
+        want_metrics = want if isinstance(want, dict) else want[0]
+        refs = [(torch.zeros_like(p) if p.grad is None else p.grad - (0 if b is None else b)).double()
+                for p, b in zip(params, before)]
+        errors = [float((g.double() - (0 if b is None else b) - r).abs().max()) if r.numel() else 0.0
+                  for g, b, r in zip(got_grads, before, refs)]
+        scales = [float(r.abs().max()) if r.numel() else 0.0 for r in refs]
+        # per tensor, against its largest entry (as the differential test holds the accelerators),
+        # with a floor at a millionth of the largest entry anywhere for a tensor whose gradient
+        # nearly cancels: a term that moves one network's gradient is seen beside another's larger one
+        floor = 1e-2 * SELF_CHECK_RTOL * max(scales, default=0.0)
+        rel = max((e / max(sc, floor, 1e-30) for e, sc in zip(errors, scales)), default=0.0)
+        problems = []
+        if not rel <= SELF_CHECK_RTOL:
+            problems.append(f"gradient off by {rel:.2e} (relative, in its worst tensor)")
+        if set(got_metrics) != set(want_metrics):
+            problems.append(f"reports {sorted(got_metrics)} where loss() reports {sorted(want_metrics)}")
+        else:
+            for key, w in want_metrics.items():
+                a, b_ = float(got_metrics[key]), float(w)
+                if not abs(a - b_) <= 1e-3 * abs(b_) + 1e-5:
+                    problems.append(f"{key} {a:.6g} where loss() gives {b_:.6g}")
+        return problems, got, want, got_grads, rel
+
+
+def _restore_grads(params: list[torch.Tensor], grads: list[torch.Tensor | None]) -> None:
+    for p, g in zip(params, grads):
+        if g is None:
+            p.grad = None
+        else:
+            p.grad.copy_(g)  # type: ignore[union-attr]
+
+
+def _probe_batch(batch: Any) -> Any:
+    """A copy of a minibatch whose old log-probabilities (where it has them) are shifted by a fixed
+    random amount, so that the ratio pi / pi_old is not 1 where the probe evaluates the loss."""
+    old = getattr(batch, "log_probs", None)
+    if not isinstance(old, torch.Tensor) or not is_dataclass(batch):
+        return batch
+    shift = 0.3 * torch.randn(old.shape, generator=torch.Generator().manual_seed(1), dtype=old.dtype)
+    return replace(batch, log_probs=old + shift.to(old.device))
