@@ -110,18 +110,24 @@ def test_the_compiled_steps_are_registered() -> None:
     assert {acc.algo for acc in ACCELERATED} >= {"ppo", "a2c", "trpo"}
 
 
+def _differential_case(case: int, algo: str) -> tuple[random.Random, ActorCritic, Any, int]:
+    """Case ``case`` of the differential test: (its RNG, a randomised policy, a randomised config,
+    the number of actions), every other case a diagonal Gaussian."""
+    rng = random.Random(1000 * case + 7)
+    torch.manual_seed(case)
+    kind = "box" if case % 2 else "discrete"
+    n_actions = rng.randint(1 if kind == "box" else 2, 5)
+    policy = _randomised_policy(rng, obs_dim=rng.randint(1, 9), n_actions=n_actions, kind=kind)
+    return rng, policy, _randomised_config(rng, algo), n_actions
+
+
 @pytest.mark.parametrize("acc", ACCELERATED, ids=lambda a: a.name)
 @pytest.mark.parametrize("case", range(16))
 def test_every_accelerator_equals_autograd_of_its_loss(acc: Any, case: int) -> None:
     """The differential test: randomised heads (Categorical, diagonal Gaussian) and their sizes,
     activations, depths, clip, value-clip, entropy and value coefficients, advantage normalisation
     and clip annealing."""
-    rng = random.Random(1000 * case + 7)
-    torch.manual_seed(case)
-    kind = "box" if case % 2 else "discrete"
-    n_actions = rng.randint(1 if kind == "box" else 2, 5)
-    policy = _randomised_policy(rng, obs_dim=rng.randint(1, 9), n_actions=n_actions, kind=kind)
-    cfg = _randomised_config(rng, acc.algo)
+    rng, policy, cfg, n_actions = _differential_case(case, acc.algo)
     progress = rng.random()
     batch = _batch(policy, n_actions, torch.Generator().manual_seed(case))
     want, want_metrics = _autograd(_minibatch_loss(acc.algo), policy, batch, cfg, progress)
@@ -286,12 +292,7 @@ def test_self_check_keeps_an_accelerator_that_matches() -> None:
 def test_the_self_check_passes_every_accelerator_on_the_differential_cases(acc: Any, case: int) -> None:
     """The self-check's tolerance against the float32 arithmetic of the randomised cases (heads,
     sizes, activations, coefficients), at the point itself and at the perturbed one: no false alarm."""
-    rng = random.Random(1000 * case + 7)
-    torch.manual_seed(case)
-    kind = "box" if case % 2 else "discrete"
-    n_actions = rng.randint(1 if kind == "box" else 2, 5)
-    policy = _randomised_policy(rng, obs_dim=rng.randint(1, 9), n_actions=n_actions, kind=kind)
-    cfg = _randomised_config(rng, acc.algo)
+    rng, policy, cfg, n_actions = _differential_case(case, acc.algo)
     adam(parameter_order(policy), lr=1e-3)
     if acc.supports(policy, cfg) is not None:
         pytest.skip(f"{acc.name}: {acc.supports(policy, cfg)}")
