@@ -298,7 +298,7 @@ def _probe_batch(batch: Any) -> Any:
     """A copy of a minibatch whose old log-probabilities (where it has them) are shifted by a fixed
     random amount, so that the ratio pi / pi_old is not 1 where the probe evaluates the loss."""
     old = getattr(batch, "log_probs", None)
-    if not isinstance(old, torch.Tensor) or not is_dataclass(batch):
+    if not isinstance(old, torch.Tensor) or not is_dataclass(batch) or isinstance(batch, type):
         return batch
     shift = 0.3 * torch.randn(old.shape, generator=torch.Generator().manual_seed(1), dtype=old.dtype)
     return replace(batch, log_probs=old + shift.to(old.device))
