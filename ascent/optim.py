@@ -31,10 +31,19 @@ from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimize
 
 from ascent.kernels import library
 
-__all__ = ["FlatAdam", "FlatRMSprop", "clip_and_step", "clip_grads", "flat_optimizer_supported"]
+__all__ = ["FlatAdam", "FlatRMSprop", "clip_and_step", "clip_grads", "flat_optimizer_supported", "storage_key"]
 
 _data_ptr = torch.Tensor.data_ptr
 _grad_of = operator.attrgetter("grad")
+
+
+def storage_key(params: list[nn.Parameter]) -> tuple[int, ...]:
+    """Where each parameter and gradient lives (0 for a missing gradient): buffers and views bound
+    to them stay valid while this is unchanged."""
+    try:  # map: C loops, as this is checked at every minibatch step
+        return (*map(_data_ptr, params), *map(_data_ptr, map(_grad_of, params)))
+    except TypeError:  # some gradient is None
+        return (*map(_data_ptr, params), *(0 if p.grad is None else p.grad.data_ptr() for p in params))
 
 
 def flat_optimizer_supported(params: Iterable[nn.Parameter]) -> bool:
@@ -77,7 +86,6 @@ class _FlatOptimizer(torch.optim.Optimizer):
     def _bind(self) -> None:
         """Copy each parameter's current value (and gradient) into the buffers and make it a view."""
         offset = 0
-        self._param_ptrs, self._grad_ptrs = [], []
         with torch.no_grad():
             for p in self._params:
                 n = p.numel()
@@ -89,18 +97,11 @@ class _FlatOptimizer(torch.optim.Optimizer):
                     grad.zero_()
                 p.data = self.flat[offset:offset + n].view_as(p)
                 p.grad = grad.view_as(p)
-                self._param_ptrs.append(p.data_ptr())
-                self._grad_ptrs.append(grad.data_ptr())
                 offset += n
+        self._key = storage_key(self._params)
 
     def _ensure_bound(self) -> None:
-        # map: C loops over the parameters, as this runs twice a minibatch step
-        try:
-            bound = (list(map(_data_ptr, self._params)) == self._param_ptrs
-                     and list(map(_data_ptr, map(_grad_of, self._params))) == self._grad_ptrs)
-        except TypeError:  # a gradient set to None
-            bound = False
-        if not bound:
+        if storage_key(self._params) != self._key:  # (a gradient set to None reads as 0: rebound too)
             self._bind()
         self._bound_since_step = True
 

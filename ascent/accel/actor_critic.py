@@ -16,9 +16,10 @@ from typing import Any
 import torch
 
 from ascent.accel import Metrics, register
-from ascent.accel.layout import StackedViews, stacked_views, storage_key
+from ascent.accel.layout import StackedViews, stacked_views
 from ascent.distributions import CategoricalHead, GaussianHead
 from ascent.kernels import ActorCriticStepKernel, load
+from ascent.optim import storage_key
 from ascent.rollout import Rollout, value_observations
 
 # Config fields that do not enter one minibatch's gradient: how data is collected, estimated,

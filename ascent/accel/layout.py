@@ -8,12 +8,13 @@ buffer; ``stacked_views`` finds the views over that buffer (None where the layou
 
 from __future__ import annotations
 
-import operator
 from dataclasses import dataclass
 from typing import Any, cast
 
 import torch
 from torch import nn
+
+from ascent.optim import storage_key
 
 __all__ = ["mlp_layers", "parameter_order", "stacked_view", "StackedViews", "stacked_views"]
 
@@ -88,18 +89,6 @@ class StackedViews:
     critic_out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
     activation: type[nn.Module]
     key: tuple[int, ...]  # where every tensor lived when the views were made
-
-
-_data_ptr = torch.Tensor.data_ptr
-_grad_of = operator.attrgetter("grad")
-
-
-def storage_key(params: list[nn.Parameter]) -> tuple[int, ...]:
-    """Where each parameter and gradient lives: views stay valid while this is unchanged."""
-    try:  # map: C loops, as this is checked at every minibatch
-        return (*map(_data_ptr, params), *map(_data_ptr, map(_grad_of, params)))
-    except TypeError:  # some gradient is None
-        return (*map(_data_ptr, params), *(0 if p.grad is None else p.grad.data_ptr() for p in params))
 
 
 def stacked_views(actor: nn.Sequential, critic: nn.Sequential | None) -> StackedViews | None:

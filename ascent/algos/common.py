@@ -30,13 +30,16 @@ class Batch:
     def __len__(self) -> int:
         return self.obs.shape[0]
 
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        """The fields in their order."""
+        return self.obs, self.actions, self.log_probs, self.advantages, self.returns, self.values
+
     def __getitem__(self, idx: torch.Tensor) -> Batch:
-        return Batch(*(t[idx] for t in (self.obs, self.actions, self.log_probs, self.advantages, self.returns, self.values)))
+        return Batch(*(t[idx] for t in self.tensors()))
 
     def rows(self, start: int, stop: int) -> Batch:
         """Rows ``start:stop`` as views (no copy)."""
-        return Batch(*(t[start:stop] for t in (self.obs, self.actions, self.log_probs, self.advantages, self.returns,
-                                               self.values)))
+        return Batch(*(t[start:stop] for t in self.tensors()))
 
 
 def make_batch(rollout: Rollout, advantages: torch.Tensor, returns: torch.Tensor) -> Batch:
@@ -109,7 +112,6 @@ def minibatches(batch: Batch, size: int) -> Iterator[Batch]:
     gathering each minibatch's indices would, at one gather an epoch instead of one a minibatch."""
     perm = torch.randperm(len(batch), device=batch.obs.device)
     # index_select: what batch[perm] gathers, at half the cost of advanced indexing on the CPU
-    shuffled = Batch(*(t.index_select(0, perm) for t in (batch.obs, batch.actions, batch.log_probs, batch.advantages,
-                                                          batch.returns, batch.values)))
+    shuffled = Batch(*(t.index_select(0, perm) for t in batch.tensors()))
     for start in range(0, len(batch), size):
         yield shuffled.rows(start, start + size)
