@@ -118,7 +118,7 @@ def train_seeds(
         else:
             # fork: the workers inherit the imported torch and ascent, so a run costs no second import
             with multiprocessing.get_context("fork").Pool(width) as pool:
-                drawer = CurvesDrawer(nice=10)  # after the fork: no worker holds the helper's pipe
+                drawer = CurvesDrawer(nice=10)  # after the fork, where it starts the helper: no worker holds its pipe
                 for job, result in zip(jobs, pool.imap(_one, jobs)):
                     results.append(result)
                     if progress and "error" not in result:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import atexit
 import io
 import json
 import math
 import os
 import subprocess
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -193,66 +195,131 @@ BACKGROUND = True
 """Whether ``CurvesDrawer`` draws in a helper process; a process that trains many runs one after
 another (``ascent.multiseed``'s workers) imports matplotlib once and draws in place instead."""
 
+_DRAW_TIMEOUT_S = 120.0
+
+
+class _Helper:
+    """The process that draws: it imports matplotlib and lays out a first figure once, then draws
+    every request it is sent until its stdin closes. One per process, shared by the runs it trains
+    one after another (a sweep's or a tuning's trials), so the import is paid once, not per run."""
+
+    def __init__(self, nice: int) -> None:
+        # The helper loads this module without running ascent/__init__.py (which imports torch, ~1 s):
+        # an empty package object stands in for ``ascent``, and its submodules load from this folder.
+        code = ("import sys, types; pkg = types.ModuleType('ascent'); pkg.__path__ = [sys.argv[1]]; "
+                "sys.modules['ascent'] = pkg; from ascent.plots import _serve; _serve()")
+        self.owner = os.getpid()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", code, str(Path(__file__).resolve().parent)], stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env={**os.environ, "MPLBACKEND": "Agg"})
+        self.nice = 0
+        self.lower_priority(nice)
+        self.requests = 0
+
+    def alive(self) -> bool:
+        return self.owner == os.getpid() and self.proc.poll() is None  # (a forked child starts its own)
+
+    def lower_priority(self, nice: int) -> None:
+        """At least ``nice`` below this process (a priority, once lowered, is not raised again)."""
+        if nice <= self.nice:
+            return
+        try:
+            os.setpriority(os.PRIO_PROCESS, self.proc.pid, min(os.getpriority(os.PRIO_PROCESS, 0) + nice, 19))
+            self.nice = nice
+        except (OSError, AttributeError):  # not permitted, or no such call here: it runs at ours
+            pass
+
+    def draw(self, request: dict[str, Any]) -> bool:
+        """Send one figure to draw and wait for the helper's answer; False where it failed or hung."""
+        self.requests += 1
+        ident = str(self.requests)
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        try:
+            self.proc.stdin.write((json.dumps({**request, "id": ident}) + "\n").encode())
+            self.proc.stdin.flush()
+        except OSError:
+            self.stop()
+            return False
+        answers: list[bytes] = []
+        stdout = self.proc.stdout
+
+        def read() -> None:  # answers to a request given up on (an interrupted run's) are skipped
+            while True:
+                line = stdout.readline()
+                if not line or line.split()[:1] == [ident.encode()]:
+                    answers.append(line)
+                    return
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        reader.join(_DRAW_TIMEOUT_S)
+        if not answers:
+            self.stop()
+            return False
+        return answers[0].split()[1:2] == [b"ok"]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+_helper: _Helper | None = None
+
+
+def _shared_helper(nice: int) -> _Helper | None:
+    """This process's helper, started on first use (and again if it died); None where none can start."""
+    global _helper
+    if _helper is not None and _helper.alive():
+        _helper.lower_priority(nice)
+        return _helper
+    try:
+        _helper = _Helper(nice)
+    except OSError:
+        _helper = None
+    return _helper
+
+
+@atexit.register
+def _close_helper() -> None:
+    if _helper is not None and _helper.alive() and _helper.proc.stdin is not None:
+        _helper.proc.stdin.close()  # its end of file: it exits
+
 
 class CurvesDrawer:
-    """Draws a run's curves.png (or one figure of many runs) in a helper process started with the run.
+    """Draws a run's curves.png (or one figure of many runs) in a helper process.
 
     Importing matplotlib and laying out a first figure take longer than a short training run
-    (~0.7 s here); the helper does that on the other core while the run trains, then waits for the
-    run directory. ``draw`` hands it over and waits for the file, so the figure still exists when
+    (~0.7 s here); the helper does that on the other core while the first run trains, then waits
+    for run directories. ``draw`` hands one over and waits for the file, so the figure exists when
     ``train`` returns. Where the helper cannot start or fails, ``draw`` draws in this process.
     """
 
     def __init__(self, enabled: bool = True, nice: int = 0) -> None:
         """``nice``: how much lower than this process's the helper's CPU priority is (a helper
         started beside busy workers warms up on the cycles they leave idle, without slowing them)."""
-        self._proc: subprocess.Popen[bytes] | None = None
         self.enabled = enabled
-        if not BACKGROUND or not enabled:
-            return
-        # The helper loads this module without running ascent/__init__.py (which imports torch, ~1 s):
-        # an empty package object stands in for ``ascent``, and its submodules load from this folder.
-        code = ("import sys, types; pkg = types.ModuleType('ascent'); pkg.__path__ = [sys.argv[1]]; "
-                "sys.modules['ascent'] = pkg; from ascent.plots import _serve; _serve()")
-        try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-c", code, str(Path(__file__).resolve().parent)], stdin=subprocess.PIPE,
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "MPLBACKEND": "Agg"})
-        except OSError:
-            self._proc = None
-            return
-        if nice:
-            try:
-                os.setpriority(os.PRIO_PROCESS, self._proc.pid, min(os.getpriority(os.PRIO_PROCESS, 0) + nice, 19))
-            except (OSError, AttributeError):  # not permitted, or no such call here: it runs at ours
-                pass
+        self._helper = _shared_helper(nice) if BACKGROUND and enabled else None
 
     def draw(self, runs: Sequence[Path], out: Path, x: str = "episodes") -> Path | None:
         """The figure of ``runs`` into ``out``; None when this drawer is disabled."""
-        proc, self._proc = self._proc, None
+        helper, self._helper = self._helper, None
         if not self.enabled:
             return None
-        if proc is not None:
-            request = json.dumps({"runs": [str(Path(r).resolve()) for r in runs], "out": str(Path(out).resolve()),
-                                  "x": x})
-            try:
-                proc.communicate(f"{request}\n".encode(), timeout=120)
-                if proc.returncode == 0 and out.exists():
-                    return out
-            except (OSError, subprocess.SubprocessError):
-                proc.kill()
+        request = {"runs": [str(Path(r).resolve()) for r in runs], "out": str(Path(out).resolve()), "x": x}
+        if helper is not None and helper.alive() and helper.draw(request) and out.exists():
+            return out
         return save_curves(runs, out, x=x)
 
     def close(self) -> None:
-        """Stop the helper without drawing (the run failed)."""
-        if self._proc is not None:
-            self._proc.kill()
-            self._proc.wait()
-            self._proc = None
+        """Done with the helper without drawing (the run failed); it stays for the process's next run."""
+        self._helper = None
 
 
 def _serve() -> None:
-    """The helper's side of ``CurvesDrawer``: import and warm up, then draw the run it is given."""
+    """The helper's side of ``CurvesDrawer``: import and warm up, then draw each run it is given."""
+    answer = sys.stdout
+    sys.stdout = sys.stderr  # the pipe carries answers only
     import matplotlib
 
     matplotlib.use("Agg")
@@ -270,7 +337,12 @@ def _serve() -> None:
         ax.legend(fontsize=7)
     fig.savefig(io.BytesIO(), format="png", dpi=110)
     plt.close(fig)
-    line = sys.stdin.readline().strip()
-    if line:
+    for line in sys.stdin:
         request = json.loads(line)
-        save_curves(request["runs"], request["out"], x=request["x"])
+        try:
+            save_curves(request["runs"], request["out"], x=request["x"])
+            status = "ok"
+        except Exception:  # noqa: BLE001 - the caller draws it itself, and shows the error there
+            status = "failed"
+        answer.write(f"{request['id']} {status}\n")
+        answer.flush()

@@ -11,9 +11,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 torch.set_num_threads(1)
 # Runs trained inside a test worker draw their curves.png in that worker, as a multi-seed worker
-# does: a helper process per run imports matplotlib afresh (~1.2 s of CPU, against ~0.2 s for a
-# short CartPole run), and the suite trains a few hundred such runs. Every `ascent` subprocess the
-# tests start (the CLI and docs tests) still draws through the helper.
+# does: matplotlib is imported once per worker, and the drawing stays on the worker's own core
+# (the other core runs the other worker). Every `ascent` subprocess the tests start (the CLI and
+# docs tests) still draws through its helper process.
 ascent.plots.BACKGROUND = False
 
 

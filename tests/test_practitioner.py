@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -202,3 +203,36 @@ def test_a_presets_env_kwargs_reach_the_env() -> None:
     default = make_env("Ant-v5", 1)
     assert default.obs_dim == 105
     default.close()
+
+
+_HELPER_SCRIPT = """
+import os, signal, sys
+import ascent, ascent.plots as plots
+out = sys.argv[1]
+FAST = {"num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 1}
+def run(name):
+    ascent.train("ppo", "CartPole-v1", steps=256, out=f"{out}/{name}", overrides=FAST, progress=False, preset=None)
+    return plots._helper
+run("a"); first = run("b")
+print(first.requests, first.proc.pid)
+first.proc.send_signal(signal.SIGKILL); first.proc.wait()
+second = run("c")  # the dead helper is replaced, and the figure still drawn
+print(second.requests, second.proc.pid)
+pid = os.fork()
+if pid == 0:  # a forked child draws through a helper of its own, never through its parent's pipe
+    child = run("d")
+    os._exit(0 if child is not second and child.owner == os.getpid() else 3)
+print(os.waitpid(pid, 0)[1])
+"""
+
+
+def test_one_drawing_helper_serves_a_processs_runs_in_turn(tmp_path: Path) -> None:
+    """A sweep's or a tuning's trials draw their curves through one helper process, which imports
+    matplotlib once; a helper that died is replaced, and a forked child never shares its parent's."""
+    p = subprocess.run([sys.executable, "-c", _HELPER_SCRIPT, str(tmp_path)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    (served, first_pid), (served_after, second_pid), (child_status,) = (
+        line.split() for line in p.stdout.splitlines())
+    assert served == "2" and served_after == "1" and first_pid != second_pid and child_status == "0"
+    for name in "abcd":
+        assert (tmp_path / name / "curves.png").stat().st_size > 10_000
