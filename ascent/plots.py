@@ -7,9 +7,11 @@ import io
 import json
 import math
 import os
+import queue
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -215,6 +217,14 @@ class _Helper:
         self.nice = 0
         self.lower_priority(nice)
         self.requests = 0
+        # one reader for the helper's life, so an answer is never taken by a reader of an earlier request
+        self.answers: queue.Queue[bytes] = queue.Queue()
+        threading.Thread(target=self._read, args=(self.proc.stdout,), daemon=True).start()
+
+    def _read(self, stdout: Any) -> None:
+        for line in iter(stdout.readline, b""):
+            self.answers.put(line)
+        self.answers.put(b"")
 
     def alive(self) -> bool:
         return self.owner == os.getpid() and self.proc.poll() is None  # (a forked child starts its own)
@@ -240,23 +250,17 @@ class _Helper:
         except OSError:
             self.stop()
             return False
-        answers: list[bytes] = []
-        stdout = self.proc.stdout
-
-        def read() -> None:  # answers to a request given up on (an interrupted run's) are skipped
-            while True:
-                line = stdout.readline()
-                if not line or line.split()[:1] == [ident.encode()]:
-                    answers.append(line)
-                    return
-
-        reader = threading.Thread(target=read, daemon=True)
-        reader.start()
-        reader.join(_DRAW_TIMEOUT_S)
-        if not answers:
-            self.stop()
-            return False
-        return answers[0].split()[1:2] == [b"ok"]
+        deadline = time.monotonic() + _DRAW_TIMEOUT_S
+        while True:  # answers to a request given up on (an interrupted run's) are skipped
+            try:
+                answer = self.answers.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                self.stop()
+                return False
+            if not answer:  # it exited
+                return False
+            if answer.split()[:1] == [ident.encode()]:
+                return answer.split()[1:2] == [b"ok"]
 
     def stop(self) -> None:
         if self.proc.poll() is None:
