@@ -243,7 +243,7 @@ class _Helper:
         """Send one figure to draw and wait for the helper's answer; False where it failed or hung."""
         self.requests += 1
         ident = str(self.requests)
-        assert self.proc.stdin is not None and self.proc.stdout is not None
+        assert self.proc.stdin is not None
         try:
             self.proc.stdin.write((json.dumps({**request, "id": ident}) + "\n").encode())
             self.proc.stdin.flush()
@@ -259,8 +259,9 @@ class _Helper:
                 return False
             if not answer:  # it exited
                 return False
-            if answer.split()[:1] == [ident.encode()]:
-                return answer.split()[1:2] == [b"ok"]
+            words = answer.split()
+            if words[:1] == [ident.encode()]:
+                return words[1:2] == [b"ok"]
 
     def stop(self) -> None:
         if self.proc.poll() is None:
