@@ -100,10 +100,11 @@ def run_ascent(algo: str, env_id: str, num_envs: int, sets: dict, steps: int, se
 
 
 def sb3_model(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, seed: int, kwargs: dict | None = None,
-              normalize: tuple[bool, bool] = (False, False), gamma: float | None = None) -> Any:
-    """An SB3 (sb3-contrib for TRPO) ``MlpPolicy`` model on ``num_envs`` copies of ``env_id``,
-    behind ``VecNormalize`` where ``normalize`` (obs, reward) asks for it (its reward discount
-    ``gamma``, SB3's 0.99 if None)."""
+              normalize: tuple[bool, bool] = (False, False), gamma: float | None = None,
+              env_kwargs: dict | None = None) -> Any:
+    """An SB3 (sb3-contrib for TRPO) ``MlpPolicy`` model on ``num_envs`` copies of ``env_id``
+    (made with ``env_kwargs``, as the preset's ``[env_kwargs]`` gives them), behind ``VecNormalize``
+    where ``normalize`` (obs, reward) asks for it (its reward discount ``gamma``, SB3's 0.99 if None)."""
     from stable_baselines3 import A2C, PPO
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
@@ -112,7 +113,7 @@ def sb3_model(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, seed: 
         from sb3_contrib import TRPO as cls
     else:
         cls = {"ppo": PPO, "a2c": A2C}[algo]
-    venv = make_vec_env(env_id, n_envs=num_envs, seed=seed)
+    venv = make_vec_env(env_id, n_envs=num_envs, seed=seed, env_kwargs=env_kwargs or None)
     if any(normalize):
         venv = VecNormalize(venv, norm_obs=normalize[0], norm_reward=normalize[1],
                             **({} if gamma is None else {"gamma": gamma}))
