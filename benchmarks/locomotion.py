@@ -86,17 +86,15 @@ def sb3(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     overrides = dict(s.split("=", 1) for s in args.set)
     cfg = make_config(args.algo, args.env, overrides)
-    num_envs, kwargs, policy_kwargs, normalize = zoo_case(args.algo, args.env, overrides)
-    # The preset's env_kwargs (Ant's contact forces left out) on both sides, so both learn one task.
+    num_envs, kwargs, policy_kwargs, normalize, env_kwargs = zoo_case(args.algo, args.env, overrides)
     model = sb3_model(args.algo, args.env, num_envs, policy_kwargs, args.seed, kwargs, normalize, gamma=cfg.gamma,
-                      env_kwargs=cfg.env_kwargs)
+                      env_kwargs=env_kwargs)
     start = time.perf_counter()
     model.learn(total_timesteps=args.steps or cfg.total_steps)
     seconds = time.perf_counter() - start
     last100 = [float(info["r"]) for info in model.ep_info_buffer]  # Monitor's returns: unnormalised
-    eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000, env_kwargs=cfg.env_kwargs or None),
-                            norm_obs=normalize[0],
-                            norm_reward=False, training=False, gamma=cfg.gamma)
+    eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000, env_kwargs=env_kwargs),
+                            norm_obs=normalize[0], norm_reward=False, training=False, gamma=cfg.gamma)
     eval_env.obs_rms = model.get_env().obs_rms
     result = {"algo": args.algo, "env": args.env, "seed": args.seed, "steps": model.num_timesteps,
               "seconds": seconds, "last100": statistics.mean(last100) if last100 else None, "overrides": overrides}

@@ -55,9 +55,10 @@ SB3_NAMES = {
 
 
 def zoo_case(algo: str, env_id: str, overrides: dict[str, Any] | None = None
-             ) -> tuple[int, dict, dict, tuple[bool, bool]]:
-    """(num_envs, SB3 kwargs, SB3 policy_kwargs, VecNormalize (obs, reward)) from ascent's shipped
-    preset for (algo, env), in SB3's terms: the zoo's values, or CleanRL's where the preset says so
+             ) -> tuple[int, dict, dict, tuple[bool, bool], dict]:
+    """(num_envs, SB3 kwargs, SB3 policy_kwargs, VecNormalize (obs, reward), the preset's
+    ``[env_kwargs]``, which both sides make the env with) from ascent's shipped preset for (algo, env),
+    in SB3's terms: the zoo's values, or CleanRL's where the preset says so
     (a linearly annealed lr is SB3's schedule callable, value clipping its ``clip_range_vf``);
     ``overrides`` as ``ascent train --set`` gives them, on top of the preset."""
     from ascent.config import make_config
@@ -71,12 +72,12 @@ def zoo_case(algo: str, env_id: str, overrides: dict[str, Any] | None = None
     act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[cfg.activation]
     policy_kwargs = {"net_arch": list(cfg.hidden_sizes), "activation_fn": act, "log_std_init": cfg.log_std_init,
                      "ortho_init": cfg.ortho_init}
-    return cfg.num_envs, kwargs, policy_kwargs, (cfg.normalize_obs, cfg.scale_rewards)
+    return cfg.num_envs, kwargs, policy_kwargs, (cfg.normalize_obs, cfg.scale_rewards), dict(cfg.env_kwargs)
 
 
-def env_only(env_id: str, num_envs: int, steps: int, seed: int) -> float:
+def env_only(env_id: str, num_envs: int, steps: int, seed: int, env_kwargs: dict | None = None) -> float:
     """Env steps per second of ``num_envs`` sub-envs stepped in a loop with random actions."""
-    envs = [gym.make(env_id) for _ in range(num_envs)]
+    envs = [gym.make(env_id, **(env_kwargs or {})) for _ in range(num_envs)]
     for i, e in enumerate(envs):
         e.reset(seed=seed + i)
         e.action_space.seed(seed + i)
@@ -113,7 +114,7 @@ def sb3_model(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, seed: 
         from sb3_contrib import TRPO as cls
     else:
         cls = {"ppo": PPO, "a2c": A2C}[algo]
-    venv = make_vec_env(env_id, n_envs=num_envs, seed=seed, env_kwargs=env_kwargs or None)
+    venv = make_vec_env(env_id, n_envs=num_envs, seed=seed, env_kwargs=env_kwargs)
     if any(normalize):
         venv = VecNormalize(venv, norm_obs=normalize[0], norm_reward=normalize[1],
                             **({} if gamma is None else {"gamma": gamma}))
@@ -122,8 +123,10 @@ def sb3_model(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, seed: 
 
 
 def run_sb3(algo: str, env_id: str, num_envs: int, policy_kwargs: dict, steps: int, seed: int,
-            kwargs: dict | None = None, normalize: tuple[bool, bool] = (False, False)) -> float:
-    return sb3_rate(sb3_model(algo, env_id, num_envs, policy_kwargs, seed, kwargs, normalize), steps)
+            kwargs: dict | None = None, normalize: tuple[bool, bool] = (False, False),
+            env_kwargs: dict | None = None) -> float:
+    return sb3_rate(sb3_model(algo, env_id, num_envs, policy_kwargs, seed, kwargs, normalize, env_kwargs=env_kwargs),
+                    steps)
 
 
 def main() -> None:
@@ -142,18 +145,18 @@ def main() -> None:
     for name, zoo in cases.items():
         if zoo is None:
             algo, env_id, n, sets, pk = CASES[name]
-            kwargs, normalize, preset = None, (False, False), None
+            kwargs, normalize, preset, env_kwargs = None, (False, False), None, {}
         else:
             algo, env_id = zoo
-            n, kwargs, pk, normalize = zoo_case(algo, env_id)
+            n, kwargs, pk, normalize, env_kwargs = zoo_case(algo, env_id)
             sets, preset = {}, "auto"
         limit, ours, theirs = [], [], []
         for r in range(args.repeats):
-            limit.append(env_only(env_id, n, min(args.steps, 10_000), seed=r))
+            limit.append(env_only(env_id, n, min(args.steps, 10_000), seed=r, env_kwargs=env_kwargs))
             order = ["ascent", "sb3"] if r % 2 == 0 else ["sb3", "ascent"]
             for who in order:
                 rate = (run_ascent(algo, env_id, n, sets, args.steps, r, preset) if who == "ascent"
-                        else run_sb3(algo, env_id, n, pk, args.steps, r, kwargs, normalize))
+                        else run_sb3(algo, env_id, n, pk, args.steps, r, kwargs, normalize, env_kwargs))
                 (ours if who == "ascent" else theirs).append(rate)
                 print(f"{name} repeat {r}: {who} {rate:,.0f} steps/s (env only {limit[-1]:,.0f})", flush=True)
         ratio = [a / b for a, b in zip(ours, theirs)]
