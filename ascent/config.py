@@ -264,9 +264,12 @@ class TRPOConfig(Config):
     algo: ClassVar[str] = "trpo"
 
     lr: float = field(default=1e-3, metadata=_doc("critic learning rate (the policy step is set by max_kl)"))
-    max_kl: float = field(default=0.01, metadata=_doc("trust-region radius on the mean KL"))
+    max_kl: float = field(default=0.01, metadata=_doc("trust-region radius on the mean KL of the whole action "
+                                                      "distribution (sb3-contrib's target_kl is per action "
+                                                      "dimension: max_kl = target_kl x action dims)"))
     cg_iters: int = field(default=15, metadata=_doc("conjugate-gradient iterations"))
-    cg_damping: float = field(default=0.1, metadata=_doc("damping added to the Fisher-vector product"))
+    cg_damping: float = field(default=0.1, metadata=_doc("damping added to the Fisher-vector product "
+                                                          "(sb3-contrib's x action dims, as for max_kl)"))
     line_search_steps: int = field(default=10, metadata=_doc("backtracking steps"))
     line_search_shrink: float = field(default=0.8, metadata=_doc("step shrink factor per backtrack"))
     critic_epochs: int = field(default=10, metadata=_doc("critic passes per batch"))

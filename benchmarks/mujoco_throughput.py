@@ -43,7 +43,8 @@ CASES = {
 }
 
 
-# ascent's field -> SB3's keyword, for --zoo (the preset's values are the zoo's)
+# ascent's field -> SB3's keyword, for --zoo (the preset's values are the zoo's; TRPO's radius and
+# damping converted in zoo_case)
 SB3_NAMES = {
     "ppo": {"num_steps": "n_steps", "minibatch_size": "batch_size", "gamma": "gamma", "lr": "learning_rate",
             "ent_coef": "ent_coef", "clip_range": "clip_range", "epochs": "n_epochs", "gae_lambda": "gae_lambda",
@@ -65,6 +66,13 @@ def zoo_case(algo: str, env_id: str, overrides: dict[str, Any] | None = None
 
     cfg = make_config(algo, env_id, overrides or {})
     kwargs = {sb3: getattr(cfg, ours) for ours, sb3 in SB3_NAMES[algo].items()}
+    if algo == "trpo":
+        # sb3-contrib's KL (and so its Fisher) is the mean over action dimensions, ascent's their sum
+        # (docs/theory/trpo.md): the same step takes d times smaller numbers there
+        space = gym.make(env_id, **cfg.env_kwargs).action_space
+        dims = int(space.shape[0]) if isinstance(space, gym.spaces.Box) else 1
+        kwargs["target_kl"] = cfg.max_kl / dims
+        kwargs["cg_damping"] = cfg.cg_damping / dims
     if getattr(cfg, "anneal_lr", False):
         kwargs["learning_rate"] = lambda remaining, lr=cfg.lr: lr * remaining  # SB3 passes 1 - progress
     if getattr(cfg, "clip_range_vf", 0.0):

@@ -76,3 +76,71 @@ def test_fisher_vector_product_is_the_kl_hessian_times_v():
     for seed in range(3):  # the graph is reused: every product must still be right
         v = torch.randn(flat.numel(), generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
         torch.testing.assert_close(product(v), H @ v + 0.1 * v, rtol=1e-8, atol=1e-10)
+
+
+def test_a_per_dimension_radius_is_max_kl_and_damping_times_the_action_dims():
+    """sb3-contrib's TRPO (and so the zoo's ``target_kl`` and ``cg_damping``) puts its trust region
+    on the KL averaged over action dimensions as well as states; ascent's is the paper's, the KL of
+    the whole action distribution. The step sb3-contrib takes with (target_kl, cg_damping) on a
+    d-dimensional Gaussian is ascent's with (d target_kl, d cg_damping): checked here against that
+    formulation written out with a dense Hessian."""
+    from torch.distributions import Normal, kl_divergence
+    from torch.func import functional_call, hessian
+    from torch.nn.utils import parameters_to_vector
+
+    from ascent.algos.common import Batch
+    from ascent.distributions import ActionSpec
+
+    d, per_dim_kl, per_dim_damping = 3, 0.01, 0.1
+    cfg = make_config("trpo", "Pendulum-v1", {"max_kl": d * per_dim_kl, "cg_damping": d * per_dim_damping,
+                                              "cg_iters": 200, "critic_epochs": 1, "num_envs": 1, "num_steps": 64,
+                                              "minibatch_size": 64, "hidden_sizes": [6]}, preset=None)
+    torch.manual_seed(3)
+    policy = build_policy(cfg, 4, ActionSpec("box", shape=(d,), low=[-1.0] * d, high=[1.0] * d)).double()
+    obs = torch.randn(64, 4, dtype=torch.float64)
+    with torch.no_grad():
+        old = policy.dist(obs)
+        actions = old.sample()
+        # large advantages: the step does not depend on their scale, and the conjugate gradient's
+        # tolerance is on the absolute residual, so a larger gradient is solved more exactly
+        batch = Batch(obs, actions, old.log_prob(actions), 1e3 * torch.randn(64, dtype=torch.float64),
+                      torch.randn(64, dtype=torch.float64), torch.zeros(64, dtype=torch.float64))
+    old_normal = Normal(old.mean, old.stddev)  # per dimension, as sb3-contrib builds it
+
+    params = policy.actor_parameters()
+    names = {id(p): n for n, p in policy.named_parameters()}
+    shapes = [p.shape for p in params]
+    theta0 = parameters_to_vector(params).detach().clone()
+
+    class Dist(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.policy = policy
+
+        def forward(self, x: torch.Tensor):  # type: ignore[no-untyped-def]
+            return self.policy.dist(x)
+
+    wrapper = Dist()
+
+    def dist_at(theta: torch.Tensor):  # type: ignore[no-untyped-def]
+        chunks, i = {}, 0
+        for p, shape in zip(params, shapes):
+            chunks["policy." + names[id(p)]] = theta[i:i + shape.numel()].reshape(shape)
+            i += shape.numel()
+        return functional_call(wrapper, chunks, (obs,))
+
+    def surrogate(theta: torch.Tensor) -> torch.Tensor:
+        return (torch.exp(dist_at(theta).log_prob(actions) - batch.log_probs) * batch.advantages).mean()
+
+    def per_dim_kl_of(theta: torch.Tensor) -> torch.Tensor:
+        new = dist_at(theta)
+        return kl_divergence(Normal(new.mean, new.stddev), old_normal).mean()  # over states and dimensions
+
+    g = torch.func.grad(surrogate)(theta0)
+    A = hessian(per_dim_kl_of)(theta0) + per_dim_damping * torch.eye(theta0.numel(), dtype=torch.float64)
+    x = torch.linalg.solve(A, g)
+    expected = torch.sqrt(2 * per_dim_kl / (x @ A @ x)) * x
+
+    m = ALGORITHMS["trpo"].update(policy, ALGORITHMS["trpo"].make_optimizers(policy, cfg), batch, cfg, 0.0)
+    assert m["policy/step_fraction"] == 1.0  # the full step, so the comparison is of the step itself
+    torch.testing.assert_close(parameters_to_vector(params).detach() - theta0, expected, rtol=1e-5, atol=1e-9)
