@@ -69,7 +69,8 @@ def zoo_case(algo: str, env_id: str, overrides: dict[str, Any] | None = None
     if algo == "trpo":
         # sb3-contrib's KL (and so its Fisher) is the mean over action dimensions, ascent's their sum
         # (docs/theory/trpo.md): the same step takes d times smaller numbers there
-        space = gym.make(env_id, **cfg.env_kwargs).action_space
+        with gym.make(env_id, **cfg.env_kwargs) as env:
+            space = env.action_space
         dims = int(space.shape[0]) if isinstance(space, gym.spaces.Box) else 1
         kwargs["target_kl"] = cfg.max_kl / dims
         kwargs["cg_damping"] = cfg.cg_damping / dims

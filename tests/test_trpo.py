@@ -10,6 +10,15 @@ from ascent.envs import make_env
 from ascent.rollout import Collector, add_values
 
 
+def _split(theta: torch.Tensor, shapes: list[torch.Size]) -> list[torch.Tensor]:
+    """A flat parameter vector back into tensors of ``shapes`` (``parameters_to_vector``'s order)."""
+    chunks, i = [], 0
+    for shape in shapes:
+        chunks.append(theta[i:i + shape.numel()].reshape(shape))
+        i += shape.numel()
+    return chunks
+
+
 def test_conjugate_gradient_solves_spd_system():
     g = torch.Generator().manual_seed(0)
     M = torch.randn(20, 20, generator=g, dtype=torch.float64)
@@ -64,12 +73,7 @@ def test_fisher_vector_product_is_the_kl_hessian_times_v():
     flat = torch.cat([p.detach().reshape(-1) for p in params])
 
     def kl_of(theta: torch.Tensor) -> torch.Tensor:
-        chunks, i = [], 0
-        for shape in shapes:
-            n = shape.numel()
-            chunks.append(theta[i:i + n].reshape(shape))
-            i += n
-        logits = functional_call(net, dict(zip(names, chunks)), (obs,))
+        logits = functional_call(net, dict(zip(names, _split(theta, shapes))), (obs,))
         return kl_divergence(old, Categorical(logits=logits)).mean()
 
     H = hessian(kl_of)(flat)
@@ -109,6 +113,7 @@ def test_a_per_dimension_radius_is_max_kl_and_damping_times_the_action_dims():
 
     params = policy.actor_parameters()
     names = {id(p): n for n, p in policy.named_parameters()}
+    keys = ["policy." + names[id(p)] for p in params]  # as the wrapper below names them
     shapes = [p.shape for p in params]
     theta0 = parameters_to_vector(params).detach().clone()
 
@@ -123,11 +128,7 @@ def test_a_per_dimension_radius_is_max_kl_and_damping_times_the_action_dims():
     wrapper = Dist()
 
     def dist_at(theta: torch.Tensor):  # type: ignore[no-untyped-def]
-        chunks, i = {}, 0
-        for p, shape in zip(params, shapes):
-            chunks["policy." + names[id(p)]] = theta[i:i + shape.numel()].reshape(shape)
-            i += shape.numel()
-        return functional_call(wrapper, chunks, (obs,))
+        return functional_call(wrapper, dict(zip(keys, _split(theta, shapes))), (obs,))
 
     def surrogate(theta: torch.Tensor) -> torch.Tensor:
         return (torch.exp(dist_at(theta).log_prob(actions) - batch.log_probs) * batch.advantages).mean()
