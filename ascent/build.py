@@ -54,7 +54,7 @@ def build_policy(cfg: Config, obs_dim: int, action: Any, image: dict | None = No
         normalize_obs=cfg.normalize_obs,
         image=image,
         share_encoder=cfg.share_encoder,
-        orthogonal_init=cfg.ortho_init,
+        weight_init=cfg.weight_init,
         image_encoder=cfg.image_encoder,
     )
 

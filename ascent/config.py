@@ -69,8 +69,9 @@ class Config:
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64], metadata=_doc("MLP widths"))
     activation: str = field(default="tanh", metadata=_doc("'tanh', 'relu' or 'elu'"))
     normalize_obs: bool = field(default=False, metadata=_doc("running mean/std observation normalisation"))
-    ortho_init: bool = field(default=True, metadata=_doc(
-        "orthogonal initialisation (gain sqrt 2; 0.01 policy and 1 value outputs); false: PyTorch's default"))
+    weight_init: str = field(default="orthogonal", metadata=_doc(
+        "'orthogonal' (gain sqrt 2; 0.01 policy and 1 value outputs), 'torch' (PyTorch's default; SB3's "
+        "ortho_init=false, which is read as this) or 'lecun' (flax's default, as the JAX baselines start)"))
     share_encoder: bool = field(default=False, metadata=_doc(
         "image observations: one CNN for actor and critic (the value loss then shapes the policy's features)"))
     image_encoder: str = field(default="cnn", metadata=_doc(
@@ -122,6 +123,8 @@ class Config:
                 f"env_backend={self.env_backend!r}: use 'gymnasium' or 'torch'",
             ),
             (self.activation in ("tanh", "relu", "elu"), f"activation={self.activation!r}: use tanh, relu or elu"),
+            (self.weight_init in ("orthogonal", "torch", "lecun"),
+             f"weight_init={self.weight_init!r}: use 'orthogonal', 'torch' or 'lecun'"),
             (self.image_encoder in ("cnn", "flatten"), f"image_encoder={self.image_encoder!r}: use 'cnn' or 'flatten'"),
             (all(h >= 1 for h in self.hidden_sizes),  # []: the heads straight on the inputs (or a CNN's features)
              f"hidden_sizes={self.hidden_sizes} must be a list of positive widths"),
@@ -457,8 +460,8 @@ def make_config(
     values: dict[str, Any] = {}
     path = preset_path(algo, env_id) if preset == "auto" else preset
     if path is not None:
-        values.update(load_preset(path))
-    values.update(overrides or {})
+        values.update(_read_ortho_init(load_preset(path)))
+    values.update(_read_ortho_init(dict(overrides or {})))
     values["env_id"] = env_id
     if cls is ReinforceConfig and "num_envs" in values:
         raise AscentError("reinforce sets num_envs from episodes_per_update; set episodes_per_update instead")
@@ -468,6 +471,22 @@ def make_config(
     cfg = cls(**init)
     cfg.validate()
     return cfg
+
+
+def _read_ortho_init(values: dict[str, Any]) -> dict[str, Any]:
+    """SB3's ``ortho_init`` (also what runs saved before ``weight_init`` recorded) as ``weight_init``."""
+    if "ortho_init" not in values:
+        return values
+    raw = values.pop("ortho_init")
+    flag = raw.strip().lower() if isinstance(raw, str) else raw
+    flag = {"true": True, "false": False}.get(flag, flag) if isinstance(flag, str) else flag
+    if not isinstance(flag, bool):
+        raise AscentError(f"bad value for ortho_init: {raw!r} is not true or false")
+    if "weight_init" in values and values["weight_init"] != ("orthogonal" if flag else "torch"):
+        raise AscentError(f"ortho_init={str(flag).lower()} and weight_init={values['weight_init']!r} disagree; "
+                          "set weight_init alone")
+    values.setdefault("weight_init", "orthogonal" if flag else "torch")
+    return values
 
 
 def budget_cap() -> int | None:

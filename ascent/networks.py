@@ -10,9 +10,10 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["mlp", "ACTIVATIONS", "RunningNorm", "ImageEncoder", "image_layout", "clip_in_place"]
+__all__ = ["mlp", "ACTIVATIONS", "WEIGHT_INITS", "RunningNorm", "ImageEncoder", "image_layout", "clip_in_place"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
+WEIGHT_INITS = ("orthogonal", "torch", "lecun")
 
 
 def mlp(
@@ -21,17 +22,21 @@ def mlp(
     out_dim: int,
     activation: str = "tanh",
     out_gain: float = 1.0,
-    orthogonal: bool = True,
+    weight_init: str = "orthogonal",
 ) -> nn.Sequential:
-    """Linear layers with ``activation`` between them, orthogonally initialised.
+    """Linear layers with ``activation`` between them, initialised by ``weight_init``.
 
-    Hidden layers use gain sqrt(2) and zero bias (the PPO implementation details); the last layer
-    uses ``out_gain`` so a policy head can start near uniform (0.01) and a value head at 1.
-    ``orthogonal=False`` keeps PyTorch's default initialisation instead (SB3's ``ortho_init=False``,
-    which the zoo's tuned MuJoCo settings use).
+    ``"orthogonal"``: hidden layers with gain sqrt(2) and zero bias (the PPO implementation
+    details), the last layer with ``out_gain`` so a policy head can start near uniform (0.01) and a
+    value head at 1. ``"torch"``: PyTorch's default (SB3's ``ortho_init=False``, which the zoo's tuned
+    MuJoCo settings use). ``"lecun"``: flax's default for ``nn.Dense``, LeCun-normal weights (a
+    normal of variance 1/fan_in truncated at two deviations) and zero biases on every layer, the
+    heads included, as the JAX baselines (gymnax-blines, PureJaxRL's flax networks) start.
     """
     act = ACTIVATIONS[activation]
-    init = _init if orthogonal else (lambda layer, gain: layer)
+    if weight_init not in WEIGHT_INITS:
+        raise ValueError(f"weight_init {weight_init!r}: use one of {', '.join(WEIGHT_INITS)}")
+    init = {"orthogonal": _init, "torch": lambda layer, gain: layer, "lecun": _lecun}[weight_init]
     layers: list[nn.Module] = []
     dims = [in_dim, *hidden]
     for a, b in zip(dims[:-1], dims[1:]):
@@ -108,6 +113,19 @@ class ImageEncoder(nn.Module):
 
 def _init(layer: nn.Linear, gain: float) -> nn.Linear:
     nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+# the standard deviation of a unit normal truncated to [-2, 2] (flax's variance_scaling divides by
+# it so the truncated weights keep the variance asked for)
+_TRUNCATED_STD = 0.87962566103423978
+
+
+def _lecun(layer: nn.Linear, gain: float) -> nn.Linear:
+    del gain  # flax's default has no per-layer gain: the heads start like every other layer
+    std = 1.0 / math.sqrt(layer.in_features) / _TRUNCATED_STD
+    nn.init.trunc_normal_(layer.weight, std=std, a=-2 * std, b=2 * std)
     nn.init.zeros_(layer.bias)
     return layer
 

@@ -44,12 +44,12 @@ class ActorCritic(nn.Module):
         normalize_obs: bool = False,
         image: dict | None = None,
         share_encoder: bool = False,
-        orthogonal_init: bool = True,
+        weight_init: str = "orthogonal",
         image_encoder: str = "cnn",
     ) -> None:
         super().__init__()
         self._image_encoder = image_encoder
-        self._orthogonal = orthogonal_init
+        self._weight_init = weight_init
         if image is not None and normalize_obs:
             raise ValueError("normalize_obs is for vector observations; image pixels are scaled by 1/255")
         if share_encoder and image is None:
@@ -75,11 +75,11 @@ class ActorCritic(nn.Module):
 
     def _net(self, hidden: Sequence[int], out_dim: int, activation: str, out_gain: float) -> nn.Sequential:
         if self.encoder is not None:
-            return mlp(self.encoder.features, hidden, out_dim, activation, out_gain, self._orthogonal)
+            return mlp(self.encoder.features, hidden, out_dim, activation, out_gain, self._weight_init)
         if self.image is None:
-            return mlp(self.obs_dim, hidden, out_dim, activation, out_gain, self._orthogonal)
+            return mlp(self.obs_dim, hidden, out_dim, activation, out_gain, self._weight_init)
         encoder = self._encoder()
-        return nn.Sequential(encoder, *mlp(encoder.features, hidden, out_dim, activation, out_gain, self._orthogonal))
+        return nn.Sequential(encoder, *mlp(encoder.features, hidden, out_dim, activation, out_gain, self._weight_init))
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """What actor and critic read: the shared encoder's features, or the observations."""

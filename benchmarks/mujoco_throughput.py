@@ -78,9 +78,11 @@ def zoo_case(algo: str, env_id: str, overrides: dict[str, Any] | None = None
         kwargs["learning_rate"] = lambda remaining, lr=cfg.lr: lr * remaining  # SB3 passes 1 - progress
     if getattr(cfg, "clip_range_vf", 0.0):
         kwargs["clip_range_vf"] = cfg.clip_range_vf
+    if cfg.weight_init == "lecun":
+        raise SystemExit(f"{env_id}: SB3 has no LeCun initialisation (weight_init='lecun'); use orthogonal or torch")
     act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[cfg.activation]
     policy_kwargs = {"net_arch": list(cfg.hidden_sizes), "activation_fn": act, "log_std_init": cfg.log_std_init,
-                     "ortho_init": cfg.ortho_init}
+                     "ortho_init": cfg.weight_init == "orthogonal"}
     return cfg.num_envs, kwargs, policy_kwargs, (cfg.normalize_obs, cfg.scale_rewards), dict(cfg.env_kwargs)
 
 

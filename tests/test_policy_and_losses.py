@@ -145,16 +145,52 @@ def test_evaluate_actions_fast_path_equals_the_distribution(spec):
         torch.testing.assert_close(a, b)
 
 
-def test_ortho_init_false_keeps_pytorchs_default_initialisation():
+def test_weight_init_torch_keeps_pytorchs_default_initialisation():
     """SB3's ortho_init=False, which the zoo's tuned MuJoCo presets use: the layers keep nn.Linear's
     own uniform initialisation (non-zero biases, weights within 1/sqrt(fan_in)) instead of the
     orthogonal one (zero biases, a 0.01-gain policy output)."""
     torch.manual_seed(0)
     box = ActionSpec("box", shape=(3,), low=[-1.0] * 3, high=[1.0] * 3)
-    plain = ActorCritic(11, box, hidden=(256, 256), orthogonal_init=False)
+    plain = ActorCritic(11, box, hidden=(256, 256), weight_init="torch")
     ortho = ActorCritic(11, box, hidden=(256, 256))
     for layer in (plain.actor[0], plain.actor[-1], plain.critic[-1]):
         bound = 1 / layer.in_features ** 0.5
         assert float(layer.bias.abs().max()) > 0 and float(layer.weight.abs().max()) <= bound
     assert float(ortho.actor[0].bias.abs().max()) == 0.0
     assert float(ortho.actor[-1].weight.abs().max()) < 0.05 < float(plain.actor[-1].weight.abs().max())
+
+
+def test_weight_init_lecun_is_flax_dense_default_on_every_layer():
+    """flax's nn.Dense default, as gymnax-blines' and PureJaxRL's flax towers start: weights from a
+    normal of variance 1/fan_in truncated at two deviations, zero biases, and no smaller head."""
+    torch.manual_seed(0)
+    box = ActionSpec("box", shape=(3,), low=[-1.0] * 3, high=[1.0] * 3)
+    policy = ActorCritic(400, box, hidden=(256, 256), activation="relu", weight_init="lecun")
+    linears = [m for m in [*policy.actor, *policy.critic] if isinstance(m, torch.nn.Linear)]
+    assert len(linears) == 6
+    for layer in linears:
+        w = layer.weight.detach().double()
+        # variance_scaling divides the scale by a truncated unit normal's std (0.8796) so the
+        # truncated draw keeps variance 1/fan_in; its bounds are two of those scales
+        scale = 1 / layer.in_features ** 0.5 / 0.87962566103423978
+        assert float(w.abs().max()) <= 2 * scale + 1e-7
+        assert abs(float(w.var()) * layer.in_features - 1.0) < (0.2 if w.numel() < 1000 else 0.05)
+        assert float(layer.bias.abs().max()) == 0.0
+    head = policy.actor[-1].weight.detach()
+    assert float(head.std()) > 0.04  # 1/16 = 0.0625, where the orthogonal head's 0.01 gain gives ~0.0006
+
+
+def test_sb3s_ortho_init_name_is_read_as_weight_init(tmp_path):
+    """SB3's (and runs saved before weight_init's) ortho_init still means what it meant; set beside a
+    weight_init that says otherwise, it is an error rather than a silent choice."""
+    from ascent.errors import AscentError
+
+    assert make_config("ppo", "CartPole-v1", {"ortho_init": False}).weight_init == "torch"
+    assert make_config("ppo", "CartPole-v1", {"ortho_init": "true"}).weight_init == "orthogonal"
+    assert make_config("ppo", "CartPole-v1", {"weight_init": "lecun"}).weight_init == "lecun"
+    with pytest.raises(AscentError, match="disagree"):
+        make_config("ppo", "CartPole-v1", {"ortho_init": True, "weight_init": "torch"})
+    with pytest.raises(AscentError, match="weight_init='xavier'"):
+        make_config("ppo", "CartPole-v1", {"weight_init": "xavier"})
+    # an override beats the preset's weight_init whichever name it uses
+    assert make_config("ppo", "HalfCheetah-v5", {"ortho_init": True}).weight_init == "orthogonal"
