@@ -478,8 +478,7 @@ def _read_ortho_init(values: dict[str, Any]) -> dict[str, Any]:
     if "ortho_init" not in values:
         return values
     raw = values.pop("ortho_init")
-    flag = raw.strip().lower() if isinstance(raw, str) else raw
-    flag = {"true": True, "false": False}.get(flag, flag) if isinstance(flag, str) else flag
+    flag = {"true": True, "false": False}.get(raw.strip().lower()) if isinstance(raw, str) else raw
     if not isinstance(flag, bool):
         raise AscentError(f"bad value for ortho_init: {raw!r} is not true or false")
     if "weight_init" in values and values["weight_init"] != ("orthogonal" if flag else "torch"):
