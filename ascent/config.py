@@ -481,10 +481,10 @@ def _read_ortho_init(values: dict[str, Any]) -> dict[str, Any]:
     flag = {"true": True, "false": False}.get(raw.strip().lower()) if isinstance(raw, str) else raw
     if not isinstance(flag, bool):
         raise AscentError(f"bad value for ortho_init: {raw!r} is not true or false")
-    if "weight_init" in values and values["weight_init"] != ("orthogonal" if flag else "torch"):
+    meant = "orthogonal" if flag else "torch"
+    if values.setdefault("weight_init", meant) != meant:
         raise AscentError(f"ortho_init={str(flag).lower()} and weight_init={values['weight_init']!r} disagree; "
                           "set weight_init alone")
-    values.setdefault("weight_init", "orthogonal" if flag else "torch")
     return values
 
 

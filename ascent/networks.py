@@ -13,7 +13,6 @@ from torch import nn
 __all__ = ["mlp", "ACTIVATIONS", "WEIGHT_INITS", "RunningNorm", "ImageEncoder", "image_layout", "clip_in_place"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
-WEIGHT_INITS = ("orthogonal", "torch", "lecun")
 
 
 def mlp(
@@ -34,9 +33,9 @@ def mlp(
     heads included, as the JAX baselines (gymnax-blines, PureJaxRL's flax networks) start.
     """
     act = ACTIVATIONS[activation]
-    if weight_init not in WEIGHT_INITS:
+    if weight_init not in _INITIALISERS:
         raise ValueError(f"weight_init {weight_init!r}: use one of {', '.join(WEIGHT_INITS)}")
-    init = {"orthogonal": _init, "torch": lambda layer, gain: layer, "lecun": _lecun}[weight_init]
+    init = _INITIALISERS[weight_init]
     layers: list[nn.Module] = []
     dims = [in_dim, *hidden]
     for a, b in zip(dims[:-1], dims[1:]):
@@ -128,6 +127,14 @@ def _lecun(layer: nn.Linear, gain: float) -> nn.Linear:
     nn.init.trunc_normal_(layer.weight, std=std, a=-2 * std, b=2 * std)
     nn.init.zeros_(layer.bias)
     return layer
+
+
+def _torch_default(layer: nn.Linear, gain: float) -> nn.Linear:
+    return layer  # nn.Linear initialised itself when it was made
+
+
+_INITIALISERS = {"orthogonal": _init, "torch": _torch_default, "lecun": _lecun}
+WEIGHT_INITS = tuple(_INITIALISERS)
 
 
 def _merged_moments(mean, var, count, batch_mean, batch_var, n):  # type: ignore[no-untyped-def]

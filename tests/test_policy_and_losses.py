@@ -180,7 +180,7 @@ def test_weight_init_lecun_is_flax_dense_default_on_every_layer():
     assert float(head.std()) > 0.04  # 1/16 = 0.0625, where the orthogonal head's 0.01 gain gives ~0.0006
 
 
-def test_sb3s_ortho_init_name_is_read_as_weight_init(tmp_path):
+def test_sb3s_ortho_init_name_is_read_as_weight_init():
     """SB3's (and runs saved before weight_init's) ortho_init still means what it meant; set beside a
     weight_init that says otherwise, it is an error rather than a silent choice."""
     from ascent.errors import AscentError
