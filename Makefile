@@ -26,7 +26,7 @@ demo: $(CORE)
 test: $(TEST)
 	$(BIN)/ruff check ascent benchmarks tests
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -n auto --dist loadgroup  # one worker per core; tests/conftest.py keeps each file on one worker but the docs pages
+	$(BIN)/python -m pytest -n auto --dist loadgroup  # one worker per core; tests/conftest.py keeps the tests sharing a module fixture on one worker
 
 docs: $(TEST)
 	$(BIN)/mkdocs build --strict -q

@@ -29,14 +29,25 @@ def ascent_bin() -> str:
     return str(Path(sys.executable).parent / "ascent")
 
 
-# Files whose tests may run on different xdist workers: no module-scoped state, each case a
-# separate long run (the docs pages). Every other file's tests stay together on one worker, as
-# `--dist loadfile` would keep them (their module fixtures start once: a Ray cluster, a trained run).
-SPREAD = {"test_docs.py"}
+def _shares_module_state(item: pytest.Item) -> bool:
+    """Whether the test uses a fixture that lives for its whole module (a Ray cluster, a trained
+    run): such tests must run on one xdist worker, so the fixture starts once."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:  # not a plain function test: keep it with its file, to be safe
+        return True
+    for name in item.fixturenames:  # type: ignore[attr-defined]
+        defs = info.name2fixturedefs.get(name)
+        if defs and defs[-1].scope in ("module", "package", "class"):
+            return True
+    return False
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Tests that share a module fixture stay together on one worker; every other test is its own
+    unit of work, free to run on either. xdist hands out the shared groups first (the most tests
+    first), then the single tests in collection order, so the docs pages, the longest single tests
+    (each a chain of real subprocesses), come first among those and do not end the run alone."""
     for item in items:
-        name = item.path.name
-        if name not in SPREAD:
-            item.add_marker(pytest.mark.xdist_group(name))
+        if _shares_module_state(item):
+            item.add_marker(pytest.mark.xdist_group(item.path.name))
+    items.sort(key=lambda item: item.path.name != "test_docs.py")  # stable: the rest keep their order
