@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -47,6 +48,14 @@ class MultiSeedResult:
         return (f"{len(self.seeds)} seeds: {sum(self.steps):,} steps in all in {self.train_seconds:.1f} s of wall time "
                 f"({sum(self.steps) / max(self.train_seconds, 1e-9):,.0f} steps/s in all); final 100-episode "
                 f"averages {', '.join(f'{a:.0f}' for a in done) or 'n/a'}; run directory {self.run_dir}")
+
+
+def _default_sigterm() -> None:
+    """A pool worker starts with SIGTERM's default action. The pool ends its idle workers with
+    SIGTERM, and a handler they inherit from this process (Ray's driver installs one, and so might
+    the user's program) would keep them alive: the pool's join would wait for ever. While a
+    worker trains a seed, ``train`` has its own handler, which checkpoints and stops."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _one(job: dict[str, Any]) -> dict[str, Any]:
@@ -117,7 +126,7 @@ def train_seeds(
             results = [_one(job) for job in jobs]
         else:
             # fork: the workers inherit the imported torch and ascent, so a run costs no second import
-            with multiprocessing.get_context("fork").Pool(width) as pool:
+            with multiprocessing.get_context("fork").Pool(width, initializer=_default_sigterm) as pool:
                 drawer = CurvesDrawer(nice=10)  # after the fork, where it starts the helper: no worker holds its pipe
                 for job, result in zip(jobs, pool.imap(_one, jobs)):
                     results.append(result)

@@ -2,6 +2,7 @@
 algorithm and option works, and a multi-seed run resumes like a single one."""
 
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -85,3 +86,15 @@ def test_cli_seeds_then_report(tmp_path, cli_env):
     assert p.returncode == 0, p.stderr
     assert "IQM final return" in p.stdout and "| multi | CartPole-v1 | 3 |" in p.stdout
     assert (out / "report.png").exists() and (out / "report.csv").exists()
+
+
+def test_seeds_finish_when_this_process_has_a_sigterm_handler_of_its_own(tmp_path):
+    """Ray's driver leaves a SIGTERM handler behind, and a user's program may have one: the pool's
+    workers must not inherit it, or ending the pool (SIGTERM to each idle worker) waits for ever."""
+    script = ("import signal, time, ascent\n"
+              "signal.signal(signal.SIGTERM, lambda *a: time.sleep(3600))\n"
+              f"ascent.train('ppo', 'CartPole-v1', seeds=3, steps=512, out={str(tmp_path / 'r')!r}, progress=False, "
+              "overrides={'num_envs': 2, 'num_steps': 64, 'minibatch_size': 64, 'epochs': 1})\n")
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert all((tmp_path / "r" / f"seed_{s}" / "model.safetensors").exists() for s in range(3))
