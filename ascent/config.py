@@ -62,6 +62,11 @@ class Config:
     num_envs: int = field(default=1, metadata=_doc("parallel environments"))
     num_steps: int = field(default=2048, metadata=_doc("steps per env per update (rollout length T)"))
     vector_mode: str = field(default="sync", metadata=_doc("'sync' or 'async' (a process per env)"))
+    env_workers: int = field(
+        default=1, metadata=_doc("processes that step a sync vector env's envs, the trainer first among them "
+                                 "(1: all in the trainer; 0: one per CPU core, at most num_envs); the "
+                                 "results are the same for any number")
+    )
     env_backend: str = field(
         default="gymnasium", metadata=_doc("'gymnasium', or 'torch' for ascent's native batched envs")
     )
@@ -119,6 +124,14 @@ class Config:
             (self.total_steps >= 1, f"total_steps={self.total_steps} must be at least 1"),
             (self.total_episodes >= 0, f"total_episodes={self.total_episodes} must be >= 0"),
             (self.vector_mode in ("sync", "async"), f"vector_mode={self.vector_mode!r}: use 'sync' or 'async'"),
+            (0 <= self.env_workers <= self.num_envs,
+             f"env_workers={self.env_workers} must be between 0 (one per core) and num_envs={self.num_envs}"),
+            (self.env_workers <= 1 or self.vector_mode == "sync",
+             f"env_workers={self.env_workers} splits a sync vector env; vector_mode='async' gives every env its "
+             "own process already: set env_workers=1"),
+            (self.env_workers <= 1 or self.backend == "local",
+             f"env_workers={self.env_workers} splits the vector env of one machine; with backend='ray' each Ray "
+             "worker steps its own envs: set env_workers=1"),
             (
                 self.env_backend in ("gymnasium", "torch"),
                 f"env_backend={self.env_backend!r}: use 'gymnasium' or 'torch'",
@@ -541,8 +554,9 @@ def fresh_config(algo: str, env_id: str, *, config: str | Path | None = None,
     if steps is not None and episodes is None and algo == "reinforce":
         values.setdefault("total_episodes", 0)  # --steps alone means a step budget
     cfg = capped(make_config(algo, env_id, values, preset=None if config is not None else preset))
-    if (cfg.env_kwargs or factory) and cfg.env_backend == "torch" and "env_backend" not in values:
-        # a preset's native env is a faster copy of Gymnasium's, without its parameters: use Gymnasium's
+    if (cfg.env_kwargs or factory or cfg.env_workers > 1) and cfg.env_backend == "torch" and "env_backend" not in values:
+        # a preset's native env is a faster copy of Gymnasium's, without its parameters or worker
+        # processes: use Gymnasium's
         cfg = dataclasses.replace(cfg, env_backend="gymnasium")
     return cfg
 

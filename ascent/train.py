@@ -221,7 +221,8 @@ def train(
         raise AscentError("an env factory runs in this process only; register the env (gymnasium.register) "
                           "and pass its id to train on Ray")
     env = make_env(cfg.env_id, 1 if cfg.backend == "ray" else cfg.num_envs, backend=cfg.env_backend,
-                   vector_mode=cfg.vector_mode, device=dev, env_kwargs=cfg.env_kwargs, factory=factory)
+                   vector_mode=cfg.vector_mode, device=dev, env_kwargs=cfg.env_kwargs, factory=factory,
+                   env_workers=cfg.env_workers)
     try:
         check_observations(cfg, env.image)
         check_sizes(cfg, env.obs_dim, env.action.param_dim)

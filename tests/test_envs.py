@@ -1,5 +1,6 @@
 """Episode ends: same-step autoreset with the true final observation, and truncation bootstrapping."""
 
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -239,3 +240,144 @@ def test_episode_tracker_rows_equal_steps():
     want = [e for r, d in zip(rewards, dones) for e in by_steps.step_arrays(r, d)]
     assert got == want and len(want) > 3
     assert torch.equal(by_rows.returns, by_steps.returns) and torch.equal(by_rows.lengths, by_steps.lengths)
+
+
+# --- env_workers: a sync vector env's envs stepped in several processes --------------------------
+
+def _step_both(one, split, steps: int, seed: int | list[int], low: float, high: float) -> int:
+    """Step two vector envs with the same actions; every output the same, bit for bit. Returns the
+    number of episode ends seen."""
+    np.testing.assert_array_equal(one.reset(seed=seed).numpy(), split.reset(seed=seed).numpy())
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(steps):
+        a = torch.from_numpy(rng.uniform(low, high, (one.num_envs, *one.action.shape)).astype(np.float32))
+        s1, s2 = one.step(a), split.step(a)
+        for field in ("obs", "next_obs", "reward", "terminated", "truncated"):
+            np.testing.assert_array_equal(getattr(s1, field).numpy(), getattr(s2, field).numpy(), err_msg=field)
+        ends += int((s1.terminated | s1.truncated).sum())
+    return ends
+
+
+@pytest.mark.parametrize("workers", [2, 3, 5])
+def test_env_workers_step_the_same_envs_as_one_process(workers):
+    # Pendulum's 200-step limit ends episodes inside the rollout (final observations, resets), and
+    # actions beyond its bounds are clipped before they reach any process
+    one = make_env("Pendulum-v1", 5)
+    split = make_env("Pendulum-v1", 5, env_workers=workers)
+    try:
+        assert len(split._workers) == workers - 1
+        assert _step_both(one, split, 230, 11, -3.0, 3.0) == 5
+        assert _step_both(one, split, 10, [4, 9, 1, 7, 3], -3.0, 3.0) == 0  # a seed per env
+        state = one.get_state()
+        assert state is not None and split.get_state() == state  # the exact state, from every process
+        split.set_state(one.get_state() | {"steps": 0})
+        a = torch.zeros(5, 1)
+        np.testing.assert_array_equal(one.step(a).next_obs.numpy(), split.step(a).next_obs.numpy())
+    finally:
+        one.close()
+        split.close()
+    assert not any(w.process.is_alive() for w in split._workers) and split._workers == []
+
+
+def test_env_workers_zero_is_one_per_core_at_most_num_envs():
+    from ascent.envs.gym_adapter import cpu_cores
+
+    env = make_env("CartPole-v1", 1, env_workers=0)
+    assert env.env_workers == 1 and env._workers == []
+    env.close()
+    env = make_env("CartPole-v1", 64, env_workers=0)
+    assert env.env_workers == min(64, cpu_cores())
+    env.close()
+
+
+def test_a_run_is_the_same_for_any_number_of_env_workers(tmp_path):
+    sets = {"env_backend": "gymnasium", "num_envs": 4, "num_steps": 128, "minibatch_size": 128, "epochs": 2,
+            "normalize_obs": True, "scale_rewards": True}
+    runs = [ascent.train("ppo", "Pendulum-v1", seed=3, steps=2048, out=tmp_path / f"w{w}", progress=False,
+                         curves=False, overrides={**sets, "env_workers": w}) for w in (1, 3)]
+    from safetensors.torch import load_file
+
+    one, split = (load_file(r.run_dir / "model.safetensors") for r in runs)
+    assert one.keys() == split.keys() and all(torch.equal(one[k], split[k]) for k in one)
+
+    def episodes(run):
+        lines = (run.run_dir / "episodes.csv").read_text().splitlines()
+        return [line.rsplit(",", 1)[0] for line in lines]  # the last column is the wall time
+
+    assert len(episodes(runs[0])) > 5 and episodes(runs[0]) == episodes(runs[1])
+
+
+class _RaisesFromSeed(gym.Env):
+    """Raises at its first step when reset with a seed of 3 or more: env index 3 of a vector env
+    seeded with 0, so the error comes from a worker process's shard."""
+
+    observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.bad = seed >= 3
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        if self.bad:
+            raise RuntimeError("the simulator lost its connection")
+        return np.zeros(2, np.float32), 1.0, False, False, {}
+
+
+def test_an_env_failing_in_a_worker_process_is_one_line_naming_its_index():
+    # shards {0, 1} (the trainer), {2, 3}, {4, 5}: envs 3, 4 and 5 raise, in two workers
+    env = make_env("raises-v0", 6, factory=_RaisesFromSeed, env_workers=3)
+    try:
+        env.reset(seed=0)
+        with pytest.raises(AscentError, match=r"raised RuntimeError in step\(\) at step 1 \(env index 3\): the "
+                                              r"simulator lost its connection$"):
+            env.step(torch.zeros(6, dtype=torch.int64))
+        # the other worker's failed step was read too: what comes next is not a stale reply
+        assert env.reset(seed=100).shape == (6, 2)
+        assert env.get_state() is None  # not a classic-control env
+    finally:
+        env.close()
+
+
+def test_a_worker_process_that_dies_is_one_line():
+    env = make_env("CartPole-v1", 4, env_workers=2)
+    try:
+        env.reset(seed=0)
+        env._workers[0].process.kill()
+        env._workers[0].process.join()
+        with pytest.raises(AscentError, match=r"the worker process of env CartPole-v1 \(envs 2-3\) ended \(exit "
+                                              r"code -9\); with env_workers=1"):
+            env.step(torch.zeros(4, dtype=torch.int64))
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("sets, words", [
+    ({"num_envs": 2, "env_workers": 3}, "env_workers=3 must be between 0 (one per core) and num_envs=2"),
+    ({"num_envs": 2, "env_workers": 2, "vector_mode": "async"}, "vector_mode='async' gives every env its own"),
+    ({"num_envs": 2, "env_workers": 2, "backend": "ray"}, "with backend='ray' each Ray worker steps its own"),
+])
+def test_env_workers_that_cannot_be_are_refused(sets, words):
+    from ascent.config import make_config
+
+    with pytest.raises(AscentError, match=re.escape(words)):
+        make_config("ppo", "Pendulum-v1", sets)
+
+
+def test_a_run_resumed_with_env_workers_continues_exactly(tmp_path):
+    """The workers' envs' state goes into the checkpoint and comes back: a stopped and resumed run
+    ends where an uninterrupted one does."""
+    from safetensors.torch import load_file
+
+    sets = {"env_backend": "gymnasium", "num_envs": 4, "num_steps": 64, "minibatch_size": 128, "epochs": 1,
+            "env_workers": 2}
+    whole = ascent.train("ppo", "CartPole-v1", seed=5, steps=1024, out=tmp_path / "whole", progress=False,
+                         curves=False, overrides=sets)
+    ascent.train("ppo", "CartPole-v1", seed=5, steps=1024, out=tmp_path / "split", progress=False, curves=False,
+                 overrides=sets, stop_at_steps=512)
+    resumed = ascent.train("ppo", resume=tmp_path / "split", progress=False, curves=False)
+    a, b = load_file(whole.run_dir / "model.safetensors"), load_file(resumed.run_dir / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)

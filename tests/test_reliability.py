@@ -165,12 +165,14 @@ def test_async_envs_leave_the_trainers_own_sigterm_handling_alone(tmp_path):
     assert signal.getsignal(signal.SIGTERM) == before
 
 
-def test_sigterm_to_the_whole_process_group_with_async_envs_saves_and_resumes(tmp_path, cli_env):
-    """kill -- -PGID (a scheduler's stop) reaches the env worker processes too: they leave it to
-    the trainer, which checkpoints and closes them, instead of dying and breaking the env mid-step."""
+@pytest.mark.parametrize("processes", ["vector_mode=async", "env_workers=2"])
+def test_sigterm_to_the_whole_process_group_with_env_processes_saves_and_resumes(processes, tmp_path, cli_env):
+    """kill -- -PGID (a scheduler's stop) reaches the env worker processes too (the async vector
+    env's, or env_workers'): they leave it to the trainer, which checkpoints and closes them,
+    instead of dying and breaking the env mid-step."""
     out = tmp_path / "g"
     proc = subprocess.Popen([ascent_bin(), "train", "ppo", "CartPole-v1", "--steps", "2000000", "--quiet",
-                             "--target", "none", "--set", "env_backend=gymnasium", "--set", "vector_mode=async",
+                             "--target", "none", "--set", "env_backend=gymnasium", "--set", processes,
                              "--set", "num_envs=2", "--set", "minibatch_size=64", "--out", str(out)],
                             env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)

@@ -67,11 +67,13 @@ def make_env(
     env_kwargs: dict[str, Any] | None = None,
     factory: Callable[[], Any] | None = None,
     training: bool = True,
+    env_workers: int = 1,
 ) -> BatchedEnv:
     """A batched env of ``num_envs`` copies of ``env_id`` (``gym.make(env_id, **env_kwargs)``), or of
     what ``factory()`` returns; raises AscentError for bad ids or spaces. ``training=False`` (for
     evaluation) leaves out what only training wants: an Atari game's life-loss terminal and reward
-    clipping."""
+    clipping. ``env_workers`` > 1 steps a sync vector env's envs in that many processes, the
+    trainer's among them."""
     if backend == "torch":
         from ascent.envs.native import make_native
         from ascent.errors import AscentError
@@ -79,8 +81,11 @@ def make_env(
         if env_kwargs or factory is not None:
             raise AscentError("env_backend='torch' runs ascent's own envs, which take no env_kwargs or factory; "
                               "use env_backend='gymnasium'")
+        if env_workers > 1:
+            raise AscentError(f"env_backend='torch' steps every env in one batch, in the trainer; env_workers="
+                              f"{env_workers} needs env_backend='gymnasium'")
         return make_native(env_id, num_envs, device=device)
     from ascent.envs.gym_adapter import GymnasiumVecEnv
 
     return GymnasiumVecEnv(env_id, num_envs, vector_mode=vector_mode, device=device, render_mode=render_mode,
-                           env_kwargs=env_kwargs, factory=factory, training=training)
+                           env_kwargs=env_kwargs, factory=factory, training=training, env_workers=env_workers)

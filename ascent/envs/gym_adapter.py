@@ -6,12 +6,14 @@ import importlib
 import os
 import signal
 import sys
+import time
 from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import CloudpickleWrapper
 
 from ascent.distributions import ActionSpec
 from ascent.envs import Step, atari
@@ -181,6 +183,7 @@ class GymnasiumVecEnv:
         env_kwargs: dict[str, Any] | None = None,
         factory: Callable[[], gym.Env] | None = None,
         training: bool = True,
+        env_workers: int = 1,
     ) -> None:
         kwargs: dict[str, Any] = {**(env_kwargs or {}), **({"render_mode": render_mode} if render_mode else {})}
         # an env wrapped in atari.GameScore (Atari in training): the learner's episodes are lives,
@@ -232,11 +235,33 @@ class GymnasiumVecEnv:
                 signal.signal(signal.SIGTERM, signal.SIG_IGN)
             return make_flat()
 
+        if env_workers > 1 and vector_mode != "sync":
+            raise AscentError(f"env_workers={env_workers} splits a sync vector env; with vector_mode={vector_mode!r} "
+                              "every env already has its own process: set env_workers=1")
+        if not 0 <= env_workers <= num_envs:
+            raise AscentError(f"env_workers={env_workers} must be between 0 (one per core) and num_envs={num_envs}")
+        if env_workers == 0:
+            env_workers = min(num_envs, cpu_cores()) if vector_mode == "sync" else 1
+        # env i lives in shard bisect(starts, i) - 1; shard 0 is stepped here, the others in workers
+        self._shard_starts = [num_envs * k // env_workers for k in range(env_workers)]
+        self._workers: list[_ShardWorker] = []
+        own = self._shard_starts[1] if env_workers > 1 else num_envs
         if vector_mode == "sync":
-            self.vec: Any = gym.vector.SyncVectorEnv([make_flat] * num_envs, autoreset_mode=AutoresetMode.SAME_STEP)
+            self.vec: Any = gym.vector.SyncVectorEnv([make_flat] * own, autoreset_mode=AutoresetMode.SAME_STEP)
         else:
             self.vec = gym.vector.AsyncVectorEnv([make_in_worker] * num_envs, autoreset_mode=AutoresetMode.SAME_STEP)
+        try:
+            for k in range(1, env_workers):
+                stop = self._shard_starts[k + 1] if k + 1 < env_workers else num_envs
+                self._workers.append(_ShardWorker(make_flat, self._shard_starts[k], stop, env_id, self.reports_games,
+                                                  self.obs_dim, self.action,
+                                                  spin=0.01 if env_workers <= cpu_cores() else 0.0))
+        except BaseException:
+            self.close()
+            raise
+        self._own = _Shard(self.vec, 0, env_id, self.reports_games)
         self.vector_mode = vector_mode
+        self.env_workers = env_workers
         self.writes_arrays = vector_mode == "sync"  # offers step_into
         # one observation's shape as the sub-envs return it (flattened where they flatten)
         self._obs_shape = (num_envs, *self.vec.single_observation_space.shape)  # type: ignore[union-attr, misc]
@@ -250,15 +275,17 @@ class GymnasiumVecEnv:
         return self._tensor(np.asarray(obs, dtype=np.float32).reshape(self.num_envs, -1))
 
     def reset(self, seed: int | list[int] | None = None) -> torch.Tensor:
-        try:
-            obs, _ = self.vec.reset(seed=seed)  # type: ignore[arg-type]  # a list seeds env i with seed[i]
-        except AscentError:
-            raise
-        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
-            if self.writes_arrays:  # find the sub-env whose reset does not fit its space
-                for i, env in enumerate(self.vec.envs):  # type: ignore[attr-defined]
-                    self._check_observation(self._call(env.reset, None, 0, i)[0], 0, i, "reset observation")
-            raise AscentError(f"env {self.env_id} raised {type(e).__name__} in reset(): {e}") from None
+        if self._workers:
+            # as the one vector env seeds them: env i with seed + i (or seed[i])
+            seeds: list[int | None] = [None] * self.num_envs if seed is None else (
+                list(seed) if isinstance(seed, list) else [seed + i for i in range(self.num_envs)])
+            for w in self._workers:
+                w.send(("reset", seeds[w.start:w.stop]))
+            own = self._shard_starts[1]
+            parts = [self._own.reset(seeds[:own])] + [w.receive() for w in self._workers]
+            obs = np.concatenate([np.asarray(p, dtype=np.float32).reshape(len(p), -1) for p in parts])
+        else:
+            obs = self._own.reset(seed)
         self._check_finite(obs, None)
         return self._obs(obs)
 
@@ -337,79 +364,32 @@ class GymnasiumVecEnv:
             raise RuntimeError(f"step_into needs vector_mode='sync', not {self.vector_mode!r}")
         if not (obs.flags.c_contiguous and next_obs.flags.c_contiguous):
             raise ValueError("step_into writes obs and next_obs through reshaped views: pass C-contiguous rows")
-        observations, rewards, ends, limits = [], [], [], []
-        final = []
         step = self._steps + 1
-        i, what = 0, "step"
-        try:  # one handler around the loop: the user's env raising becomes one line naming it
-            for i, (env, action) in enumerate(zip(self.vec.envs, self._env_actions(actions))):  # type: ignore[attr-defined]
-                what = "step"
-                o, r, te, tr, info = env.step(action)
-                if step == 1:
-                    self._check_step(o, r, te, tr, step, i)
-                if "game_score" in info and self.reports_games:
-                    self._games.append((float(info["game_score"]), int(info["game_length"])))
-                rewards.append(r)
-                ends.append(te)
-                limits.append(tr)
-                if te or tr:
-                    final.append((i, o))
-                    what = "reset"
-                    o, _ = env.reset()
-                observations.append(o)
-        except AscentError:
-            raise
-        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
-            raise AscentError(f"env {self.env_id} raised {type(e).__name__} in {what}() at step {step} "
-                              f"(env index {i}): {e}") from None
-        # through the sub-envs' own shape, cast to float32 as ``np.asarray(obs, np.float32)`` would
+        env_actions = self._env_actions(actions)
+        for w in self._workers:  # they step their shards while this process steps its own
+            w.start_step(env_actions[w.start:w.stop], step)
+        own = self._shard_starts[1] if self._workers else self.num_envs
+        waiting = list(self._workers)
         try:
-            obs.reshape(self._obs_shape)[:] = observations
-        except (ValueError, TypeError):
-            for i, o in enumerate(observations):
-                self._check_observation(o, step, i)
-            raise
-        next_obs[:] = obs
-        for i, o in final:
-            next_obs[i] = np.asarray(o, dtype=np.float32).reshape(-1)
-        reward[:] = rewards  # each float rounds to float32 as the float64 array's cast would
-        terminated[:] = ends
-        truncated[:] = limits
+            rewards, ends, limits, final, games = self._own.step(env_actions[:own], step, obs[:own])
+            next_obs[:own] = obs[:own]
+            for i, o in final:
+                next_obs[i] = o
+            reward[:own] = rewards  # each float rounds to float32 as the float64 array's cast would
+            terminated[:own] = ends
+            truncated[:own] = limits
+            self._games += [(score, length) for _, score, length in games]
+            while waiting:
+                w = waiting.pop(0)
+                rows = slice(w.start, w.stop)
+                self._games += w.finish_step(obs[rows], next_obs[rows], reward[rows], terminated[rows],
+                                             truncated[rows])
+        finally:
+            for w in waiting:  # a step failed: the other workers' replies are read, so none is left over
+                w.drain()
         self._steps += 1
         if check:
             self._check_finite(next_obs, reward)
-
-    def _call(self, fn: Any, arg: Any, step: int, i: int) -> Any:
-        """A sub-env's step or reset; what it raises becomes one line naming the env and the step."""
-        try:
-            return fn(arg) if arg is not None else fn()
-        except AscentError:
-            raise
-        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
-            what = getattr(fn, "__name__", "step")
-            raise AscentError(f"env {self.env_id} raised {type(e).__name__} in {what}() at step {step} "
-                              f"(env index {i}): {e}") from None
-
-    def _check_observation(self, o: Any, step: int, i: int, field: str = "observation") -> None:
-        space = self.vec.single_observation_space
-        arr = np.asarray(o)
-        if arr.dtype.kind not in "biuf":
-            raise AscentError(f"env {self.env_id} returned {_a(field)} of dtype {arr.dtype} at step {step} "
-                              f"(env index {i}); its observation_space declares {space}")
-        if arr.shape != space.shape:
-            raise AscentError(f"env {self.env_id} returned {_a(field)} of shape {arr.shape} at step {step} "
-                              f"(env index {i}); its observation_space declares shape {space.shape}")
-
-    def _check_step(self, o: Any, r: Any, te: Any, tr: Any, step: int, i: int) -> None:
-        """The first step's outputs against the declared spaces and types (once: it costs a few µs)."""
-        self._check_observation(o, step, i)
-        if isinstance(r, (bool, np.bool_)) or not isinstance(r, (int, float, np.integer, np.floating)):
-            raise AscentError(f"env {self.env_id} returned a reward of type {type(r).__name__} ({r!r}) at step "
-                              f"{step} (env index {i}); a reward is a number")
-        for name, flag in (("terminated", te), ("truncated", tr)):
-            if not isinstance(flag, (bool, np.bool_)):
-                raise AscentError(f"env {self.env_id} returned {name}={flag!r} ({type(flag).__name__}) at step "
-                                  f"{step} (env index {i}); it must be a bool")
 
     def check_rows(self, next_obs: np.ndarray, rewards: np.ndarray) -> None:
         """The finiteness check of the last T steps (``next_obs`` [T, N, obs_dim], ``rewards``
@@ -438,21 +418,341 @@ class GymnasiumVecEnv:
         """JSON-able state of every sub-env, or None when it cannot be copied exactly."""
         if self.vector_mode != "sync":
             return None
-        states = []
-        for env in self.vec.envs:  # type: ignore[attr-defined]  # a SyncVectorEnv (checked above)
-            s = _env_state(env)
-            if s is None:
-                return None
-            states.append(s)
+        for w in self._workers:
+            w.send(("get_state",))
+        states = [_env_state(env) for env in self.vec.envs]  # type: ignore[attr-defined]  # a SyncVectorEnv
+        for w in self._workers:
+            states += w.receive()
+        if any(s is None for s in states):
+            return None
         return {"envs": states, "steps": self._steps}
 
     def set_state(self, state: dict[str, Any]) -> None:
-        for env, s in zip(self.vec.envs, state["envs"]):  # type: ignore[attr-defined]
+        own = self._shard_starts[1] if self._workers else self.num_envs
+        for w in self._workers:
+            w.send(("set_state", state["envs"][w.start:w.stop]))
+        for env, s in zip(self.vec.envs, state["envs"][:own]):  # type: ignore[attr-defined]
             _set_env_state(env, s)
+        for w in self._workers:
+            w.receive()
         self._steps = state["steps"]
 
     def close(self) -> None:
-        self.vec.close()
+        for w in self._workers:
+            w.close()
+        self._workers = []
+        if hasattr(self, "vec"):
+            self.vec.close()
+
+
+
+class _Shard:
+    """Sub-envs ``start``, ``start + 1``, ... of a vector env, stepped in this process: by the
+    trainer for its own shard, by a ``_ShardWorker`` process for the others. Error messages name the
+    env's index in the whole vector env."""
+
+    def __init__(self, vec: Any, start: int, env_id: str, reports_games: bool) -> None:
+        self.vec, self.start, self.env_id, self.reports_games = vec, start, env_id, reports_games
+        self.space = vec.single_observation_space
+        self.per_env = isinstance(vec, gym.vector.SyncVectorEnv)  # its sub-envs are here, to be checked one by one
+
+    def reset(self, seed: int | list[int] | list[int | None] | None) -> np.ndarray:
+        try:
+            obs, _ = self.vec.reset(seed=seed)  # a list seeds env i with seed[i]
+        except AscentError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+            if self.per_env:  # find the sub-env whose reset does not fit its space
+                for i, env in enumerate(self.vec.envs):
+                    self._check_observation(self._reset_one(env, i), 0, i, "reset observation")
+            raise AscentError(f"env {self.env_id} raised {type(e).__name__} in reset(): {e}") from None
+        return obs
+
+    def step(self, actions: np.ndarray, step: int, rows: np.ndarray
+             ) -> tuple[list, list, list, list[tuple[int, np.ndarray]], list[tuple[int, float, int]]]:
+        """Each sub-env stepped with its action and reset without a seed when it ends; the
+        observations after it written into ``rows`` (float32, one per env). Returns the rewards,
+        the terminated and truncated flags, the (index, ending observation) of the envs that ended,
+        and the (index, score, length) of the games that ended."""
+        observations, rewards, ends, limits = [], [], [], []
+        final, games = [], []
+        i, what = 0, "step"
+        try:  # one handler around the loop: the user's env raising becomes one line naming it
+            for i, (env, action) in enumerate(zip(self.vec.envs, actions)):
+                what = "step"
+                o, r, te, tr, info = env.step(action)
+                if step == 1:
+                    self._check_step(o, r, te, tr, step, i)
+                if "game_score" in info and self.reports_games:
+                    games.append((i, float(info["game_score"]), int(info["game_length"])))
+                rewards.append(r)
+                ends.append(te)
+                limits.append(tr)
+                if te or tr:
+                    final.append((i, np.asarray(o, dtype=np.float32).reshape(-1)))
+                    what = "reset"
+                    o, _ = env.reset()
+                observations.append(o)
+        except AscentError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+            raise AscentError(f"env {self.env_id} raised {type(e).__name__} in {what}() at step {step} "
+                              f"(env index {self.start + i}): {e}") from None
+        # through the sub-envs' own shape, cast to float32 as ``np.asarray(obs, np.float32)`` would
+        try:
+            rows.reshape(len(observations), *self.space.shape)[:] = observations
+        except (ValueError, TypeError):
+            for i, o in enumerate(observations):
+                self._check_observation(o, step, i)
+            raise
+        return rewards, ends, limits, final, games
+
+    def _reset_one(self, env: gym.Env, i: int) -> Any:
+        try:
+            return env.reset()[0]
+        except AscentError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+            raise AscentError(f"env {self.env_id} raised {type(e).__name__} in reset() at step 0 "
+                              f"(env index {self.start + i}): {e}") from None
+
+    def _check_observation(self, o: Any, step: int, i: int, field: str = "observation") -> None:
+        arr = np.asarray(o)
+        if arr.dtype.kind not in "biuf":
+            raise AscentError(f"env {self.env_id} returned {_a(field)} of dtype {arr.dtype} at step {step} "
+                              f"(env index {self.start + i}); its observation_space declares {self.space}")
+        if arr.shape != self.space.shape:
+            raise AscentError(f"env {self.env_id} returned {_a(field)} of shape {arr.shape} at step {step} "
+                              f"(env index {self.start + i}); its observation_space declares shape "
+                              f"{self.space.shape}")
+
+    def _check_step(self, o: Any, r: Any, te: Any, tr: Any, step: int, i: int) -> None:
+        """The first step's outputs against the declared spaces and types (once: it costs a few µs)."""
+        self._check_observation(o, step, i)
+        if isinstance(r, (bool, np.bool_)) or not isinstance(r, (int, float, np.integer, np.floating)):
+            raise AscentError(f"env {self.env_id} returned a reward of type {type(r).__name__} ({r!r}) at step "
+                              f"{step} (env index {self.start + i}); a reward is a number")
+        for name, flag in (("terminated", te), ("truncated", tr)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise AscentError(f"env {self.env_id} returned {name}={flag!r} ({type(flag).__name__}) at step "
+                                  f"{step} (env index {self.start + i}); it must be a bool")
+
+
+def cpu_cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _acquire(sem: Any, spin: float, alive: Callable[[], bool]) -> bool:
+    """Take ``sem``, trying without sleeping for the first ``spin`` seconds: a rollout's steps come a
+    millisecond or so apart, and waking a sleeping process (on a virtual CPU above all) can take a
+    good part of that. Then sleep on it, checking ``alive()`` every 50 ms; False once it is not.
+    Trying pays only where each process has a core of its own (``spin`` 0 otherwise)."""
+    end = time.perf_counter() + spin
+    while time.perf_counter() < end:
+        if sem.acquire(False):
+            return True
+    while not sem.acquire(timeout=0.05):
+        if not alive():
+            return False
+    return True
+
+
+def _step_buffers(buf: Any, k: int, obs_dim: int, action_shape: tuple[int, ...]) -> dict[str, np.ndarray]:
+    """Views of one worker's shared block, for ``k`` envs: the actions in, the step's outputs out, so
+    that a step passes through memory, not a pipe. ``ctrl``: what the trainer asks (0 a step, 1 a
+    message on the pipe), the step's number, the actions' dtype, the worker's status (0 ok, 1 an
+    error on the pipe). With ``buf`` None, the block's size in bytes."""
+    width = int(np.prod(action_shape))
+    fields = [  # the 8-byte fields first, so every view is aligned
+        ("ctrl", np.int64, (4,)), ("reward", np.float64, (k,)), ("score", np.float64, (k,)),
+        ("length", np.int64, (k,)), ("actions", np.uint8, (k * width * 8,)),
+        ("rows", np.float32, (k, obs_dim)), ("final", np.float32, (k, obs_dim)),
+        ("terminated", np.bool_, (k,)), ("truncated", np.bool_, (k,)), ("ended", np.bool_, (k,)),
+        ("game", np.bool_, (k,)),
+    ]
+    views: dict[str, np.ndarray] = {}
+    offset = 0
+    for name, dtype, shape in fields:
+        count = int(np.prod(shape))
+        if buf is not None:
+            views[name] = np.frombuffer(buf, dtype=dtype, count=count, offset=offset).reshape(shape)
+        offset += -(-count * np.dtype(dtype).itemsize // 8) * 8
+    return views if buf is not None else {"size": np.array(offset)}
+
+
+def _shard_main(conn: Any, request: Any, reply: Any, buf: Any, make: Any, start: int, stop: int, env_id: str,
+                reports_games: bool, obs_dim: int, action_shape: tuple[int, ...], spin: float, trainer: int) -> None:
+    """A worker process: makes envs ``start`` to ``stop - 1`` and steps them on the trainer's word:
+    a step through the shared block (``_step_buffers``), anything else as a message on the pipe,
+    answered ("ok", result) or ("error", the one-line message). Ends on the message None, or when
+    the trainer has died."""
+    # A SIGTERM or Ctrl-C to the whole process group must reach the trainer only: it checkpoints,
+    # then closes its workers (as the async vector env's workers do).
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    b = _step_buffers(buf, stop - start, obs_dim, action_shape)
+    ctrl = b["ctrl"]
+    shard: _Shard | None = None
+
+    def make_shard() -> _Shard:
+        vec = gym.vector.SyncVectorEnv([make.fn] * (stop - start), autoreset_mode=AutoresetMode.SAME_STEP)
+        return _Shard(vec, start, env_id, reports_games)
+
+    def error(e: Exception) -> str:
+        if isinstance(e, AscentError):
+            return str(e)
+        return f"env {env_id} (envs {start}-{stop - 1}, in a worker process) raised {type(e).__name__}: {e}"
+
+    try:
+        while _acquire(request, spin, lambda: os.getppid() == trainer):
+            if ctrl[0] == 0:  # a step
+                try:
+                    shard = shard or make_shard()
+                    count = (stop - start) * int(np.prod(action_shape))
+                    actions = np.frombuffer(b["actions"], dtype=np.dtype(chr(ctrl[2])), count=count)
+                    rewards, ends, limits, final, games = shard.step(
+                        actions.reshape(stop - start, *action_shape).copy(), int(ctrl[1]), b["rows"])
+                    b["reward"][:], b["terminated"][:], b["truncated"][:] = rewards, ends, limits
+                    b["ended"][:] = False
+                    for i, o in final:
+                        b["ended"][i], b["final"][i] = True, o
+                    b["game"][:] = False
+                    for i, score, length in games:
+                        b["game"][i], b["score"][i], b["length"][i] = True, score, length
+                    ctrl[3] = 0
+                except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+                    conn.send(("error", error(e)))
+                    ctrl[3] = 1
+                reply.release()
+                continue
+            message = conn.recv()
+            if message is None:
+                return
+            try:
+                shard = shard or make_shard()
+                if message[0] == "reset":
+                    result: Any = shard.reset(message[1])
+                elif message[0] == "get_state":
+                    result = [_env_state(env) for env in shard.vec.envs]
+                else:  # "set_state"
+                    for env, state in zip(shard.vec.envs, message[1]):
+                        _set_env_state(env, state)
+                    result = None
+                conn.send(("ok", result))
+            except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+                conn.send(("error", error(e)))
+    except (EOFError, OSError):  # the trainer has gone
+        return
+    finally:
+        if shard is not None:
+            shard.vec.close()
+
+
+def _action_shape(spec: ActionSpec) -> tuple[int, ...]:
+    """One env's action, as the vector env's step hands it on."""
+    if spec.kind == "box":
+        return tuple(spec.shape)
+    if spec.kind == "multi_discrete":
+        return (len(spec.nvec),)
+    if spec.kind == "multi_binary":
+        return (int(spec.n),)
+    return ()
+
+
+class _ShardWorker:
+    """The trainer's end of a ``_shard_main`` process, which steps envs ``start`` to ``stop - 1``."""
+
+    def __init__(self, make: Callable[[], gym.Env], start: int, stop: int, env_id: str, reports_games: bool,
+                 obs_dim: int, action: ActionSpec, spin: float) -> None:
+        import multiprocessing
+
+        self.start, self.stop, self.env_id, self.spin = start, stop, env_id, spin
+        self.action_shape = _action_shape(action)
+        k = stop - start
+        buf = multiprocessing.RawArray("b", int(_step_buffers(None, k, obs_dim, self.action_shape)["size"]))
+        self.buffers = _step_buffers(buf, k, obs_dim, self.action_shape)
+        self.ctrl = self.buffers["ctrl"]
+        self.request, self.reply = multiprocessing.Semaphore(0), multiprocessing.Semaphore(0)
+        self.conn, child = multiprocessing.Pipe()
+        self.process = multiprocessing.Process(
+            target=_shard_main,
+            args=(child, self.request, self.reply, buf, CloudpickleWrapper(make), start, stop, env_id, reports_games,
+                  obs_dim, self.action_shape, spin, os.getpid()),
+            daemon=True, name=f"ascent-envs-{start}-{stop - 1}")
+        self.process.start()
+        child.close()
+
+    def start_step(self, actions: np.ndarray, step: int) -> None:
+        """Hand the worker its envs' actions; it steps them while the trainer steps its own."""
+        actions = np.ascontiguousarray(actions)
+        if actions.shape != (self.stop - self.start, *self.action_shape) or actions.dtype.itemsize > 8:
+            raise RuntimeError(f"actions of shape {actions.shape} and dtype {actions.dtype} for envs "
+                               f"{self.start}-{self.stop - 1}, whose actions are {self.action_shape}")
+        self.buffers["actions"][:actions.nbytes] = actions.reshape(-1).view(np.uint8)
+        self.ctrl[0], self.ctrl[1], self.ctrl[2] = 0, step, ord(actions.dtype.char)
+        self.request.release()
+
+    def finish_step(self, obs: np.ndarray, next_obs: np.ndarray, reward: np.ndarray, terminated: np.ndarray,
+                    truncated: np.ndarray) -> list[tuple[float, int]]:
+        """Wait for the step handed over, write its outputs into the trainer's rows of the whole
+        vector env (``obs`` etc. are those rows); returns the games that ended, in env order."""
+        if not _acquire(self.reply, self.spin, self.process.is_alive):
+            raise AscentError(self._gone())
+        if self.ctrl[3]:
+            self.receive()  # raises the worker's error
+        b = self.buffers
+        obs[:] = b["rows"]
+        next_obs[:] = b["rows"]
+        for i in np.flatnonzero(b["ended"]):
+            next_obs[i] = b["final"][i]
+        reward[:], terminated[:], truncated[:] = b["reward"], b["terminated"], b["truncated"]
+        return [(float(b["score"][i]), int(b["length"][i])) for i in np.flatnonzero(b["game"])]
+
+    def drain(self) -> None:
+        """Wait for the step handed over and drop it (another shard's step failed)."""
+        k = self.stop - self.start
+        rows = np.empty((k, self.buffers["rows"].shape[1]), dtype=np.float32)
+        try:
+            self.finish_step(rows, rows.copy(), np.empty(k, np.float32), np.empty(k, bool), np.empty(k, bool))
+        except AscentError:
+            pass
+
+    def send(self, message: Any) -> None:
+        try:
+            self.conn.send(message)
+        except OSError:  # a broken pipe: the worker has gone
+            raise AscentError(self._gone()) from None
+        self.ctrl[0] = 1
+        self.request.release()
+
+    def receive(self) -> Any:
+        try:
+            status, result = self.conn.recv()
+        except (EOFError, OSError):
+            raise AscentError(self._gone()) from None
+        if status == "error":
+            raise AscentError(result)
+        return result
+
+    def _gone(self) -> str:
+        self.process.join(timeout=1)
+        return (f"the worker process of env {self.env_id} (envs {self.start}-{self.stop - 1}) ended "
+                f"(exit code {self.process.exitcode}); with env_workers=1 every env steps in the trainer")
+
+    def close(self) -> None:
+        try:
+            self.send(None)
+        except AscentError:
+            pass
+        self.process.join(timeout=5)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self.conn.close()
 
 
 def _encode(v: Any) -> Any:
