@@ -35,5 +35,24 @@ def describe() -> str:
     return ", ".join(parts)
 
 
+def cpu_ticks() -> tuple[int, int] | None:
+    """(stolen, all) CPU ticks of the whole machine since boot, from /proc/stat; None elsewhere.
+    Stolen ticks are those the hypervisor gave to another guest while this one wanted to run."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return (fields[7] if len(fields) > 7 else 0), sum(fields[:8])
+
+
+def stolen_since(start: tuple[int, int] | None) -> str:
+    """', N% of CPU time stolen by the host' over the time since ``start`` (``cpu_ticks()``), or ''.
+    A parallel trainer needs both cores: a host that takes a third of them away shrinks its lead."""
+    end = cpu_ticks()
+    if start is None or end is None or end[1] <= start[1]:
+        return ""
+    return f", {100 * (end[0] - start[0]) / (end[1] - start[1]):.0f}% of CPU time stolen by the host"
+
+
 if __name__ == "__main__":
     print(describe())

@@ -29,6 +29,7 @@ from typing import Any
 
 import gymnasium as gym
 import torch
+from host import cpu_ticks, stolen_since
 from host import describe as describe_host
 from throughput import ascent_rate, sb3_rate
 
@@ -151,6 +152,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "mujoco_throughput.md"))
     args = ap.parse_args()
     torch.set_num_threads(1)
+    ticks = cpu_ticks()
     rows = []
     cases = {f"{a}-{e}-zoo-preset": (a, e) for a, e in args.zoo} if args.zoo else {n: None for n in args.case or CASES}
     for name, zoo in cases.items():
@@ -175,7 +177,7 @@ def main() -> None:
         rows.append((name, statistics.median(limit), statistics.median(theirs), statistics.median(ours),
                      statistics.median(ratio), min(ratio), max(ratio), statistics.median(frac)))
     lines = [f"\n## {time.strftime('%Y-%m-%d %H:%M')} — {args.steps:,} steps, {args.repeats} repeats, "
-             f"torch {torch.__version__}, one thread, {describe_host()}\n",
+             f"torch {torch.__version__}, one thread, {describe_host()}{stolen_since(ticks)}\n",
              "| case | env only (steps/s) | SB3 | ascent | ascent / SB3 (min–max) | ascent / env only |",
              "|---|---|---|---|---|---|"]
     for name, lim, sb3, ours_, ratio, lo, hi, frac in rows:
