@@ -240,22 +240,22 @@ class GymnasiumVecEnv:
                               "every env already has its own process: set env_workers=1")
         if not 0 <= env_workers <= num_envs:
             raise AscentError(f"env_workers={env_workers} must be between 0 (one per core) and num_envs={num_envs}")
+        cores = cpu_cores()
         if env_workers == 0:
-            env_workers = min(num_envs, cpu_cores()) if vector_mode == "sync" else 1
-        # env i lives in shard bisect(starts, i) - 1; shard 0 is stepped here, the others in workers
-        self._shard_starts = [num_envs * k // env_workers for k in range(env_workers)]
+            env_workers = min(num_envs, cores) if vector_mode == "sync" else 1
+        # shard k holds envs bounds[k] to bounds[k + 1] - 1; shard 0 steps here, the others in workers
+        bounds = [num_envs * k // env_workers for k in range(env_workers + 1)]
+        self._own_count = bounds[1]  # envs 0 to _own_count - 1 step in this process
         self._workers: list[_ShardWorker] = []
-        own = self._shard_starts[1] if env_workers > 1 else num_envs
         if vector_mode == "sync":
-            self.vec: Any = gym.vector.SyncVectorEnv([make_flat] * own, autoreset_mode=AutoresetMode.SAME_STEP)
+            self.vec: Any = gym.vector.SyncVectorEnv([make_flat] * self._own_count,
+                                                     autoreset_mode=AutoresetMode.SAME_STEP)
         else:
             self.vec = gym.vector.AsyncVectorEnv([make_in_worker] * num_envs, autoreset_mode=AutoresetMode.SAME_STEP)
         try:
-            for k in range(1, env_workers):
-                stop = self._shard_starts[k + 1] if k + 1 < env_workers else num_envs
-                self._workers.append(_ShardWorker(make_flat, self._shard_starts[k], stop, env_id, self.reports_games,
-                                                  self.obs_dim, self.action,
-                                                  spin=0.01 if env_workers <= cpu_cores() else 0.0))
+            for start, stop in zip(bounds[1:-1], bounds[2:]):
+                self._workers.append(_ShardWorker(make_flat, start, stop, env_id, self.reports_games, self.obs_dim,
+                                                  self.action, spin=0.01 if env_workers <= cores else 0.0))
         except BaseException:
             self.close()
             raise
@@ -281,8 +281,7 @@ class GymnasiumVecEnv:
                 list(seed) if isinstance(seed, list) else [seed + i for i in range(self.num_envs)])
             for w in self._workers:
                 w.send(("reset", seeds[w.start:w.stop]))
-            own = self._shard_starts[1]
-            parts = [self._own.reset(seeds[:own])] + [w.receive() for w in self._workers]
+            parts = [self._own.reset(seeds[:self._own_count])] + [w.receive() for w in self._workers]
             obs = np.concatenate([np.asarray(p, dtype=np.float32).reshape(len(p), -1) for p in parts])
         else:
             obs = self._own.reset(seed)
@@ -368,7 +367,7 @@ class GymnasiumVecEnv:
         env_actions = self._env_actions(actions)
         for w in self._workers:  # they step their shards while this process steps its own
             w.start_step(env_actions[w.start:w.stop], step)
-        own = self._shard_starts[1] if self._workers else self.num_envs
+        own = self._own_count
         waiting = list(self._workers)
         try:
             rewards, ends, limits, final, games = self._own.step(env_actions[:own], step, obs[:own])
@@ -428,10 +427,9 @@ class GymnasiumVecEnv:
         return {"envs": states, "steps": self._steps}
 
     def set_state(self, state: dict[str, Any]) -> None:
-        own = self._shard_starts[1] if self._workers else self.num_envs
         for w in self._workers:
             w.send(("set_state", state["envs"][w.start:w.stop]))
-        for env, s in zip(self.vec.envs, state["envs"][:own]):  # type: ignore[attr-defined]
+        for env, s in zip(self.vec.envs, state["envs"][:self._own_count]):  # type: ignore[attr-defined]
             _set_env_state(env, s)
         for w in self._workers:
             w.receive()
@@ -561,11 +559,13 @@ def _acquire(sem: Any, spin: float, alive: Callable[[], bool]) -> bool:
     return True
 
 
-def _step_buffers(buf: Any, k: int, obs_dim: int, action_shape: tuple[int, ...]) -> dict[str, np.ndarray]:
-    """Views of one worker's shared block, for ``k`` envs: the actions in, the step's outputs out, so
-    that a step passes through memory, not a pipe. ``ctrl``: what the trainer asks (0 a step, 1 a
-    message on the pipe), the step's number, the actions' dtype, the worker's status (0 ok, 1 an
-    error on the pipe). With ``buf`` None, the block's size in bytes."""
+def _step_layout(k: int, obs_dim: int, action_shape: tuple[int, ...]
+                 ) -> tuple[list[tuple[str, Any, tuple[int, ...], int]], int]:
+    """The fields of one worker's shared block, for ``k`` envs, as (name, dtype, shape, byte
+    offset), and the block's size: the actions in, the step's outputs out, so that a step passes
+    through memory, not a pipe. ``ctrl``: what the trainer asks (0 a step, 1 a message on the
+    pipe), the step's number, the actions' dtype, the worker's status (0 ok, 1 an error on the
+    pipe)."""
     width = int(np.prod(action_shape))
     fields = [  # the 8-byte fields first, so every view is aligned
         ("ctrl", np.int64, (4,)), ("reward", np.float64, (k,)), ("score", np.float64, (k,)),
@@ -574,14 +574,17 @@ def _step_buffers(buf: Any, k: int, obs_dim: int, action_shape: tuple[int, ...])
         ("terminated", np.bool_, (k,)), ("truncated", np.bool_, (k,)), ("ended", np.bool_, (k,)),
         ("game", np.bool_, (k,)),
     ]
-    views: dict[str, np.ndarray] = {}
-    offset = 0
+    layout, offset = [], 0
     for name, dtype, shape in fields:
-        count = int(np.prod(shape))
-        if buf is not None:
-            views[name] = np.frombuffer(buf, dtype=dtype, count=count, offset=offset).reshape(shape)
-        offset += -(-count * np.dtype(dtype).itemsize // 8) * 8
-    return views if buf is not None else {"size": np.array(offset)}
+        layout.append((name, dtype, shape, offset))
+        offset += -(-int(np.prod(shape)) * np.dtype(dtype).itemsize // 8) * 8
+    return layout, offset
+
+
+def _step_buffers(buf: Any, layout: list[tuple[str, Any, tuple[int, ...], int]]) -> dict[str, np.ndarray]:
+    """NumPy views of the shared block ``buf``, one per field of ``_step_layout``."""
+    return {name: np.frombuffer(buf, dtype=dtype, count=int(np.prod(shape)), offset=offset).reshape(shape)
+            for name, dtype, shape, offset in layout}
 
 
 def _shard_main(conn: Any, request: Any, reply: Any, buf: Any, make: Any, start: int, stop: int, env_id: str,
@@ -594,12 +597,14 @@ def _shard_main(conn: Any, request: Any, reply: Any, buf: Any, make: Any, start:
     # then closes its workers (as the async vector env's workers do).
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    b = _step_buffers(buf, stop - start, obs_dim, action_shape)
+    k = stop - start
+    b = _step_buffers(buf, _step_layout(k, obs_dim, action_shape)[0])
     ctrl = b["ctrl"]
+    count = k * int(np.prod(action_shape))  # action values in the block
     shard: _Shard | None = None
 
     def make_shard() -> _Shard:
-        vec = gym.vector.SyncVectorEnv([make.fn] * (stop - start), autoreset_mode=AutoresetMode.SAME_STEP)
+        vec = gym.vector.SyncVectorEnv([make.fn] * k, autoreset_mode=AutoresetMode.SAME_STEP)
         return _Shard(vec, start, env_id, reports_games)
 
     def error(e: Exception) -> str:
@@ -612,10 +617,9 @@ def _shard_main(conn: Any, request: Any, reply: Any, buf: Any, make: Any, start:
             if ctrl[0] == 0:  # a step
                 try:
                     shard = shard or make_shard()
-                    count = (stop - start) * int(np.prod(action_shape))
                     actions = np.frombuffer(b["actions"], dtype=np.dtype(chr(ctrl[2])), count=count)
                     rewards, ends, limits, final, games = shard.step(
-                        actions.reshape(stop - start, *action_shape).copy(), int(ctrl[1]), b["rows"])
+                        actions.reshape(k, *action_shape).copy(), int(ctrl[1]), b["rows"])
                     b["reward"][:], b["terminated"][:], b["truncated"][:] = rewards, ends, limits
                     b["ended"][:] = False
                     for i, o in final:
@@ -672,9 +676,9 @@ class _ShardWorker:
 
         self.start, self.stop, self.env_id, self.spin = start, stop, env_id, spin
         self.action_shape = _action_shape(action)
-        k = stop - start
-        buf = multiprocessing.RawArray("b", int(_step_buffers(None, k, obs_dim, self.action_shape)["size"]))
-        self.buffers = _step_buffers(buf, k, obs_dim, self.action_shape)
+        layout, size = _step_layout(stop - start, obs_dim, self.action_shape)
+        buf = multiprocessing.RawArray("b", size)
+        self.buffers = _step_buffers(buf, layout)
         self.ctrl = self.buffers["ctrl"]
         self.request, self.reply = multiprocessing.Semaphore(0), multiprocessing.Semaphore(0)
         self.conn, child = multiprocessing.Pipe()
