@@ -112,6 +112,17 @@ def _env_processes(num_envs):
         env.close()
 
 
+def _env_refusal(sets):
+    """The error a pool worker's env raises when it is asked for env processes of its own."""
+    from ascent.envs import make_env
+
+    try:
+        make_env("CartPole-v1", 4, **sets).close()
+    except ascent.AscentError as e:
+        return str(e)
+    return None
+
+
 def test_seeds_at_once_step_their_envs_in_their_own_process(tmp_path):
     """A pool's worker may not start processes (it is daemonic), and the seeds training at once
     already fill the cores: env_workers=0 (a preset's one per core) steps a seed's envs in the
@@ -124,6 +135,10 @@ def test_seeds_at_once_step_their_envs_in_their_own_process(tmp_path):
     assert _env_processes(64) == min(64, cpu_cores())  # this process: one per core
     with multiprocessing.get_context("fork").Pool(2, initializer=_default_sigterm) as pool:
         assert pool.map(_env_processes, [64, 64]) == [1, 1]
+        # a resumed run or a user's own pool reaches the env without multiseed's check: one line there too
+        refusals = pool.map(_env_refusal, [{"env_workers": 2}, {"vector_mode": "async"}])
+    for refusal, asked in zip(refusals, ("env_workers=2: ", "vector_mode='async': ")):
+        assert refusal is not None and refusal.startswith(asked) and "daemonic" in refusal and "\n" not in refusal
     result = train_seeds("ppo", "CartPole-v1", 2, steps=256, out=tmp_path / "zero", progress=False, preset=None,
                          workers=2, overrides={**FAST, "env_workers": 0, "env_backend": "gymnasium"})
     assert all((d / "model.safetensors").exists() for d in result.seed_dirs)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import multiprocessing
 import os
 import signal
 import sys
@@ -241,13 +242,16 @@ class GymnasiumVecEnv:
         if not 0 <= env_workers <= num_envs:
             raise AscentError(f"env_workers={env_workers} must be between 0 (one per core) and num_envs={num_envs}")
         cores = cpu_cores()
+        # a daemonic process (a pool's worker, as seeds=K trains in) may not start processes, and
+        # its sibling workers already fill the cores: there one per core is this one
+        daemonic = multiprocessing.current_process().daemon
+        if daemonic and (env_workers > 1 or vector_mode != "sync"):
+            asked = f"env_workers={env_workers}" if env_workers > 1 else f"vector_mode={vector_mode!r}"
+            raise AscentError(f"{asked}: this process is a pool's daemonic worker, which may not start env "
+                              "processes; set env_workers=1 and vector_mode='sync' (or train outside the pool)")
         if env_workers == 0:
-            import multiprocessing
-
-            # a daemonic process (a pool's worker, as seeds=K trains in) may not start processes, and
-            # its sibling workers already fill the cores: there one per core is this one
-            forks = vector_mode == "sync" and not multiprocessing.current_process().daemon
-            env_workers = min(num_envs, cores) if forks else 1
+            # an async vector env already gives every env its own process
+            env_workers = min(num_envs, cores) if vector_mode == "sync" and not daemonic else 1
         # shard k holds envs bounds[k] to bounds[k + 1] - 1; shard 0 steps here, the others in workers
         bounds = [num_envs * k // env_workers for k in range(env_workers + 1)]
         self._own_count = bounds[1]  # envs 0 to _own_count - 1 step in this process
