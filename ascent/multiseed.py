@@ -110,8 +110,9 @@ def train_seeds(
         values = {**(overrides or {}), **({"device": device} if device else {})}
         cfg = make_config(algo, env_id, values, preset=preset)  # one line for a bad config, before any run starts
         at_once = _at_once(workers, len(seed_list))
-        if at_once > 1 and (cfg.env_workers > 1 or cfg.vector_mode == "async"):
-            asked = f"env_workers={cfg.env_workers}" if cfg.env_workers > 1 else "vector_mode='async'"
+        from ascent.envs.gym_adapter import env_processes_asked
+
+        if at_once > 1 and (asked := env_processes_asked(cfg.env_workers, cfg.vector_mode)):
             raise AscentError(f"{asked}: seeds training at once ({at_once} processes) step their envs in their "
                               "own process each; set env_workers=1 and vector_mode='sync', or workers=1 to "
                               "train the seeds one after another")

@@ -245,8 +245,7 @@ class GymnasiumVecEnv:
         # a daemonic process (a pool's worker, as seeds=K trains in) may not start processes, and
         # its sibling workers already fill the cores: there one per core is this one
         daemonic = multiprocessing.current_process().daemon
-        if daemonic and (env_workers > 1 or vector_mode != "sync"):
-            asked = f"env_workers={env_workers}" if env_workers > 1 else f"vector_mode={vector_mode!r}"
+        if daemonic and (asked := env_processes_asked(env_workers, vector_mode)):
             raise AscentError(f"{asked}: this process is a pool's daemonic worker, which may not start env "
                               "processes; set env_workers=1 and vector_mode='sync' (or train outside the pool)")
         if env_workers == 0:
@@ -543,6 +542,14 @@ class _Shard:
             if not isinstance(flag, (bool, np.bool_)):
                 raise AscentError(f"env {self.env_id} returned {name}={flag!r} ({type(flag).__name__}) at step "
                                   f"{step} (env index {self.start + i}); it must be a bool")
+
+
+def env_processes_asked(env_workers: int, vector_mode: str) -> str | None:
+    """The setting that asks for env processes beside this one (``env_workers=2``,
+    ``vector_mode='async'``), as its error names it, or None where every env steps here."""
+    if env_workers > 1:
+        return f"env_workers={env_workers}"
+    return None if vector_mode == "sync" else f"vector_mode={vector_mode!r}"
 
 
 def cpu_cores() -> int:
