@@ -25,6 +25,17 @@ def cli_env():
     return env
 
 
+@pytest.fixture(scope="session")
+def prewarmed():
+    """A server that forks each command from a process with torch imported (tests/prewarmed.py);
+    one per test worker, for the docs tests' many short commands."""
+    from prewarmed import Prewarmed
+
+    server = Prewarmed()
+    yield server
+    server.close()
+
+
 def ascent_bin() -> str:
     return str(Path(sys.executable).parent / "ascent")
 

@@ -1,7 +1,11 @@
 """Docs that cannot rot: every Python and shell block of the README and the tutorials runs here, as
 written, in a fresh directory. Budgets are capped with ASCENT_MAX_STEPS (a documented switch for
 smoke-testing scripts), so a block that trains for a million steps still runs in seconds; what is
-checked is that each block runs and exits cleanly, and the tutorial's own example reaches its goal."""
+checked is that each block runs and exits cleanly, and the tutorial's own example reaches its goal.
+
+Each block is a new process, but one forked from a server that has already imported torch
+(tests/prewarmed.py says how that stays a fresh process); the own-env tutorial's two tests below run
+new interpreters end to end."""
 
 from __future__ import annotations
 
@@ -13,6 +17,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from prewarmed import Prewarmed
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "docs" / "examples"
@@ -36,38 +41,39 @@ def _blocks(page: Path) -> list[tuple[str, str]]:
     return out
 
 
-def _env(cap: int = STEP_CAP) -> dict[str, str]:
+def _env(cap: int = STEP_CAP, first: Path | None = None) -> dict[str, str]:
     env = dict(os.environ)
-    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
+    env["PATH"] = os.pathsep.join([*([str(first)] if first else []), str(Path(sys.executable).parent),
+                                   env.get("PATH", "")])
     env["ASCENT_MAX_STEPS"] = str(cap)
     env["MPLBACKEND"] = "Agg"
     return env
 
 
-def _run_page(page: Path, cwd: Path) -> None:
+def _run_page(page: Path, cwd: Path, shims: Path) -> None:
     for i, (kind, body) in enumerate(_blocks(page)):
         first = body.splitlines()[0] if body.strip() else ""
         if kind == "python" and re.fullmatch(r"# [\w]+\.py", first):
             (cwd / first[2:]).write_text(body)  # a module the page asks you to save
             continue
         if kind == "python":
-            cmd = [sys.executable, "-c", body]
+            cmd = [str(shims / "python"), "-c", body]
         else:
             lines = [line for line in body.splitlines() if line.strip() and not SKIP.match(line)
                      and not line.strip().startswith("#")]
             if not lines:
                 continue
             cmd = ["bash", "-euo", "pipefail", "-c", "\n".join(lines)]
-        p = subprocess.run(cmd, cwd=cwd, env=_env(STEP_CAPS.get(page.name, STEP_CAP)), capture_output=True,
+        p = subprocess.run(cmd, cwd=cwd, env=_env(STEP_CAPS.get(page.name, STEP_CAP), shims), capture_output=True,
                            text=True, timeout=600)
         assert p.returncode == 0, f"{page.name} block {i} ({kind}) failed:\n{body}\n--- stderr:\n{p.stderr[-3000:]}"
 
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
-def test_every_code_block_runs(page: Path, tmp_path: Path) -> None:
+def test_every_code_block_runs(page: Path, tmp_path: Path, prewarmed: Prewarmed) -> None:
     for example in EXAMPLES.glob("*.py"):  # the tutorials' files, beside the reader
         shutil.copy(example, tmp_path / example.name)
-    _run_page(page, tmp_path)
+    _run_page(page, tmp_path, prewarmed.bin)
 
 
 def test_own_env_tutorial_example_reaches_the_goal(tmp_path: Path) -> None:

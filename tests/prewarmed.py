@@ -1,0 +1,219 @@
+"""Fresh processes for the docs tests without paying for ``import torch`` in each.
+
+Every block of the README and the tutorials runs as its own process, as a reader's would. Most of
+such a process's time here is the import of torch (~2.5 s), paid again by every block. A
+``Prewarmed`` server imports ascent, torch, gymnasium and numpy once, then forks a copy of
+itself for each command: the copy takes the command's stdin, stdout and stderr, its working
+directory, environment and argv, seeds its random modules anew, and runs the real ``ascent``
+script (or a ``python -c`` body) as ``__main__``, with the interpreter's own exit sequence after.
+Each command so starts from the same just-imported state that a new interpreter reaches, and
+nothing one command does is seen by the next. A command whose environment differs from the
+server's in anything read at import time (``PYTHON*``, ``TORCH_*``, the thread and library
+variables) is run as a new interpreter instead, so the shortcut never changes what runs.
+
+The shims on ``PATH`` (``ascent``, and ``python`` for ``-c`` and script forms) are tiny stdlib-only
+clients: they hand their three descriptors and the request over a Unix socket and exit with the
+command's status. This module must stay stdlib-only at the top: the shims import it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+# variables read while the preimported modules load: a request that sets them differently than the
+# server had them gets a real interpreter
+_IMPORT_TIME = ("PYTHON", "TORCH", "OMP_", "MKL_", "KMP_", "OPENBLAS", "CUDA", "LD_", "NUMPY", "GYM")
+
+
+def _import_env(env: dict[str, str]) -> dict[str, str]:
+    return {k: v for k, v in env.items() if k.startswith(_IMPORT_TIME)}
+
+
+# ---- the client side (the shims) -------------------------------------------------------------------------
+
+
+def client(socket_path: str, real: str, kind: str, argv: list[str]) -> None:
+    """Run ``argv`` (without argv[0]) through the server, or exec ``real`` where it cannot."""
+    env = dict(os.environ)
+    server_env = json.loads(Path(socket_path + ".env").read_text())
+    forms_ok = kind == "ascent" or (argv[:1] == ["-c"] and len(argv) >= 2) or (argv and not argv[0].startswith("-"))
+    if not forms_ok or _import_env(env) != server_env:
+        os.execv(real, [real, *argv])
+    request = json.dumps({"kind": kind, "argv": argv, "cwd": os.getcwd(), "env": env}).encode()
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.connect(socket_path)
+        socket.send_fds(s, [struct.pack("!Q", len(request))], [0, 1, 2])
+        s.sendall(request)
+        answer = b""
+        while len(answer) < 4:
+            chunk = s.recv(4 - len(answer))
+            if not chunk:
+                sys.exit(70)  # the server went away mid-command
+            answer += chunk
+    sys.exit(struct.unpack("!i", answer)[0])
+
+
+# ---- the server side -------------------------------------------------------------------------------------
+
+
+def _recv_exactly(conn: socket.socket, n: int) -> bytes:
+    data = b""
+    while len(data) < n:
+        chunk = conn.recv(n - len(data))
+        if not chunk:
+            raise EOFError
+        data += chunk
+    return data
+
+
+def _exit_status(e: SystemExit) -> int:
+    """What the interpreter exits with for an uncaught SystemExit."""
+    code = e.code
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code & 0xFF
+    print(code, file=sys.stderr)
+    return 1
+
+
+def _command(request: dict, real_ascent: str) -> None:
+    """In the forked copy: become the requested process, run it, exit as the interpreter would."""
+    import atexit
+    import builtins
+    import random
+    import threading
+    import types
+
+    os.chdir(request["cwd"])
+    os.environ.clear()
+    os.environ.update(request["env"])
+    random.seed()  # a new interpreter draws its own seeds; copies of one server would share them
+    if "numpy" in sys.modules:
+        sys.modules["numpy"].random.seed()
+    argv = request["argv"]
+    if request["kind"] == "ascent":
+        path, args, filename = real_ascent, argv, real_ascent
+        source, sys.path[0] = Path(real_ascent).read_text(), str(Path(real_ascent).parent)
+    elif argv[0] == "-c":
+        path, args, filename = "-c", argv[2:], "<string>"
+        source, sys.path[0] = argv[1], ""
+    else:
+        path, args, filename = argv[0], argv[1:], argv[0]
+        source, sys.path[0] = Path(argv[0]).read_text(), str(Path(argv[0]).resolve().parent)
+    sys.argv = [path, *args]
+    main = types.ModuleType("__main__")
+    main.__dict__["__builtins__"] = builtins
+    if filename != "<string>":
+        main.__file__ = filename
+    sys.modules["__main__"] = main
+    status = 0
+    try:
+        exec(compile(source, filename, "exec"), main.__dict__)
+    except SystemExit as e:
+        status = _exit_status(e)
+    except BaseException:  # noqa: BLE001 - what the interpreter does with any uncaught exception
+        kind, value, trace = sys.exc_info()
+        assert value is not None and trace is not None
+        value = value.with_traceback(trace.tb_next)  # from the block's own frame on
+        sys.excepthook(kind, value, value.__traceback__)
+        status = 1
+    threading._shutdown()  # type: ignore[attr-defined]  # the interpreter's own exit sequence
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(status)
+
+
+def serve(socket_path: str, real_ascent: str) -> None:
+    import ascent.cli  # noqa: F401 - what every command imports, loaded once here
+    import ascent.train  # noqa: F401 - and with it torch, gymnasium and numpy
+
+    Path(socket_path + ".env").write_text(json.dumps(_import_env(dict(os.environ))))
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(socket_path)
+    server.listen(16)
+    signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the waiters below are reaped as they exit
+    print("ready", flush=True)
+    devnull = os.open(os.devnull, os.O_RDWR)
+    os.dup2(devnull, 1)  # the fixture's pipe is read once; the commands bring their own stdout
+    while True:
+        conn, _ = server.accept()
+        try:
+            header, fds, _, _ = socket.recv_fds(conn, 8, 3)
+            request = json.loads(_recv_exactly(conn, struct.unpack("!Q", header)[0]))
+        except (EOFError, OSError, ValueError, struct.error):
+            conn.close()
+            continue
+        sys.stdout.flush()
+        sys.stderr.flush()
+        if os.fork() == 0:  # the waiter: runs the command in a child of its own, reports its status
+            server.close()
+            signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+            pid = os.fork()
+            if pid == 0:
+                conn.close()
+                for target, fd in enumerate(fds):
+                    os.dup2(fd, target)
+                    os.close(fd)
+                _command(request, real_ascent)
+            for fd in fds:
+                os.close(fd)
+            _, status = os.waitpid(pid, 0)
+            code = os.waitstatus_to_exitcode(status)
+            try:
+                conn.sendall(struct.pack("!i", code if code >= 0 else 128 - code))
+            finally:
+                os._exit(0)
+        conn.close()
+        for fd in fds:
+            os.close(fd)
+
+
+class Prewarmed:
+    """A running server and the shims' folder to put first on ``PATH``."""
+
+    def __init__(self) -> None:
+        self.dir = Path(tempfile.mkdtemp(prefix="prewarmed-"))
+        self.socket = str(self.dir / "socket")
+        self.bin = self.dir / "bin"
+        self.bin.mkdir()
+        tests = Path(__file__).resolve().parent
+        real = {"ascent": str(Path(sys.executable).parent / "ascent"), "python": sys.executable}
+        for kind, target in real.items():
+            shim = self.bin / kind
+            shim.write_text(f"#!{sys.executable} -S\nimport sys\nsys.path.insert(0, {str(tests)!r})\n"
+                            f"import prewarmed\nprewarmed.client({self.socket!r}, {target!r}, {kind!r}, sys.argv[1:])\n")
+            shim.chmod(0o755)
+        self.proc = subprocess.Popen([sys.executable, str(tests / "prewarmed.py"), self.socket, real["ascent"]],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, start_new_session=True)
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if line.strip() != b"ready":
+            self.close()
+            raise RuntimeError("the prewarmed server did not start")
+        self.proc.stdout.close()
+
+    def close(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)  # the server and any command still running
+        except ProcessLookupError:
+            pass
+        self.proc.wait()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    serve(sys.argv[1], sys.argv[2])
