@@ -25,6 +25,7 @@ demo: $(CORE)
 
 test: $(TEST)
 	$(BIN)/ruff check ascent benchmarks tests
+	$(BIN)/python -m compileall -q ascent tests  # the tests start ~250 Python processes: with PYTHONDONTWRITEBYTECODE set (as here) each would compile ascent anew
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -n auto --dist loadgroup  # one worker per core; tests/conftest.py keeps the tests sharing a module fixture on one worker
 

@@ -149,8 +149,16 @@ def serve(socket_path: str, real_ascent: str) -> None:
     print("ready", flush=True)
     devnull = os.open(os.devnull, os.O_RDWR)
     os.dup2(devnull, 1)  # the fixture's pipe is read once; the commands bring their own stdout
+    parent = os.getppid()
+    server.settimeout(5.0)
     while True:
-        conn, _ = server.accept()
+        try:
+            conn, _ = server.accept()
+        except TimeoutError:
+            if os.getppid() != parent:  # the test worker that started it is gone: so is the need for it
+                return
+            continue
+        conn.settimeout(None)
         try:
             header, fds, _, _ = socket.recv_fds(conn, 8, 3)
             request = json.loads(_recv_exactly(conn, struct.unpack("!Q", header)[0]))
