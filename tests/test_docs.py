@@ -41,9 +41,9 @@ def _blocks(page: Path) -> list[tuple[str, str]]:
     return out
 
 
-def _env(cap: int = STEP_CAP, first: Path | None = None) -> dict[str, str]:
+def _env(cap: int = STEP_CAP, shims: Path | None = None) -> dict[str, str]:
     env = dict(os.environ)
-    env["PATH"] = os.pathsep.join([*([str(first)] if first else []), str(Path(sys.executable).parent),
+    env["PATH"] = os.pathsep.join([*([str(shims)] if shims else []), str(Path(sys.executable).parent),
                                    env.get("PATH", "")])
     env["ASCENT_MAX_STEPS"] = str(cap)
     env["MPLBACKEND"] = "Agg"
