@@ -25,15 +25,14 @@ def cli_env():
     return env
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def prewarmed():
     """A server that forks each command from a process with torch imported (tests/prewarmed.py);
-    one per test worker, for the docs tests' many short commands."""
+    one per test worker (while the worker's environment holds), for the docs tests' many short
+    commands."""
     from prewarmed import Prewarmed
 
-    server = Prewarmed()
-    yield server
-    server.close()
+    return Prewarmed.shared()
 
 
 def ascent_bin() -> str:

@@ -18,6 +18,7 @@ command's status. This module must stay stdlib-only at the top: the shims import
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import shutil
@@ -88,7 +89,6 @@ def _exit_status(e: SystemExit) -> int:
 
 def _command(request: dict, real_ascent: str) -> None:
     """In the forked copy: become the requested process, run it, exit as the interpreter would."""
-    import atexit
     import builtins
     import random
     import threading
@@ -192,6 +192,24 @@ def serve(socket_path: str, real_ascent: str) -> None:
 
 class Prewarmed:
     """A running server and the shims' folder to put first on ``PATH``."""
+
+    _shared: Prewarmed | None = None
+
+    @classmethod
+    def shared(cls) -> Prewarmed:
+        """This process's server, started anew when the process's own import-time environment has
+        moved since (``ray.init`` sets ``PYTHONBREAKPOINT``, for one): the commands take that
+        environment, and would otherwise all run as new interpreters."""
+        server = cls._shared
+        if server is None or not server.matches(dict(os.environ)) or server.proc.poll() is not None:
+            if server is not None:
+                server.close()
+            server = cls._shared = cls()
+            atexit.register(server.close)
+        return server
+
+    def matches(self, env: dict[str, str]) -> bool:
+        return json.loads(Path(self.socket + ".env").read_text()) == _import_env(env)
 
     def __init__(self) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="prewarmed-"))

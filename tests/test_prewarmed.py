@@ -51,3 +51,11 @@ def test_a_different_import_time_environment_gets_a_real_interpreter(prewarmed: 
     assert _run(prewarmed, ["python", "-c", probe], tmp_path).stdout == "True\n"  # forked from the server
     assert _run(prewarmed, ["python", "-c", probe], tmp_path, OMP_NUM_THREADS="3").stdout == "False\n"
     assert _run(prewarmed, ["python", "-m", "this"], tmp_path).stdout.startswith("The Zen of Python")  # other forms
+
+
+def test_a_worker_whose_environment_moved_gets_a_server_of_that_environment(monkeypatch, tmp_path: Path) -> None:
+    before = Prewarmed.shared()
+    monkeypatch.setenv("PYTHONBREAKPOINT", "0")  # as ray.init leaves it in the test worker
+    after = Prewarmed.shared()
+    assert after is not before and before.proc.poll() is not None  # the old one is stopped
+    assert _run(after, ["python", "-c", "import sys; print('torch' in sys.modules)"], tmp_path).stdout == "True\n"
