@@ -149,6 +149,7 @@ def serve(socket_path: str, real_ascent: str) -> None:
     print("ready", flush=True)
     devnull = os.open(os.devnull, os.O_RDWR)
     os.dup2(devnull, 1)  # the fixture's pipe is read once; the commands bring their own stdout
+    os.close(devnull)  # (no descriptor of the server's own is left open in the commands)
     parent = os.getppid()
     server.settimeout(5.0)
     while True:
