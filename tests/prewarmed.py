@@ -39,31 +39,9 @@ def _import_env(env: dict[str, str]) -> dict[str, str]:
     return {k: v for k, v in env.items() if k.startswith(_IMPORT_TIME)}
 
 
-# ---- the client side (the shims) -------------------------------------------------------------------------
-
-
-def client(socket_path: str, real: str, kind: str, argv: list[str]) -> None:
-    """Run ``argv`` (without argv[0]) through the server, or exec ``real`` where it cannot."""
-    env = dict(os.environ)
-    server_env = json.loads(Path(socket_path + ".env").read_text())
-    forms_ok = kind == "ascent" or (argv[:1] == ["-c"] and len(argv) >= 2) or (argv and not argv[0].startswith("-"))
-    if not forms_ok or _import_env(env) != server_env:
-        os.execv(real, [real, *argv])
-    request = json.dumps({"kind": kind, "argv": argv, "cwd": os.getcwd(), "env": env}).encode()
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.connect(socket_path)
-        socket.send_fds(s, [struct.pack("!Q", len(request))], [0, 1, 2])
-        s.sendall(request)
-        answer = b""
-        while len(answer) < 4:
-            chunk = s.recv(4 - len(answer))
-            if not chunk:
-                sys.exit(70)  # the server went away mid-command
-            answer += chunk
-    sys.exit(struct.unpack("!i", answer)[0])
-
-
-# ---- the server side -------------------------------------------------------------------------------------
+def _server_env(socket_path: str) -> dict[str, str]:
+    """The import-time environment the server at ``socket_path`` started with."""
+    return json.loads(Path(socket_path + ".env").read_text())
 
 
 def _recv_exactly(conn: socket.socket, n: int) -> bytes:
@@ -74,6 +52,30 @@ def _recv_exactly(conn: socket.socket, n: int) -> bytes:
             raise EOFError
         data += chunk
     return data
+
+
+# ---- the client side (the shims) -------------------------------------------------------------------------
+
+
+def client(socket_path: str, real: str, kind: str, argv: list[str]) -> None:
+    """Run ``argv`` (without argv[0]) through the server, or exec ``real`` where it cannot."""
+    env = dict(os.environ)
+    forms_ok = kind == "ascent" or (argv[:1] == ["-c"] and len(argv) >= 2) or (argv and not argv[0].startswith("-"))
+    if not forms_ok or _import_env(env) != _server_env(socket_path):
+        os.execv(real, [real, *argv])
+    request = json.dumps({"kind": kind, "argv": argv, "cwd": os.getcwd(), "env": env}).encode()
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.connect(socket_path)
+        socket.send_fds(s, [struct.pack("!Q", len(request))], [0, 1, 2])
+        s.sendall(request)
+        try:
+            answer = _recv_exactly(s, 4)
+        except EOFError:
+            sys.exit(70)  # the server went away mid-command
+    sys.exit(struct.unpack("!i", answer)[0])
+
+
+# ---- the server side -------------------------------------------------------------------------------------
 
 
 def _exit_status(e: SystemExit) -> int:
@@ -210,7 +212,7 @@ class Prewarmed:
         return server
 
     def matches(self, env: dict[str, str]) -> bool:
-        return json.loads(Path(self.socket + ".env").read_text()) == _import_env(env)
+        return _server_env(self.socket) == _import_env(env)
 
     def __init__(self) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="prewarmed-"))
