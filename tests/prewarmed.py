@@ -226,8 +226,13 @@ class Prewarmed:
             shim.write_text(f"#!{sys.executable} -S\nimport sys\nsys.path.insert(0, {str(tests)!r})\n"
                             f"import prewarmed\nprewarmed.client({self.socket!r}, {target!r}, {kind!r}, sys.argv[1:])\n")
             shim.chmod(0o755)
+        # a process group of its own, for close() to kill with any command still running, but not a
+        # session of its own: with the kernel's autogroup scheduling a new session is a new CPU group,
+        # and a 2-thread torch command in it ran 3-5x slower beside the other test worker than the same
+        # command started by the worker
+        group = {"process_group": 0} if sys.version_info >= (3, 11) else {"preexec_fn": os.setpgrp}
         self.proc = subprocess.Popen([sys.executable, str(tests / "prewarmed.py"), self.socket, real["ascent"]],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, start_new_session=True)
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, **group)
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline()
         if line.strip() != b"ready":
