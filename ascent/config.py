@@ -453,7 +453,9 @@ def preset_path(algo: str, env_id: str) -> Path | None:
     return None
 
 
-def load_preset(path: str | Path) -> dict[str, Any]:
+def load_preset(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A preset file's fields. ``base = "OTHER.toml"`` (a path beside this file) starts from that
+    preset's fields and overrides them with this file's, so a variant states only what it changes."""
     try:
         with open(path, "rb") as f:
             data = tomllib.load(f)
@@ -462,7 +464,17 @@ def load_preset(path: str | Path) -> dict[str, Any]:
     except tomllib.TOMLDecodeError as e:
         raise AscentError(f"config file {path} is not valid TOML: {e}") from None
     data.pop("source", None)
-    return data
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    here = Path(path).resolve()
+    if not isinstance(base, str):
+        raise AscentError(f"config file {path}: base = {base!r} must be a file name, like base = \"ppo-minatar.toml\"")
+    if here in _chain:
+        raise AscentError(f"config file {path}: its base chain comes back to itself; remove one of the base lines")
+    values = load_preset(here.parent / base, (*_chain, here))
+    values.update(data)
+    return values
 
 
 def make_config(

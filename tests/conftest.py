@@ -10,6 +10,10 @@ import ascent.plots
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 torch.set_num_threads(1)
+# and one for every process the tests start: the two workers keep both cores busy, and a second
+# thread then only contends (a 10-update text run, torch's default of every core: 28 s beside other
+# load, against 18 s with one thread). A run's own torch_threads still applies where it sets one.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 # Runs trained inside a test worker draw their curves.png in that worker, as a multi-seed worker
 # does: matplotlib is imported once per worker, and the drawing stays on the worker's own core
 # (the other core runs the other worker). Every `ascent` subprocess the tests start (the CLI and

@@ -188,6 +188,32 @@ def test_every_shipped_preset_is_a_valid_config_found_by_its_name() -> None:
         assert cfg.algo == algo and cfg.env_id == env_id
 
 
+def test_a_preset_with_a_base_overrides_only_what_it_names(tmp_path: Path) -> None:
+    """``base = "FILE"`` starts from that preset and this file's fields win; a missing base, a
+    non-string one and a chain that loops are one-line errors naming the file."""
+    from ascent.config import load_preset
+
+    (tmp_path / "parent.toml").write_text('lr = 0.001\nent_coef = 0.03\n[env_kwargs]\nsize = 3\n')
+    (tmp_path / "child.toml").write_text('base = "parent.toml"\nent_coef = 0.01\n')
+    assert load_preset(tmp_path / "child.toml") == {"lr": 0.001, "ent_coef": 0.01, "env_kwargs": {"size": 3}}
+    (tmp_path / "grandchild.toml").write_text('source = "a note"\nbase = "child.toml"\nlr = 0.0003\n')
+    assert load_preset(tmp_path / "grandchild.toml") == {"lr": 0.0003, "ent_coef": 0.01, "env_kwargs": {"size": 3}}
+    (tmp_path / "orphan.toml").write_text('base = "gone.toml"\n')
+    with pytest.raises(AscentError, match="gone.toml not found"):
+        load_preset(tmp_path / "orphan.toml")
+    (tmp_path / "number.toml").write_text("base = 3\n")
+    with pytest.raises(AscentError, match="must be a file name"):
+        load_preset(tmp_path / "number.toml")
+    (tmp_path / "a.toml").write_text('base = "b.toml"\n')
+    (tmp_path / "b.toml").write_text('base = "a.toml"\n')
+    with pytest.raises(AscentError, match="comes back to itself"):
+        load_preset(tmp_path / "a.toml")
+    result = subprocess.run([ascent_bin(), "train", "ppo", "CartPole-v1", "--preset", str(tmp_path / "a.toml"),
+                             "--out", str(tmp_path / "run")], capture_output=True, text=True)
+    assert result.returncode != 0 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert "comes back to itself" in result.stderr and not (tmp_path / "run").exists()
+
+
 def test_a_presets_env_kwargs_reach_the_env() -> None:
     """Ant-v5's presets leave the contact forces out of the observation (v4's 27 values, what the
     published Ant figures trained on): the preset's [env_kwargs] table is what gym.make gets."""

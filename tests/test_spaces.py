@@ -252,7 +252,8 @@ def test_minatar_frames_are_binary_planes_for_the_policy(tmp_path):
 
 def test_every_minatar_game_trains_through_the_suites_preset(tmp_path):
     """The five games differ in their number of planes, which the flattened frame's width follows;
-    each one gets the suite's preset and trains, checkpoints and evaluates."""
+    each one gets the suite's preset (Freeway its variant of it, the entropy bonus at 0.01) and
+    trains, checkpoints and evaluates."""
     pytest.importorskip("minatar")
     from importlib import resources
 
@@ -262,10 +263,12 @@ def test_every_minatar_game_trains_through_the_suites_preset(tmp_path):
     planes = {"Breakout": 4, "SpaceInvaders": 6, "Asterix": 4, "Freeway": 7, "Seaquest": 10}
     for game, channels in planes.items():
         env_id = f"MinAtar/{game}-v1"
-        assert preset_path("ppo", env_id) == suite
+        own = suite.with_name("ppo-MinAtar-Freeway-v1.toml")
+        assert preset_path("ppo", env_id) == (own if game == "Freeway" else suite)
         run = ascent.train("ppo", env_id, seed=0, steps=256, out=tmp_path / game, progress=False,
                            overrides={"num_envs": 2, "num_steps": 128, "minibatch_size": 64})
-        assert run.config.scale_rewards and run.config.ent_coef == 0.03  # the suite's preset
+        assert run.config.scale_rewards and run.config.gamma == 0.999  # the suite's preset
+        assert run.config.ent_coef == (0.01 if game == "Freeway" else 0.03)
         encoder = ascent.load(run.run_dir).policy.actor[0]
         assert encoder.kind == "flatten" and encoder.features == 100 * channels, game
         assert ascent.evaluate(run.run_dir, episodes=1, seed=1)["mean_return"] >= 0.0
