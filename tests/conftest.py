@@ -32,14 +32,25 @@ def cli_env():
 @pytest.fixture
 def prewarmed():
     """A server that forks each command from a process with torch imported (tests/prewarmed.py);
-    one per test worker (while the worker's environment holds), for the docs tests' many short
-    commands."""
+    one per test worker (while the worker's environment holds), for the docs and CLI tests' many
+    short commands."""
     from prewarmed import Prewarmed
 
     return Prewarmed.shared()
 
 
 def ascent_bin() -> str:
+    """The ``ascent`` command for a test to run and wait for: a shim that has this worker's
+    prewarmed server fork the command (tests/prewarmed.py: a process of its own, as from a new
+    interpreter, without its ~3 s import of torch; most of the CLI tests' time was that import)."""
+    from prewarmed import Prewarmed
+
+    return str(Prewarmed.shared().bin / "ascent")
+
+
+def real_ascent_bin() -> str:
+    """The ``ascent`` script itself, for a test that signals the process it starts: a signal to the
+    shim would not reach a command the server runs."""
     return str(Path(sys.executable).parent / "ascent")
 
 

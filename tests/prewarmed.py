@@ -1,7 +1,8 @@
-"""Fresh processes for the docs tests without paying for ``import torch`` in each.
+"""Fresh processes for the docs and CLI tests without paying for ``import torch`` in each.
 
-Every block of the README and the tutorials runs as its own process, as a reader's would. Most of
-such a process's time here is the import of torch (~2.5 s), paid again by every block. A
+Every block of the README and the tutorials runs as its own process, as a reader's would, and the
+CLI tests run ``ascent`` as a user does. Most of such a process's time here is the import of torch
+(~3 s), paid again by every command. A
 ``Prewarmed`` server imports ascent, torch, gymnasium and numpy once, then forks a copy of
 itself for each command: the copy takes the command's stdin, stdout and stderr, its working
 directory, environment and argv, seeds its random modules anew, and runs the real ``ascent``
@@ -9,7 +10,11 @@ script (or a ``python -c`` body) as ``__main__``, with the interpreter's own exi
 Each command so starts from the same just-imported state that a new interpreter reaches, and
 nothing one command does is seen by the next. A command whose environment differs from the
 server's in anything read at import time (``PYTHON*``, ``TORCH_*``, the thread and library
-variables) is run as a new interpreter instead, so the shortcut never changes what runs.
+variables) is run as a new interpreter instead, so the shortcut never changes what runs. The one
+exception is ``PYTHONPATH`` (the server starts without one): a command's entries go on its
+``sys.path`` where a new interpreter puts them, after the script's own folder, unless a folder in it
+holds a module the server has already imported (it would shadow that module in a new interpreter),
+and then the command is run as a new interpreter too.
 
 The shims on ``PATH`` (``ascent``, and ``python`` for ``-c`` and script forms) are tiny stdlib-only
 clients: they hand their three descriptors and the request over a Unix socket and exit with the
@@ -35,8 +40,12 @@ from pathlib import Path
 _IMPORT_TIME = ("PYTHON", "TORCH", "OMP_", "MKL_", "KMP_", "OPENBLAS", "CUDA", "LD_", "NUMPY", "GYM")
 
 
+# the server's answer that asks the client to run the command as a new interpreter after all
+_RUN_IT_YOURSELF = 1 << 30
+
+
 def _import_env(env: dict[str, str]) -> dict[str, str]:
-    return {k: v for k, v in env.items() if k.startswith(_IMPORT_TIME)}
+    return {k: v for k, v in env.items() if k.startswith(_IMPORT_TIME) and k != "PYTHONPATH"}
 
 
 def _server_env(socket_path: str) -> dict[str, str]:
@@ -72,7 +81,10 @@ def client(socket_path: str, real: str, kind: str, argv: list[str]) -> None:
             answer = _recv_exactly(s, 4)
         except EOFError:
             sys.exit(70)  # the server went away mid-command
-    sys.exit(struct.unpack("!i", answer)[0])
+    status = struct.unpack("!i", answer)[0]
+    if status == _RUN_IT_YOURSELF:
+        os.execv(real, [real, *argv])
+    sys.exit(status)
 
 
 # ---- the server side -------------------------------------------------------------------------------------
@@ -89,9 +101,34 @@ def _exit_status(e: SystemExit) -> int:
     return 1
 
 
+def _python_path(env: dict[str, str], cwd: str) -> list[str] | None:
+    """The entries a new interpreter would put on ``sys.path`` for this environment's
+    ``PYTHONPATH``, or None where one would shadow a module the server has imported already (or is
+    a form not worth following: an empty entry means the working directory)."""
+    entries = env.get("PYTHONPATH", "").split(os.pathsep) if env.get("PYTHONPATH") else []
+    if any(not e for e in entries):
+        return None
+    import importlib.machinery
+
+    imported = {name for name in sys.modules if "." not in name}
+    suffixes = importlib.machinery.all_suffixes()  # .py, .pyc and the extension modules'
+    for entry in entries:
+        folder = os.path.join(cwd, entry)  # a relative entry is the command's directory's
+        try:
+            names = os.listdir(folder)
+        except OSError:
+            continue  # a folder that is not there adds nothing
+        modules = {n[: -len(s)] for n in names for s in suffixes if n.endswith(s)}
+        modules |= {n for n in names if os.path.isdir(os.path.join(folder, n))}  # packages, namespace ones too
+        if imported & modules:
+            return None
+    return entries
+
+
 def _command(request: dict, real_ascent: str) -> None:
     """In the forked copy: become the requested process, run it, exit as the interpreter would."""
     import builtins
+    import importlib
     import random
     import threading
     import types
@@ -113,6 +150,8 @@ def _command(request: dict, real_ascent: str) -> None:
         path, args, filename = argv[0], argv[1:], argv[0]
         source, sys.path[0] = Path(argv[0]).read_text(), str(Path(argv[0]).resolve().parent)
     sys.argv = [path, *args]
+    sys.path[1:1] = [os.path.abspath(e) for e in request["python_path"]]  # where a new interpreter has them
+    importlib.invalidate_caches()  # the folders may have changed since the server listed them
     main = types.ModuleType("__main__")
     main.__dict__["__builtins__"] = builtins
     if filename != "<string>":
@@ -167,6 +206,13 @@ def serve(socket_path: str, real_ascent: str) -> None:
             request = json.loads(_recv_exactly(conn, struct.unpack("!Q", header)[0]))
         except (EOFError, OSError, ValueError, struct.error):
             conn.close()
+            continue
+        request["python_path"] = _python_path(request["env"], request["cwd"])
+        if request["python_path"] is None:
+            conn.sendall(struct.pack("!i", _RUN_IT_YOURSELF))
+            conn.close()
+            for fd in fds:
+                os.close(fd)
             continue
         sys.stdout.flush()
         sys.stderr.flush()
@@ -231,8 +277,9 @@ class Prewarmed:
         # and a 2-thread torch command in it ran 3-5x slower beside the other test worker than the same
         # command started by the worker
         group = {"process_group": 0} if sys.version_info >= (3, 11) else {"preexec_fn": os.setpgrp}
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # each command brings its own
         self.proc = subprocess.Popen([sys.executable, str(tests / "prewarmed.py"), self.socket, real["ascent"]],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, **group)
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, env=env, **group)
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline()
         if line.strip() != b"ready":

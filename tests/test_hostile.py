@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import ascent_bin
+from conftest import ascent_bin, real_ascent_bin
 from safetensors.torch import load_file, save_file
 
 import ascent
@@ -309,7 +309,7 @@ def test_a_cache_others_can_write_is_not_used(monkeypatch: pytest.MonkeyPatch, t
 def test_a_run_directory_in_use_is_refused(tmp_path: Path) -> None:
     d = tmp_path / "busy"
     long = [a if a != "10240" else "2000000" for a in SHORT]
-    proc = subprocess.Popen([ascent_bin(), "train", *long, "--out", str(d)], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([real_ascent_bin(), "train", *long, "--out", str(d)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 120

@@ -1,4 +1,4 @@
-"""The docs tests' prewarmed commands (tests/prewarmed.py) behave as new processes would: their own
+"""The tests' prewarmed commands (tests/prewarmed.py) behave as new processes would: their own
 argv, directory, environment, streams, exit status and random seeds, and nothing left over from the
 command before. Where a command's import-time environment differs from the server's, a real
 interpreter runs it."""
@@ -59,3 +59,25 @@ def test_a_worker_whose_environment_moved_gets_a_server_of_that_environment(monk
     after = Prewarmed.shared()
     assert after is not before and before.proc.poll() is not None  # the old one is stopped
     assert _run(after, ["python", "-c", "import sys; print('torch' in sys.modules)"], tmp_path).stdout == "True\n"
+
+
+def test_pythonpath_entries_sit_where_a_new_interpreter_puts_them(prewarmed: Prewarmed, tmp_path: Path) -> None:
+    """A command's own PYTHONPATH is followed in the fork (the CLI tests' user-env modules), in a new
+    interpreter's order; one that would shadow a module the server imported runs in a new one."""
+    probe = "import sys, mymod; print(sys.path[1:3], mymod.WHERE, 'torch' in sys.modules)"
+    first, second = tmp_path / "first", tmp_path / "second"
+    for folder in (first, second):
+        folder.mkdir()
+        (folder / "mymod.py").write_text(f"WHERE = {folder.name!r}\n")
+        (folder / "numpy.txt").write_text("data, not a module\n")
+    both = os.pathsep.join([str(first), "second"])  # a relative entry is the command's directory's
+    forked = _run(prewarmed, ["python", "-c", probe], tmp_path, PYTHONPATH=both)
+    assert forked.stdout == f"{[str(first), str(second)]} first True\n", forked.stderr
+    fresh = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True,
+                           env=dict(os.environ, PYTHONPATH=both))
+    assert fresh.stdout == forked.stdout.replace("True", "False")  # the same path, from a real interpreter
+    (second / "numpy").mkdir()  # a numpy of its own: only a new interpreter would import it
+    (second / "numpy" / "__init__.py").write_text("MINE = True\n")
+    shadowed = _run(prewarmed, ["python", "-c", "import numpy, sys; print(numpy.MINE, 'torch' in sys.modules)"],
+                    tmp_path, PYTHONPATH=both)
+    assert shadowed.stdout == "True False\n", shadowed.stderr

@@ -9,7 +9,7 @@ import time
 
 import pytest
 import torch
-from conftest import ascent_bin
+from conftest import ascent_bin, real_ascent_bin
 from safetensors.torch import load_file
 
 import ascent
@@ -54,7 +54,7 @@ def test_sigkill_then_resume_equals_uninterrupted(algo, budget, every, tmp_path,
     assert p.returncode == 0, p.stderr
 
     cut = tmp_path / "cut"
-    proc = subprocess.Popen([ascent_bin(), "train", *common, "--out", str(cut)], env=cli_env,
+    proc = subprocess.Popen([real_ascent_bin(), "train", *common, "--out", str(cut)], env=cli_env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
     while not (cut / "checkpoint.safetensors").exists() and time.time() < deadline:
@@ -138,7 +138,7 @@ def test_nan_observation_stops_with_env_and_step(tmp_path):
 
 def test_sigterm_saves_and_resumes(tmp_path, cli_env):
     out = tmp_path / "t"
-    proc = subprocess.Popen([ascent_bin(), "train", "ppo", "CartPole-v1", "--steps", "400000", "--quiet",
+    proc = subprocess.Popen([real_ascent_bin(), "train", "ppo", "CartPole-v1", "--steps", "400000", "--quiet",
                              "--target", "1e9", "--out", str(out)], env=cli_env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
@@ -171,7 +171,7 @@ def test_sigterm_to_the_whole_process_group_with_env_processes_saves_and_resumes
     env's, or env_workers'): they leave it to the trainer, which checkpoints and closes them,
     instead of dying and breaking the env mid-step."""
     out = tmp_path / "g"
-    proc = subprocess.Popen([ascent_bin(), "train", "ppo", "CartPole-v1", "--steps", "2000000", "--quiet",
+    proc = subprocess.Popen([real_ascent_bin(), "train", "ppo", "CartPole-v1", "--steps", "2000000", "--quiet",
                              "--target", "none", "--set", "env_backend=gymnasium", "--set", processes,
                              "--set", "num_envs=2", "--set", "minibatch_size=64", "--out", str(out)],
                             env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

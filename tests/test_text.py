@@ -10,6 +10,7 @@ import random
 
 import pytest
 import torch
+from conftest import ascent_bin
 
 from ascent.algos import sequence
 from ascent.errors import AscentError
@@ -258,14 +259,13 @@ def test_gradient_statistics_of_every_estimator_at_one_policy() -> None:
 
 def test_the_cli_trains_and_diagnoses_text_tasks(tmp_path) -> None:
     import subprocess
-    import sys
 
-    run = subprocess.run([sys.executable, "-m", "ascent.cli", "train", "rloo", "text:reverse", "--steps", "3",
+    run = subprocess.run([ascent_bin(), "train", "rloo", "text:reverse", "--steps", "3",
                           "--set", "warmup_steps=5", "--set", "eval_prompts=10", "--out", str(tmp_path / "r"),
                           "--quiet"], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert "held-out exact match" in run.stdout and (tmp_path / "r" / "model.safetensors").exists()
-    bad = subprocess.run([sys.executable, "-m", "ascent.cli", "train", "ppo", "text:addition", "--out",
+    bad = subprocess.run([ascent_bin(), "train", "ppo", "text:addition", "--out",
                           str(tmp_path / "x")], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "grpo" in bad.stderr and "Traceback" not in bad.stderr
 
@@ -350,10 +350,9 @@ def test_a_finished_text_run_resumed_changes_nothing_and_a_new_budget_extends_it
 
 def test_the_cli_resumes_evaluates_and_plots_a_text_run(tmp_path) -> None:
     import subprocess
-    import sys
 
     def cli(*args):
-        return subprocess.run([sys.executable, "-m", "ascent.cli", *args], capture_output=True, text=True, timeout=300)
+        return subprocess.run([ascent_bin(), *args], capture_output=True, text=True, timeout=300)
 
     out = str(tmp_path / "g")
     assert cli("train", "grpo", "text:reverse", "--steps", "2", "--set", "warmup_steps=10", "--set", "eval_prompts=10",

@@ -5,10 +5,10 @@ and evaluated as the built-in model is."""
 from __future__ import annotations
 
 import subprocess
-import sys
 
 import pytest
 import torch
+from conftest import ascent_bin
 
 pytest.importorskip("transformers")
 
@@ -86,7 +86,7 @@ def test_a_local_model_samples_what_its_teacher_forced_pass_scores_and_its_cache
 def test_a_local_model_trains_and_evaluates_from_the_cli(gpt2_eos_dir, tmp_path) -> None:
     gpt2_dir = gpt2_eos_dir
     def cli(*args):
-        return subprocess.run([sys.executable, "-m", "ascent.cli", *args], capture_output=True, text=True, timeout=300)
+        return subprocess.run([ascent_bin(), *args], capture_output=True, text=True, timeout=300)
 
     out = str(tmp_path / "run")
     trained = cli("train", "reinforce_value", "text:addition", "--steps", "2", "--set", f"model_path={gpt2_dir}",
@@ -121,7 +121,7 @@ def test_a_model_path_that_is_not_a_model_is_one_clear_error(tmp_path) -> None:
     with pytest.raises(AscentError, match="cannot load a causal LM"):
         train_text(TextConfig(model_path=str(tmp_path / "empty"), updates=1), tmp_path / "b", task=addition())
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
-    bad = subprocess.run([sys.executable, "-m", "ascent.cli", "train", "grpo", "text:addition", "--set",
+    bad = subprocess.run([ascent_bin(), "train", "grpo", "text:addition", "--set",
                           f"model_path={tmp_path / 'empty'}", "--out", str(tmp_path / "c")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "cannot load" in bad.stderr and "Traceback" not in bad.stderr
@@ -139,6 +139,6 @@ def test_diagnose_takes_a_local_model_and_refuses_a_field_it_would_ignore(gpt2_e
     assert [r["estimator"] for r in rows] == list(DIAGNOSED)
     assert all(r["variance"] > 0 and -1 <= r["cosine"] <= 1 for r in rows)
     assert (out / "diagnostics.csv").exists() and (out / "diagnostics.png").exists()
-    bad = subprocess.run([sys.executable, "-m", "ascent.cli", "diagnose", "text:addition", "--set", "lr=0.1",
+    bad = subprocess.run([ascent_bin(), "diagnose", "text:addition", "--set", "lr=0.1",
                           "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "model_path" in bad.stderr and "lr" in bad.stderr and "Traceback" not in bad.stderr
