@@ -106,6 +106,8 @@ class Config:
     eval_deterministic: bool = field(default=True, metadata=_doc("evaluate with the policy's mode (false: sampled "
                                                                  "actions)"))
     torch_threads: int = field(default=1, metadata=_doc("torch intra-op threads; 1 is fastest for small nets"))
+    update_threads: int = field(default=0, metadata=_doc("torch intra-op threads for the update, while the envs "
+                                                         "wait (0: torch_threads; -1: every core this run may use)"))
     device: str = field(default="cpu", metadata=_doc("'cpu', 'cuda' or 'auto'"))
 
     @property
@@ -155,6 +157,8 @@ class Config:
             (self.eval_every >= 0, f"eval_every={self.eval_every} must be >= 0 (0 turns it off)"),
             (self.eval_episodes >= 1, f"eval_episodes={self.eval_episodes} must be >= 1"),
             (self.torch_threads >= 1, f"torch_threads={self.torch_threads} must be at least 1"),
+            (self.update_threads >= -1, f"update_threads={self.update_threads}: use a count, 0 (torch_threads) "
+                                        "or -1 (every core)"),
             (self.device in ("cpu", "cuda", "auto") or self.device.startswith("cuda:"),
              f"device={self.device!r}: use cpu, cuda or auto"),
         ]

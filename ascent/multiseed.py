@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from ascent.config import make_config
+from ascent.envs.gym_adapter import cpu_cores
 from ascent.errors import AscentError
 from ascent.plots import CurvesDrawer
 
@@ -50,12 +51,15 @@ class MultiSeedResult:
                 f"averages {', '.join(f'{a:.0f}' for a in done) or 'n/a'}; run directory {self.run_dir}")
 
 
-def _default_sigterm() -> None:
+def _worker_start(cores: int) -> None:
     """A pool worker starts with SIGTERM's default action. The pool ends its idle workers with
     SIGTERM, and a handler they inherit from this process (Ray's driver installs one, and so might
     the user's program) would keep them alive: the pool's join would wait for ever. While a
     worker trains a seed, ``train`` has its own handler, which checkpoints and stops."""
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    from ascent.train import share_cores
+
+    share_cores(cores)  # update_threads = -1 takes this worker's share, not every core
 
 
 def _at_once(workers: int | None, runs: int) -> int:
@@ -141,7 +145,8 @@ def train_seeds(
             # They are daemonic: a preset's env_workers = 0 steps a seed's envs in its worker, as the
             # seeds at once fill the cores (on 2 cores beside three other runs, TRPO Ant's 20,480
             # steps took 62.7 s with env_workers = 0, 23.4 s with 1); more is refused above
-            with multiprocessing.get_context("fork").Pool(width, initializer=_default_sigterm) as pool:
+            share = max(1, cpu_cores() // width)
+            with multiprocessing.get_context("fork").Pool(width, initializer=_worker_start, initargs=(share,)) as pool:
                 drawer = CurvesDrawer(nice=10)  # after the fork, where it starts the helper: no worker holds its pipe
                 for job, result in zip(jobs, pool.imap(_one, jobs)):
                     results.append(result)

@@ -42,8 +42,10 @@ def _trial(algo: str, env_id: str, combo: dict[str, str], seed: int, out: str, s
     import torch
 
     import ascent
+    from ascent.train import share_cores
 
     torch.set_num_threads(1)
+    share_cores(1)  # a trial among others: its update keeps to one core
     run = ascent.train(algo, env_id, seed=seed, steps=steps, out=out, overrides={**overrides, **combo},
                        progress=False, target=float("inf"))
     return {"run_dir": str(run.run_dir), "avg100": run.avg100, "steps": run.steps}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -12,7 +13,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -26,6 +27,7 @@ from ascent.build import build_policy, check_observations, resolve_device, versi
 from ascent.checkpoint import Counters, atomic_write, read_counters, restore, save_checkpoint, save_model
 from ascent.config import Config, budget_cap, check_sizes, fresh_config, load_preset, make_config, to_toml
 from ascent.envs import make_env
+from ascent.envs.gym_adapter import cpu_cores
 from ascent.errors import AscentError
 from ascent.logging import read_csv
 from ascent.plots import CurvesDrawer
@@ -441,16 +443,51 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
                      counters.train_seconds, stop_reason.startswith("reached"), stop_reason, recorder.returns)
 
 
+_cores_per_run: int | None = None
+
+
+def share_cores(cores: int | None) -> None:
+    """The cores one run in this process may take for its update at ``update_threads = -1``: a pool
+    that trains several runs at once (many seeds, a sweep's or a tuning's trials) sets each worker's
+    share (None: every core the process may use)."""
+    global _cores_per_run
+    _cores_per_run = cores
+
+
+def update_threads(cfg: Config) -> int:
+    """Torch threads for the update: during it the envs wait, so the cores they stepped on are free
+    (the Nature CNN's forward and backward on 256 frames: 255 ms on one thread, 140 ms on two)."""
+    if cfg.update_threads > 0:
+        return cfg.update_threads
+    if cfg.update_threads == 0:
+        return cfg.torch_threads
+    return max(1, _cores_per_run or cpu_cores())
+
+
+@contextlib.contextmanager
+def _threads(n: int) -> Iterator[None]:
+    before = torch.get_num_threads()
+    if n == before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _iteration(cfg: Config, module: Any, policy: ActorCritic, optimizers: dict[str, Any], collector: Any,
                gradient: Gradient, counters: Counters, recorder: Recorder, start: float) -> dict[str, float]:
     """collect -> estimate -> update -> record, once."""
     progress = min(counters.steps / cfg.total_steps, 1.0)
     rollout = collector.collect_episodes() if cfg.rollout == "episodes" else collector.collect(cfg.num_steps)
-    if hasattr(module, "update_from_rollout"):  # it estimates itself (an accelerator may fuse the two)
-        metrics = module.update_from_rollout(policy, optimizers, rollout, cfg, progress, gradient)
-    else:
-        batch = module.estimate(add_values(policy, rollout), cfg)
-        metrics = module.update(policy, optimizers, batch, cfg, progress, gradient)
+    with _threads(update_threads(cfg)):
+        if hasattr(module, "update_from_rollout"):  # it estimates itself (an accelerator may fuse the two)
+            metrics = module.update_from_rollout(policy, optimizers, rollout, cfg, progress, gradient)
+        else:
+            batch = module.estimate(add_values(policy, rollout), cfg)
+            metrics = module.update(policy, optimizers, batch, cfg, progress, gradient)
     metrics.update(collector.stats())
     step0 = counters.steps
     counters.steps += rollout.num_steps

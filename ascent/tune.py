@@ -145,7 +145,10 @@ class _Reporter:
 def _ray_trial(algo: str, env_id: str, values: dict[str, Any], seeds: int, steps: int | None, out: str) -> float:
     import torch
 
+    from ascent.train import share_cores
+
     torch.set_num_threads(1)
+    share_cores(1)  # a trial among others: its update keeps to one core
     return _score(algo, env_id, values, seeds, steps, Path(out))
 
 

@@ -101,6 +101,12 @@ def test_seeds_finish_when_this_process_has_a_sigterm_handler_of_its_own(tmp_pat
     assert all((tmp_path / "r" / f"seed_{s}" / "model.safetensors").exists() for s in range(3))
 
 
+def _update_threads_at_every_core(_):
+    from ascent.train import update_threads
+
+    return update_threads(ascent.make_config("ppo", "CartPole-v1", overrides={"update_threads": -1}))
+
+
 def _env_processes(num_envs):
     """How many processes a pool worker's env steps in with env_workers=0 (one per core)."""
     from ascent.envs import make_env
@@ -130,11 +136,12 @@ def test_seeds_at_once_step_their_envs_in_their_own_process(tmp_path):
     import multiprocessing
 
     from ascent.envs.gym_adapter import cpu_cores
-    from ascent.multiseed import _default_sigterm
+    from ascent.multiseed import _worker_start
 
     assert _env_processes(64) == min(64, cpu_cores())  # this process: one per core
-    with multiprocessing.get_context("fork").Pool(2, initializer=_default_sigterm) as pool:
+    with multiprocessing.get_context("fork").Pool(2, initializer=_worker_start, initargs=(1,)) as pool:
         assert pool.map(_env_processes, [64, 64]) == [1, 1]
+        assert pool.map(_update_threads_at_every_core, [0, 1]) == [1, 1]  # the worker's share, not every core
         # a resumed run or a user's own pool reaches the env without multiseed's check: one line there too
         refusals = pool.map(_env_refusal, [{"env_workers": 2}, {"vector_mode": "async"}])
     for refusal, asked in zip(refusals, ("env_workers=2: ", "vector_mode='async': ")):

@@ -263,3 +263,38 @@ def test_one_drawing_helper_serves_a_processs_runs_in_turn(tmp_path: Path) -> No
     assert served == "2" and served_after == "1" and first_pid != second_pid and child_status == "0"
     for name in "abcd":
         assert (tmp_path / name / "curves.png").stat().st_size > 10_000
+
+
+def test_the_update_runs_on_update_threads_and_collection_on_torch_threads(tmp_path: Path, monkeypatch) -> None:
+    """update_threads sets torch's threads for the update only (the envs wait then); 0 keeps
+    torch_threads, -1 takes every core the run may use: a pool's share where one set it."""
+    import torch
+
+    import ascent.algos.ppo as ppo
+    from ascent.envs.gym_adapter import cpu_cores
+    from ascent.train import share_cores, update_threads
+
+    seen: dict[str, set[int]] = {"update": set(), "collect": set()}
+    real_update = ppo.update
+
+    def update(*args, **kwargs):  # the real update, watched
+        seen["update"].add(torch.get_num_threads())
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(ppo, "update", update)
+    ascent.train("ppo", "CartPole-v1", steps=512, out=tmp_path / "r", progress=False, preset=None, curves=False,
+                 overrides={**FAST, "update_threads": 2},
+                 on_update=lambda event: seen["collect"].add(torch.get_num_threads()))
+    assert seen == {"update": {2}, "collect": {1}}
+
+    cfg = ascent.make_config("ppo", "CartPole-v1", overrides={"torch_threads": 3})
+    assert update_threads(cfg) == 3
+    every = ascent.make_config("ppo", "CartPole-v1", overrides={"update_threads": -1})
+    assert update_threads(every) == cpu_cores()
+    share_cores(1)
+    try:
+        assert update_threads(every) == 1
+    finally:
+        share_cores(None)
+    with pytest.raises(AscentError, match="update_threads=-2"):
+        ascent.make_config("ppo", "CartPole-v1", overrides={"update_threads": -2})
