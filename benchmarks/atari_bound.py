@@ -12,7 +12,10 @@ the loss and the optimiser cost nothing. SB3's and ascent's whole training steps
 the same run (``atari_throughput.py``'s, one torch thread each), so the bound divided by SB3's
 is the most any change outside the convolutions can give at the same arithmetic. Also timed, for
 reference: the same forward and backward under bfloat16 autocast, which is other arithmetic and
-not what either trainer runs. The table is appended to benchmarks/results/atari_throughput.md.
+not what either trainer runs. Then the same bound with the update's forward and backward on
+torch's default threads (every core: the envs wait during the update), as ascent's preset runs
+it, against SB3 at torch's default too. The tables are appended to
+benchmarks/results/atari_throughput.md.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import time
 from pathlib import Path
 
 import torch
-from atari_throughput import run_ascent, run_sb3
+from atari_throughput import TORCH_DEFAULT_THREADS, run_ascent, run_sb3
 from host import describe as describe_host
 
 from ascent.networks import ImageEncoder
@@ -97,7 +100,12 @@ def main() -> None:
 
     train_s = median_seconds(train_step, args.repeats)
     bf16_s = median_seconds(bf16_step, args.repeats)
+    many = TORCH_DEFAULT_THREADS
+    torch.set_num_threads(many)  # the update with every core, as ascent's preset runs it (update_threads = -1)
+    train_many_s = median_seconds(train_step, args.repeats)
+    torch.set_num_threads(1)
     sb3 = run_sb3(args.env, args.steps, 0)
+    sb3_many = run_sb3(args.env, args.steps, 0, threads=many)
     ours = run_ascent(args.env, args.steps, 0)
     act_s = median_seconds(act_step, args.repeats * 4)
     fwd, bwd = conv_flops(encoder, 256)
@@ -106,6 +114,7 @@ def main() -> None:
     peak = args.ghz * args.flops_per_cycle
     per_update = 16 * train_s + 128 * act_s
     bound = 1024 / per_update
+    bound_many = 1024 / (16 * train_many_s + 128 * act_s)  # the rollout's forwards stay on one thread
     text = (f"\n## {time.strftime('%Y-%m-%d %H:%M')} — the Nature CNN's arithmetic alone, one thread, {describe_host()}\n\n"
             "`python benchmarks/atari_bound.py`\n\n"
             "| 256 frames fwd+bwd | 8 frames fwd | GFLOP/s (fwd+bwd) | share of one core's fp32 peak | "
@@ -113,7 +122,11 @@ def main() -> None:
             "256 frames fwd+bwd, bf16 autocast |\n|---|---|---|---|---|---|---|---|---|---|\n"
             f"| {train_s * 1e3:.0f} ms | {act_s * 1e3:.1f} ms | {gflops:.0f} | {gflops / peak:.0%} of {peak:.0f} | "
             f"{per_update:.2f} | {bound:.0f} | {sb3:.0f} | {ours:.0f} | **{bound / sb3:.2f}×** | {bf16_s * 1e3:.0f} ms |\n\n"
-            f"Work per update: 16 x {(fwd + bwd) / 1e9:.1f} GFLOP (epochs) + 128 x {act_fwd / 1e9:.3f} GFLOP (rollout).\n")
+            f"Work per update: 16 x {(fwd + bwd) / 1e9:.1f} GFLOP (epochs) + 128 x {act_fwd / 1e9:.3f} GFLOP (rollout).\n\n"
+            f"With the update on {many} threads (torch's default; ascent's preset, update_threads = -1):\n\n"
+            f"| 256 frames fwd+bwd, {many} threads | steps/s bound | SB3 steps/s, {many} threads | bound / faster SB3 |\n"
+            "|---|---|---|---|\n"
+            f"| {train_many_s * 1e3:.0f} ms | {bound_many:.0f} | {sb3_many:.0f} | **{bound_many / max(sb3, sb3_many):.2f}×** |\n")
     print(text)
     with open(Path(__file__).parent / "results" / "atari_throughput.md", "a") as f:
         f.write(text)
