@@ -45,9 +45,12 @@ def _trial(algo: str, env_id: str, combo: dict[str, str], seed: int, out: str, s
     from ascent.train import share_cores
 
     torch.set_num_threads(1)
-    share_cores(1)  # a trial among others: its update keeps to one core
-    run = ascent.train(algo, env_id, seed=seed, steps=steps, out=out, overrides={**overrides, **combo},
-                       progress=False, target=float("inf"))
+    previous = share_cores(1)  # a trial among others (on Ray): its update keeps to one core
+    try:
+        run = ascent.train(algo, env_id, seed=seed, steps=steps, out=out, overrides={**overrides, **combo},
+                           progress=False, target=float("inf"))
+    finally:
+        share_cores(previous)  # the caller's own runs after a local sweep get their cores back
     return {"run_dir": str(run.run_dir), "avg100": run.avg100, "steps": run.steps}
 
 

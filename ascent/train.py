@@ -446,12 +446,13 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
 _cores_per_run: int | None = None
 
 
-def share_cores(cores: int | None) -> None:
+def share_cores(cores: int | None) -> int | None:
     """The cores one run in this process may take for its update at ``update_threads = -1``: a pool
     that trains several runs at once (many seeds, a sweep's or a tuning's trials) sets each worker's
-    share (None: every core the process may use)."""
+    share (None: every core the process may use). Returns the share it replaces."""
     global _cores_per_run
-    _cores_per_run = cores
+    previous, _cores_per_run = _cores_per_run, cores
+    return previous
 
 
 def update_threads(cfg: Config) -> int:

@@ -394,7 +394,9 @@ def test_sigkill_at_twenty_moments_then_resume_gives_the_uninterrupted_files(tmp
         run(_train, cut, kill_at=moment)
         if not (cut / "checkpoint.safetensors").exists():
             continue  # killed before its first checkpoint (timing): nothing to resume
-        interrupted += not json.loads((cut / "checkpoint.json").read_text())["counters"].get("finished")
+        # the checkpoint's own metadata, not checkpoint.json: that readable copy is written just after
+        # it, so a kill between the two leaves the copy one checkpoint behind (or absent, at the first)
+        interrupted += not load_tensors(cut / "checkpoint", "checkpoint")[1]["counters"].get("finished")
         run(_resume, cut)
         assert _comparable(cut) == want, f"kill at {moment:.3f} s of {end:.3f} s"
         if k == len(moments) and interrupted < 10 and len(moments) < 60:
