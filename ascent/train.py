@@ -395,10 +395,12 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
         stop_reason = counters.finished
     else:
         counters.finished = ""
+        threads = update_threads(cfg)  # the run's share of the cores does not change while it runs
         with _StopFlag() as stop:
             while True:
                 steps_before = counters.steps
-                metrics = _iteration(cfg, module, policy, optimizers, collector, gradient, counters, recorder, start)
+                metrics = _iteration(cfg, module, policy, optimizers, collector, gradient, counters, recorder, start,
+                                     threads)
                 on_start()  # one update done: from here on the run directory holds a run
                 if not all(math.isfinite(v) for k, v in metrics.items() if k.startswith("loss/")):
                     bad = ", ".join(f"{k}={v}" for k, v in metrics.items() if k.startswith("loss/"))
@@ -479,11 +481,12 @@ def _threads(n: int) -> Iterator[None]:
 
 
 def _iteration(cfg: Config, module: Any, policy: ActorCritic, optimizers: dict[str, Any], collector: Any,
-               gradient: Gradient, counters: Counters, recorder: Recorder, start: float) -> dict[str, float]:
-    """collect -> estimate -> update -> record, once."""
+               gradient: Gradient, counters: Counters, recorder: Recorder, start: float,
+               threads: int) -> dict[str, float]:
+    """collect -> estimate -> update (on ``threads`` torch threads) -> record, once."""
     progress = min(counters.steps / cfg.total_steps, 1.0)
     rollout = collector.collect_episodes() if cfg.rollout == "episodes" else collector.collect(cfg.num_steps)
-    with _threads(update_threads(cfg)):
+    with _threads(threads):
         if hasattr(module, "update_from_rollout"):  # it estimates itself (an accelerator may fuse the two)
             metrics = module.update_from_rollout(policy, optimizers, rollout, cfg, progress, gradient)
         else:

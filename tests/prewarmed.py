@@ -208,15 +208,11 @@ def serve(socket_path: str, real_ascent: str) -> None:
             conn.close()
             continue
         request["python_path"] = _python_path(request["env"], request["cwd"])
-        if request["python_path"] is None:
-            conn.sendall(struct.pack("!i", _RUN_IT_YOURSELF))
-            conn.close()
-            for fd in fds:
-                os.close(fd)
-            continue
         sys.stdout.flush()
         sys.stderr.flush()
-        if os.fork() == 0:  # the waiter: runs the command in a child of its own, reports its status
+        if request["python_path"] is None:
+            conn.sendall(struct.pack("!i", _RUN_IT_YOURSELF))
+        elif os.fork() == 0:  # the waiter: runs the command in a child of its own, reports its status
             server.close()
             signal.signal(signal.SIGCHLD, signal.SIG_DFL)
             pid = os.fork()
