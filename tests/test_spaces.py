@@ -3,6 +3,8 @@ the distributions against independent formulas, the observation layouts, learnin
 env of each kind, and the trained agents through load and ONNX export."""
 
 
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -248,6 +250,32 @@ def test_minatar_frames_are_binary_planes_for_the_policy(tmp_path):
     frames = np.stack(list(VideoFileClip(videos[0]).iter_frames()))
     # MinAtar renders 10 x 10 floats in [0, 1]: the video has them as 160 x 160 uint8, not black
     assert frames.shape[1:] == (160, 160, 3) and frames.max() > 100
+
+
+def test_minatar_draws_with_seaborn_loaded_at_first_use_not_at_registration():
+    """minatar imports seaborn (and scipy.stats) at import time only for its frames' palette: a new
+    interpreter registering the ids leaves both unloaded; the first rgb_array frame loads them and
+    is seaborn's cubehelix colouring of the planes, as minatar draws it."""
+    pytest.importorskip("minatar")
+    pytest.importorskip("seaborn")
+    code = """
+import sys
+import numpy as np
+import gymnasium as gym
+from ascent.envs.gym_adapter import check_env_id
+check_env_id("MinAtar/Breakout-v1")
+print("scipy.stats" in sys.modules, "seaborn" in sys.modules and hasattr(sys.modules["seaborn"], "_real"))
+env = gym.make("MinAtar/Breakout-v1", render_mode="rgb_array")
+env.reset(seed=0)
+frame = env.render()
+import seaborn
+palette = np.stack([(0, 0, 0), *seaborn.color_palette("cubehelix", 4)])
+planes = env.unwrapped.game.state()
+print("scipy.stats" in sys.modules, np.array_equal(frame, palette[np.amax(planes * np.arange(1, 5), 2)]), frame.max() > 0)
+"""
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["False", "True", "True", "True", "True"]
 
 
 def test_every_minatar_game_trains_through_the_suites_preset(tmp_path):

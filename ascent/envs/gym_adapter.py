@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import multiprocessing
 import os
 import signal
 import sys
 import time
+import types
 from typing import Any, Callable
 
 import gymnasium as gym
@@ -30,12 +32,42 @@ _NAMESPACES = {
     "ALE/": ("ale_py", None, "atari"),
     "NoFrameskip-v4": ("ale_py", None, "atari"),  # a suffix: the v4 Atari ids
 }
+# Modules a namespace's package imports at its own import but uses only to draw: minatar imports
+# seaborn (and with it scipy.stats) for the colour palette of its rgb_array frames, 2-3 s of every
+# MinAtar run's start-up; they are bound lazily (loaded at first use, as --video does)
+_DRAWING_ONLY = {"minatar.gym": ("seaborn",)}
+
+
+class _LoadedOnFirstUse(types.ModuleType):
+    """Stands in sys.modules for module ``name`` until an attribute is asked of it, then imports it.
+    (importlib.util.LazyLoader does not serve here: an ``import`` statement reads the module's
+    ``__spec__``, which loads it.)"""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        self._real: types.ModuleType | None = None
+
+    def __getattr__(self, attr: str) -> Any:
+        if self._real is None:
+            if sys.modules.get(self.__name__) is self:
+                del sys.modules[self.__name__]
+            self._real = importlib.import_module(self.__name__)
+        return getattr(self._real, attr)
+
+
+def _lazy(name: str) -> None:
+    """Bind ``name`` to a stand-in that imports it at first use; left alone if it is already
+    imported or not installed (the importing package then handles its absence as it would)."""
+    if name not in sys.modules and importlib.util.find_spec(name) is not None:
+        sys.modules[name] = _LoadedOnFirstUse(name)
 
 
 def _register_namespace(env_id: str) -> None:
     """Register the envs of ``env_id``'s namespace (MinAtar, ALE) from their package, once."""
     for prefix, (module, register, extra) in _NAMESPACES.items():
         if (env_id.startswith(prefix) or env_id.endswith(prefix)) and env_id not in gym.registry:
+            for name in _DRAWING_ONLY.get(module, ()):
+                _lazy(name)
             try:
                 mod = importlib.import_module(module)
             except ImportError:
