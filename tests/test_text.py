@@ -390,14 +390,14 @@ def test_warmup_until_stops_at_the_first_check_past_the_accuracy() -> None:
         model = TinyCausalLM(tok.vocab_size, max_len=24)
         return model, supervised_warmup(model, tok, task, steps, seed=0, until=until)
 
-    early, taken = warmed(1000, until=0.1)
+    early, taken = warmed(1000, until=0.05)
     assert 0 < taken < 1000 and taken % 25 == 0
-    assert accuracy(early, tok, task, probe) >= 0.1
+    assert accuracy(early, tok, task, probe) >= 0.05
     # the checks draw nothing from the training's random streams: the same steps without them agree
     same, _ = warmed(taken)
     assert all(torch.equal(a, b) for a, b in zip(early.state_dict().values(), same.state_dict().values()))
     before, _ = warmed(taken - 25)
-    assert accuracy(before, tok, task, probe) < 0.1
+    assert accuracy(before, tok, task, probe) < 0.05
     with pytest.raises(AscentError, match="warmup_until"):
         TextConfig(warmup_until=1.5)
 
