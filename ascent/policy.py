@@ -114,6 +114,21 @@ class ActorCritic(nn.Module):
                 return drawn
         return self.head.sample(self.actor_output(obs))
 
+    def sample_and_value(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(action, log pi(action|s), V(s)) from one pass of a shared encoder: the collector's path
+        where actor and critic share one (an image policy's CNN), so the critic need not encode the
+        rollout's frames a second time. The action and its log-probability are ``sample``'s, drawn
+        with the same random numbers; V(s) is ``value(obs)`` up to float rounding."""
+        assert self.encoder is not None and self.critic is not None
+        x = self.encoder(obs)
+        action, log_prob = self.head.sample(_forward(self.actor, x))
+        return action, log_prob, _forward(self.critic, x).squeeze(-1)
+
+    @property
+    def shares_encoder(self) -> bool:
+        """Whether actor and critic read one encoder's features (``sample_and_value`` applies)."""
+        return self.encoder is not None and self.critic is not None
+
     def rollout_sampler(self, obs: np.ndarray, actions: np.ndarray, log_probs: np.ndarray
                         ) -> Callable[[int], None] | None:
         """``sample(t)`` that writes ``sample(obs[t])`` into ``actions[t]`` and ``log_probs[t]`` of

@@ -46,6 +46,9 @@ class Rollout:
     valid: torch.Tensor
     values: torch.Tensor | None = None
     next_values: torch.Tensor | None = None
+    # V(obs[t]) from the collector's own pass through a shared encoder, at the collection's
+    # parameters (add_values takes them instead of encoding the frames again)
+    collected_values: torch.Tensor | None = None
     episodes: list[tuple[float, int]] = field(default_factory=list)  # (return, length), in finish order
     complete: bool = False  # every step is valid (a fixed-length rollout): no mask to read
 
@@ -107,15 +110,20 @@ class Collector:
     def _run(self, num_steps: int | None, until_done: bool) -> Rollout:
         env, policy, n = self.env, self.policy, self.env.num_envs
         norm = policy.obs_norm
-        cols: tuple[list[torch.Tensor], ...] = tuple([] for _ in range(8))  # one list per Rollout field
-        obs_, act_, logp_, rew_, term_, trunc_, next_, valid_ = cols
+        cols: tuple[list[torch.Tensor], ...] = tuple([] for _ in range(9))  # one list per Rollout field
+        obs_, act_, logp_, rew_, term_, trunc_, next_, valid_, value_ = cols
+        shared = policy.shares_encoder  # one encoder pass gives the critic's values too
         episodes: list[tuple[float, int]] = []
         open_ = torch.ones(n, dtype=torch.bool, device=self.device)  # for episode mode: first episode running
         obs = self._obs
         assert obs is not None
         t = 0
         while True:
-            action, log_prob = policy.sample(obs)
+            if shared:
+                action, log_prob, value = policy.sample_and_value(obs)
+                value_.append(value)
+            else:
+                action, log_prob = policy.sample(obs)
             step = env.step(action)
             done = step.terminated | step.truncated
             if norm.enabled:
@@ -161,6 +169,7 @@ class Collector:
             truncated=torch.stack(trunc_),
             next_obs=torch.stack(next_),
             valid=torch.stack(valid_),
+            collected_values=torch.stack(value_) if shared else None,
             episodes=episodes,
             complete=not until_done,
         )
@@ -287,17 +296,25 @@ def value_observations(rollout: Rollout) -> tuple[torch.Tensor, torch.Tensor]:
 
 @torch.no_grad()
 def add_values(policy: ActorCritic, rollout: Rollout) -> Rollout:
-    """Fill ``values`` and ``next_values`` with one batched critic pass (zeros without a critic)."""
+    """Fill ``values`` and ``next_values`` with one batched critic pass (zeros without a critic).
+    Where the collector's pass through a shared encoder already gave V(obs[t]), only the
+    bootstrapping states (the last next observation, and each ended episode's) are evaluated."""
     T, N = rollout.rewards.shape
     if not policy.has_critic:
         rollout.values = torch.zeros(T, N, device=rollout.rewards.device)
         rollout.next_values = torch.zeros(T, N, device=rollout.rewards.device)
         return rollout
-    every, dones = value_observations(rollout)
-    v = policy.value(every)
-    values = v[:T * N].reshape(T, N)
+    dones = rollout.dones
+    if rollout.collected_values is not None:  # the collector's pass gave V(obs[t]): only the bootstraps are left
+        values = rollout.collected_values
+        v = policy.value(torch.cat([rollout.next_obs[-1], rollout.next_obs[dones]]))
+        v = torch.cat([values.reshape(T * N), v])
+    else:
+        every, dones = value_observations(rollout)
+        v = policy.value(every)
+        values = v[:T * N].reshape(T, N)
     next_values = torch.cat([values[1:], v[T * N:T * N + N][None]], 0)
-    if every.shape[0] > T * N + N:  # some episode ended
+    if v.shape[0] > T * N + N:  # some episode ended
         next_values[dones] = v[T * N + N:]
     rollout.values, rollout.next_values = values, next_values
     return rollout

@@ -348,6 +348,37 @@ def test_a_shared_encoder_runs_once_for_both_networks_and_trains(tmp_path):
     assert ascent.load(run.run_dir).policy.encoder is not None
 
 
+def test_a_shared_encoders_rollout_takes_its_values_from_the_collectors_own_pass():
+    """With one encoder for both networks the collector keeps V(s) from the pass that sampled the
+    action (no second encoding of the rollout's frames): the same actions and log-probabilities as
+    ``sample`` with the same random numbers, values and bootstraps equal to one batched critic pass."""
+    from ascent.rollout import Collector, add_values, value_observations
+
+    env = make_env("ascent/PixelCue-v0", 4)
+    policy = ActorCritic(env.obs_dim, env.action, hidden=(16,), image=env.image, share_encoder=True)
+    obs = torch.randint(0, 256, (6, env.obs_dim)).float()
+    torch.manual_seed(1)
+    action, log_prob, value = policy.sample_and_value(obs)
+    torch.manual_seed(1)
+    assert all(torch.equal(a, b) for a, b in zip((action, log_prob), policy.sample(obs)))
+    assert torch.allclose(value, policy.value(obs), atol=1e-6)
+    try:
+        rollout = Collector(env, policy, seed=0, gamma=0.99).collect(40)  # PixelCue's games end within 40 steps
+    finally:
+        env.close()
+    assert rollout.collected_values is not None and bool(rollout.dones.any())
+    add_values(policy, rollout)
+    assert rollout.values is rollout.collected_values
+    every, dones = value_observations(rollout)  # the one batched pass, as for unshared networks
+    with torch.no_grad():
+        v = policy.value(every)
+    T, N = rollout.rewards.shape
+    want_next = torch.cat([v[:T * N].reshape(T, N)[1:], v[T * N:T * N + N][None]], 0)
+    want_next[dones] = v[T * N + N:]
+    assert torch.allclose(rollout.values, v[:T * N].reshape(T, N), atol=1e-5)
+    assert torch.allclose(rollout.next_values, want_next, atol=1e-5)
+
+
 @pytest.mark.parametrize(("algo", "env_id", "message"), [("trpo", "ascent/PixelCue-v0", "trust region"),
                                                          ("ppo", "CartPole-v1", "vectors")])
 def test_share_encoder_is_refused_where_it_does_not_apply(tmp_path, algo, env_id, message):
