@@ -280,7 +280,7 @@ print("scipy.stats" in sys.modules, np.array_equal(frame, palette[np.amax(planes
 
 def test_every_minatar_game_trains_through_the_suites_preset(tmp_path):
     """The five games differ in their number of planes, which the flattened frame's width follows;
-    each one gets the suite's preset (Freeway its variant of it, the entropy bonus at 0.01) and
+    each one gets the suite's preset (Freeway its variant of it: the entropy bonus at 0.01, no reward scaling) and
     trains, checkpoints and evaluates."""
     pytest.importorskip("minatar")
     from importlib import resources
@@ -295,8 +295,9 @@ def test_every_minatar_game_trains_through_the_suites_preset(tmp_path):
         assert preset_path("ppo", env_id) == (own if game == "Freeway" else suite)
         run = ascent.train("ppo", env_id, seed=0, steps=256, out=tmp_path / game, progress=False,
                            overrides={"num_envs": 2, "num_steps": 128, "minibatch_size": 64})
-        assert run.config.scale_rewards and run.config.gamma == 0.999  # the suite's preset
+        assert run.config.gamma == 0.999  # the suite's preset, Freeway's two changes to it below
         assert run.config.ent_coef == (0.01 if game == "Freeway" else 0.03)
+        assert run.config.scale_rewards == (game != "Freeway")
         encoder = ascent.load(run.run_dir).policy.actor[0]
         assert encoder.kind == "flatten" and encoder.features == 100 * channels, game
         assert ascent.evaluate(run.run_dir, episodes=1, seed=1)["mean_return"] >= 0.0
