@@ -289,9 +289,14 @@ def value_observations(rollout: Rollout) -> tuple[torch.Tensor, torch.Tensor]:
     of the F episodes that ended, in (t, i) order (after an episode end, obs[t + 1] is a reset
     observation); and the rollout's dones, which place those F rows."""
     T, N = rollout.rewards.shape
-    dones = rollout.dones
-    every = torch.cat([rollout.obs.reshape(T * N, -1), rollout.next_obs[-1], rollout.next_obs[dones]])
-    return every, dones
+    every = torch.cat([rollout.obs.reshape(T * N, -1), bootstrap_observations(rollout)])
+    return every, rollout.dones
+
+
+def bootstrap_observations(rollout: Rollout) -> torch.Tensor:
+    """The observations an estimate bootstraps from, as ``value_observations`` places them after
+    the steps': the N after the last step, then each ended episode's true final one."""
+    return torch.cat([rollout.next_obs[-1], rollout.next_obs[rollout.dones]])
 
 
 @torch.no_grad()
@@ -304,15 +309,13 @@ def add_values(policy: ActorCritic, rollout: Rollout) -> Rollout:
         rollout.values = torch.zeros(T, N, device=rollout.rewards.device)
         rollout.next_values = torch.zeros(T, N, device=rollout.rewards.device)
         return rollout
-    dones = rollout.dones
     if rollout.collected_values is not None:  # the collector's pass gave V(obs[t]): only the bootstraps are left
         values = rollout.collected_values
-        v = policy.value(torch.cat([rollout.next_obs[-1], rollout.next_obs[dones]]))
-        v = torch.cat([values.reshape(T * N), v])
+        v = torch.cat([values.reshape(T * N), policy.value(bootstrap_observations(rollout))])
     else:
-        every, dones = value_observations(rollout)
-        v = policy.value(every)
+        v = policy.value(value_observations(rollout)[0])
         values = v[:T * N].reshape(T, N)
+    dones = rollout.dones
     next_values = torch.cat([values[1:], v[T * N:T * N + N][None]], 0)
     if v.shape[0] > T * N + N:  # some episode ended
         next_values[dones] = v[T * N + N:]
