@@ -7,7 +7,7 @@
 
 ``train`` runs ``benchmarks/preset_check.py`` (each seed to the preset's 1M-step budget, then 10
 deterministic and 10 stochastic evaluation episodes) and keeps the run directories. ``sb3``
-trains Stable-Baselines3 (sb3-contrib for TRPO) once with the preset's settings for the same budget
+trains Stable-Baselines3 (PPO, A2C; sb3-contrib for TRPO) once with the preset's settings for the same budget
 (the zoo's, or CleanRL's where the preset names it, mapped by ``mujoco_throughput.zoo_case``; VecNormalize
 as the zoo's ``normalize: true``, its reward discount the algorithm's gamma) and evaluates it the
 same way (VecNormalize frozen, rewards unnormalised), for the wall-time ratio. ``report``
@@ -57,6 +57,8 @@ PUBLISHED = {
 ZOO = {("ppo", env): float(PUBLISHED[("ppo", env)].split("·")[0].split()[1].replace(",", "")) for env in ENVS}
 ZOO.update({("trpo", env): float(PUBLISHED[("trpo", env)].split()[1].replace(",", "")) for env in ENVS})
 ZOO.update({("reinforce", env): float(PUBLISHED[("reinforce", env)].split()[2]) for env in ENVS})
+ZOO.update({("a2c", env): float(PUBLISHED[("a2c", env)].split()[1].replace(",", ""))
+            for env in ENVS if ("a2c", env) in PUBLISHED})  # the zoo publishes A2C on Hopper and HalfCheetah only
 
 
 def _rows(path: Path) -> dict[str, list[float]]:
@@ -81,8 +83,8 @@ def sb3(args: argparse.Namespace) -> None:
 
     from ascent.config import make_config
 
-    if args.algo not in ("ppo", "trpo"):
-        raise SystemExit(f"sb3: ppo or trpo, not {args.algo}")
+    if args.algo not in ("ppo", "trpo", "a2c"):
+        raise SystemExit(f"sb3: ppo, trpo or a2c, not {args.algo}")
     torch.set_num_threads(1)
     overrides = dict(s.split("=", 1) for s in args.set)
     cfg = make_config(args.algo, args.env, overrides)

@@ -53,6 +53,9 @@ SB3_NAMES = {
     "trpo": {"num_steps": "n_steps", "minibatch_size": "batch_size", "gamma": "gamma", "lr": "learning_rate",
              "gae_lambda": "gae_lambda", "cg_iters": "cg_max_steps", "cg_damping": "cg_damping",
              "critic_epochs": "n_critic_updates", "max_kl": "target_kl"},
+    "a2c": {"num_steps": "n_steps", "gamma": "gamma", "lr": "learning_rate", "ent_coef": "ent_coef",
+            "gae_lambda": "gae_lambda", "max_grad_norm": "max_grad_norm", "vf_coef": "vf_coef",
+            "normalize_advantages": "normalize_advantage"},
 }
 
 
@@ -75,6 +78,8 @@ def zoo_case(algo: str, env_id: str, overrides: dict[str, Any] | None = None
         dims = int(space.shape[0]) if isinstance(space, gym.spaces.Box) else 1
         kwargs["target_kl"] = cfg.max_kl / dims
         kwargs["cg_damping"] = cfg.cg_damping / dims
+    if algo == "a2c":
+        kwargs["use_rms_prop"] = cfg.optimizer == "rmsprop"  # SB3's RMSprop: alpha 0.99, eps 1e-5, as ascent's
     if getattr(cfg, "anneal_lr", False):
         kwargs["learning_rate"] = lambda remaining, lr=cfg.lr: lr * remaining  # SB3 passes 1 - progress
     if getattr(cfg, "clip_range_vf", 0.0):
