@@ -215,14 +215,14 @@ def test_a_preset_with_a_base_overrides_only_what_it_names(tmp_path: Path) -> No
 
 
 def test_a_presets_env_kwargs_reach_the_env() -> None:
-    """Ant-v5's presets (PPO's, TRPO's and A2C's) leave the contact forces out of the observation
+    """Ant-v5's presets, every algorithm's, leave the contact forces out of the observation
     (v4's 27 values, what the published Ant figures trained on): the preset's [env_kwargs] table,
-    merged with its base preset's fields in A2C's, is what gym.make gets."""
+    merged with its base preset's fields in A2C's and REINFORCE's, is what gym.make gets."""
     pytest.importorskip("mujoco")
     from ascent.config import make_config
     from ascent.envs import make_env
 
-    for algo in ("ppo", "trpo", "a2c"):
+    for algo in ("ppo", "trpo", "a2c", "reinforce"):
         cfg = make_config(algo, "Ant-v5")
         assert cfg.env_kwargs == {"include_cfrc_ext_in_observation": False}
         env = make_env("Ant-v5", 1, env_kwargs=cfg.env_kwargs)
