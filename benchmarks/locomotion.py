@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import statistics
 import subprocess
 import sys
@@ -54,11 +55,8 @@ PUBLISHED = {
     ("reinforce", "Ant-v5"): "Tianshou PG 475 (at 3M)",
     ("a2c", "HalfCheetah-v5"): "zoo 3,041 ± 157",
 }
-ZOO = {("ppo", env): float(PUBLISHED[("ppo", env)].split("·")[0].split()[1].replace(",", "")) for env in ENVS}
-ZOO.update({("trpo", env): float(PUBLISHED[("trpo", env)].split()[1].replace(",", "")) for env in ENVS})
-ZOO.update({("reinforce", env): float(PUBLISHED[("reinforce", env)].split()[2]) for env in ENVS})
-ZOO.update({("a2c", env): float(PUBLISHED[("a2c", env)].split()[1].replace(",", ""))
-            for env in ENVS if ("a2c", env) in PUBLISHED})  # the zoo publishes A2C on Hopper and HalfCheetah only
+# the bar for "≥ published?": each entry's first figure (the zoo's where it publishes one)
+ZOO = {key: float(re.search(r"\d[\d,]*", text).group().replace(",", "")) for key, text in PUBLISHED.items()}
 
 
 def _rows(path: Path) -> dict[str, list[float]]:
