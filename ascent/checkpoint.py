@@ -27,7 +27,7 @@ from ascent.errors import AscentError
 from ascent.files import atomic_write
 
 __all__ = ["atomic_write", "save_tensors", "load_tensors", "FORMAT_VERSION", "Counters", "save_model",
-           "save_checkpoint", "restore"]
+           "save_checkpoint", "restore", "mend_readable_copy"]
 
 FORMAT_VERSION = 1
 
@@ -48,6 +48,16 @@ def save_tensors(stem: Path, tensors: dict[str, torch.Tensor], meta: dict[str, A
     text = json.dumps(header, indent=1)
     atomic_write(stem.with_suffix(".safetensors"), st_save(tensors, metadata={"ascent": text}))
     atomic_write(stem.with_suffix(".json"), text.encode())
+
+
+def mend_readable_copy(stem: Path, kind: str) -> None:
+    """Rewrite ``stem.json`` from ``stem.safetensors`` where they differ: a kill between the two
+    writes of ``save_tensors`` leaves the readable copy one version behind (or absent)."""
+    _, meta = load_tensors(stem, kind)
+    text = json.dumps(meta, indent=1).encode()
+    copy = stem.with_suffix(".json")
+    if not copy.exists() or copy.read_bytes() != text:
+        atomic_write(copy, text)
 
 
 def _read_metadata(blob: bytes, path: Path) -> dict[str, Any]:

@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from ascent.files import atomic_write
+
 __all__ = ["CsvLog", "Progress", "read_csv", "truncate_csv"]
 
 
@@ -77,12 +79,7 @@ def truncate_csv(path: Path, rows: int) -> None:
     keep = lines[: rows + 1]
     if keep and not keep[-1].endswith("\n"):
         keep = keep[:-1]
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        f.writelines(keep)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, "".join(keep).encode())
 
 
 class Progress:

@@ -12,7 +12,7 @@ from typing import Any
 
 from ascent.errors import AscentError
 
-__all__ = ["RUN_FILES", "RUN_DIRS", "prepare", "RunLock", "is_run_file", "remove_failed_start"]
+__all__ = ["RUN_FILES", "RUN_DIRS", "prepare", "RunLock", "is_run_file", "remove_failed_start", "remove_temporary_files"]
 
 RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "evaluations.csv", "model.safetensors", "model.json",
              "checkpoint.safetensors", "checkpoint.json", "run.json", "curves.png", "diagnostics.csv",
@@ -116,3 +116,10 @@ class RunLock:
 
     def __exit__(self, *exc: Any) -> None:
         self.release()
+
+
+def remove_temporary_files(run_dir: Path) -> None:
+    """Remove the ``.NAME.tmp`` files a kill mid-write leaves behind. Only with the run's lock held:
+    another process's temporary file is a write in progress."""
+    for name in RUN_FILES:
+        (run_dir / f".{name}.tmp").unlink(missing_ok=True)

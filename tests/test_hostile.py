@@ -89,6 +89,25 @@ def test_resuming_a_finished_run_changes_nothing(finished_run: Path) -> None:
     assert snapshot(finished_run) == before
 
 
+def test_resuming_a_run_killed_inside_its_last_writes_mends_what_the_kill_left(finished_run: Path,
+                                                                              tmp_path: Path) -> None:
+    import shutil
+
+    # a kill between the final checkpoint and its readable copy: checkpoint.json one checkpoint
+    # behind, and the half-written temporary file of the copy left beside it
+    d = tmp_path / "cut"
+    shutil.copytree(finished_run, d)
+    want = snapshot(finished_run)
+    behind = json.loads((d / "checkpoint.json").read_text())
+    behind["counters"].update(finished="", updates=behind["counters"]["updates"] - 1)
+    (d / "checkpoint.json").write_text(json.dumps(behind, indent=1))
+    (d / ".checkpoint.json.tmp").write_bytes(want["checkpoint.json"][:100])
+    (d / ".model.json.tmp").write_bytes(b"{")
+    p = cli("train", "--resume", str(d), "--quiet")
+    assert p.returncode == 0 and "is finished" in p.stderr, p.stderr
+    assert snapshot(d) == want
+
+
 def test_resume_takes_a_new_step_budget_and_refuses_other_settings(finished_run: Path, tmp_path: Path) -> None:
     import shutil
 
@@ -344,11 +363,15 @@ def _comparable(d: Path) -> dict[str, object]:
     """Every file of a run, with the wall-time columns and counter left out."""
     out: dict[str, object] = {}
     for p in sorted(d.iterdir()):
-        if p.name.endswith(".csv"):
+        if p.name == "checkpoint.json":  # the readable copy, which must match the checkpoint
+            meta = json.loads(p.read_text())
+            meta["counters"].pop("train_seconds")
+            out[p.name] = meta
+        elif p.name.endswith(".csv"):
             lines = [line.split(",") for line in p.read_text().splitlines()]
             drop = {i for i, h in enumerate(lines[0]) if h in ("time", "train/steps_per_second")}
             out[p.name] = [[c for i, c in enumerate(row) if i not in drop] for row in lines]
-        elif p.name in ("checkpoint.safetensors", "checkpoint.json"):
+        elif p.name == "checkpoint.safetensors":
             tensors, meta = load_tensors(d / "checkpoint", "checkpoint")
             meta["counters"].pop("train_seconds")
             out[p.name] = ({k: v.tolist() for k, v in tensors.items()}, meta)
