@@ -232,9 +232,10 @@ def _train_text(args: argparse.Namespace) -> int:
         sets["seed"] = args.seed
     cfg = TextConfig.for_estimator(args.algo, task=args.env_id.split(":", 1)[1], **sets)
     out = Path(args.out or f"runs/{args.algo}-{cfg.task}-s{cfg.seed}")
-    result = train_text(cfg, out, progress=not args.quiet)
+    result = train_text(cfg, out, progress=not args.quiet, force=args.force)
     print(f"{args.algo} on {args.env_id}: held-out exact match {result['accuracy_before']:.1%} -> "
-          f"{result['accuracy']:.1%} in {result['updates']} updates ({result['seconds']:.1f} s); run directory {out}")
+          f"{result['accuracy']:.1%} in {result['updates']} update{'' if result['updates'] == 1 else 's'} "
+          f"({result['seconds']:.1f} s); run directory {out}")
     return 0
 
 

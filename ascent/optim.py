@@ -31,7 +31,8 @@ from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimize
 
 from ascent.kernels import library
 
-__all__ = ["FlatAdam", "FlatRMSprop", "clip_and_step", "clip_grads", "flat_optimizer_supported", "storage_key"]
+__all__ = ["FlatAdam", "FlatRMSprop", "adam", "rmsprop", "clip_and_step", "clip_grads", "flat_optimizer_supported",
+           "storage_key"]
 
 _data_ptr = torch.Tensor.data_ptr
 _grad_of = operator.attrgetter("grad")
@@ -281,3 +282,21 @@ def clip_grads(opt: torch.optim.Optimizer, max_norm: float) -> torch.Tensor:
     if not grads:
         return torch.zeros(())
     return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+
+
+def adam(params: Iterable[nn.Parameter], lr: float, eps: float = 1e-8) -> torch.optim.Optimizer:
+    """Adam over one flat buffer (``ascent.optim``: one fused kernel for every parameter, and no
+    import of torch._dynamo, which torch.optim.Adam's first call pays) where the parameters allow
+    it, else torch's Adam."""
+    params = list(params)
+    if flat_optimizer_supported(params):
+        return FlatAdam(params, lr=lr, eps=eps)
+    return torch.optim.Adam(params, lr=lr, eps=eps)
+
+
+def rmsprop(params: Iterable[nn.Parameter], lr: float, alpha: float = 0.99, eps: float = 1e-8) -> torch.optim.Optimizer:
+    """RMSprop (no momentum, not centred) over one flat buffer where the parameters allow it."""
+    params = list(params)
+    if flat_optimizer_supported(params):
+        return FlatRMSprop(params, lr=lr, alpha=alpha, eps=eps)
+    return torch.optim.RMSprop(params, lr=lr, alpha=alpha, eps=eps, foreach=True)

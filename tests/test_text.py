@@ -366,6 +366,12 @@ def test_the_cli_resumes_evaluates_and_plots_a_text_run(tmp_path) -> None:
     assert "held-out exact match" in evaluated.stdout and "before," in evaluated.stdout
     plotted = cli("plot", out, "-o", str(tmp_path / "p.png"))
     assert plotted.returncode == 0 and (tmp_path / "p.png").exists(), plotted.stderr
+    again = ("train", "grpo", "text:reverse", "--steps", "1", "--set", "warmup_steps=10", "--set", "eval_prompts=10",
+             "--set", "prompts=4", "--set", "group=4", "--out", out, "--quiet")
+    kept = cli(*again)
+    assert kept.returncode == 2 and "not empty" in kept.stderr and "--force" in kept.stderr, kept.stderr
+    replaced = cli(*again, "--force")
+    assert replaced.returncode == 0 and "in 1 update " in replaced.stdout, replaced.stderr
 
 
 def test_a_text_run_stops_once_its_held_out_accuracy_reaches_the_target(tmp_path) -> None:

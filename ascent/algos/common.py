@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
-from torch import nn
 
 from ascent.accel import gae
-from ascent.optim import FlatAdam, FlatRMSprop, clip_and_step, clip_grads, flat_optimizer_supported
+from ascent.optim import adam, clip_and_step, clip_grads, rmsprop
 from ascent.rollout import Rollout
 
 __all__ = ["Batch", "make_batch", "gae_batch", "normalize", "explained_variance", "clip_grads", "clip_and_step",
@@ -87,23 +86,6 @@ def explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
     # both variances in one op and one read: A2C logs this every few env steps
     var_target, var_error = torch.stack([target, target - pred]).var(1, unbiased=False).tolist()
     return float("nan") if var_target == 0 else 1 - var_error / var_target
-
-
-def adam(params: Iterable[nn.Parameter], lr: float, eps: float = 1e-8) -> torch.optim.Optimizer:
-    """Adam over one flat buffer (``ascent.optim``) where the parameters allow it, else torch's
-    fused Adam: either way one kernel updates every parameter."""
-    params = list(params)
-    if flat_optimizer_supported(params):
-        return FlatAdam(params, lr=lr, eps=eps)
-    return torch.optim.Adam(params, lr=lr, eps=eps)
-
-
-def rmsprop(params: Iterable[nn.Parameter], lr: float, alpha: float = 0.99, eps: float = 1e-8) -> torch.optim.Optimizer:
-    """RMSprop (no momentum, not centred) over one flat buffer where the parameters allow it."""
-    params = list(params)
-    if flat_optimizer_supported(params):
-        return FlatRMSprop(params, lr=lr, alpha=alpha, eps=eps)
-    return torch.optim.RMSprop(params, lr=lr, alpha=alpha, eps=eps, foreach=True)
 
 
 def minibatches(batch: Batch, size: int) -> Iterator[Batch]:

@@ -28,6 +28,7 @@ from typing import Any
 import torch
 
 from ascent.algos import sequence
+from ascent.optim import adam
 from ascent.text.model import CharTokenizer, TinyCausalLM, Tokenizer, sample_texts, token_log_probs
 from ascent.text.tasks import Task
 from ascent.text.train import TextConfig, _values, advantages
@@ -58,7 +59,7 @@ def _gradient(model: torch.nn.Module, s: Any, adv: torch.Tensor, norm: str, eos:
 def _fit_value_head(model: Any, tok: Tokenizer, task: Task, prompts: int, group: int, steps: int,
                     rng: random.Random, gen: torch.Generator) -> None:
     """V(x) regressed on the rewards of fresh samples, the transformer frozen (only the head moves)."""
-    opt = torch.optim.Adam(model.value_head.parameters(), lr=1e-2)
+    opt = adam(model.value_head.parameters(), lr=1e-2)
     for _ in range(steps):
         s, rewards, _ = _batch(model, tok, task, prompts, group, rng, gen)
         with torch.no_grad():

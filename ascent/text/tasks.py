@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ascent.optim import adam
 from ascent.text.model import Tokenizer, sample_texts
 
 __all__ = ["Task", "addition", "reverse", "custom", "partial_credit", "TASKS", "supervised_warmup", "accuracy"]
@@ -130,7 +131,7 @@ def supervised_warmup(model: nn.Module, tok: Tokenizer, task: Task, steps: int, 
     seed, 83% for another); stopping at an accuracy starts every seed's RL from the same place."""
     rng = random.Random(seed)
     probe = [p for p, _ in task.batch(200, random.Random(30_000 + seed))] if until > 0 else []
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    opt = adam(model.parameters(), lr=lr)
     for step in range(steps):
         if probe and step % check_every == 0 and step > 0 and accuracy(model, tok, task, probe) >= until:
             return step

@@ -38,6 +38,7 @@ from ascent.checkpoint import (
 from ascent.errors import AscentError
 from ascent.files import atomic_write
 from ascent.logging import truncate_csv
+from ascent.optim import adam
 from ascent.returns import group_normalized_advantages, leave_one_out_advantages
 from ascent.text.model import CharTokenizer, TinyCausalLM, Tokenizer, sample_texts, token_log_probs
 from ascent.text.tasks import TASKS, Task, accuracy, supervised_warmup
@@ -156,14 +157,15 @@ def _values(model: Any, tokens: torch.Tensor, prompt_len: int) -> torch.Tensor:
 
 
 def train_text(cfg: TextConfig, out: str | Path, *, task: Task | None = None, init: nn.Module | None = None,
-               progress: bool = False) -> dict[str, Any]:
+               progress: bool = False, force: bool = False) -> dict[str, Any]:
     """Train by ``cfg``; ``task`` replaces the named one (a user reward), ``init`` starts from that
-    model instead of a fresh warm-up (the same warm-up checkpoint for every estimator compared).
+    model instead of a fresh warm-up (the same warm-up checkpoint for every estimator compared);
+    ``force`` replaces a run directory that holds an earlier run (ascent's files only).
     Returns {"run_dir", "accuracy_before", "accuracy", "seconds", "updates", "samples"}."""
     from ascent.rundir import prepare, remove_failed_start
 
     out = Path(out)
-    lock, created = prepare(out, force=False)
+    lock, created = prepare(out, force=force)
     started: list[bool] = []
     try:
         task = task or TASKS[cfg.task]()
@@ -317,7 +319,7 @@ class _TextRun:
             model, tok = _new_model(cfg, task.alphabet)
             supervised_warmup(model, tok, task, cfg.warmup_steps, seed=cfg.seed, until=cfg.warmup_until)
         reference = copy.deepcopy(model).requires_grad_(False)  # pi_ref: the policy RL starts from
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        opt = adam(model.parameters(), lr=cfg.lr)
         run = cls(cfg, task, tok, model, reference, opt, random.Random(cfg.seed),
                   torch.Generator().manual_seed(cfg.seed), {}, 0.0, 0.0)
         run.before = run.accuracy = accuracy(model, tok, task, run.held_out())
@@ -328,7 +330,7 @@ class _TextRun:
                 run_dir: Path) -> _TextRun:
         model, tok = _new_model(cfg, task.alphabet)
         reference = copy.deepcopy(model).requires_grad_(False)  # its weights come from the checkpoint below
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        opt = adam(model.parameters(), lr=cfg.lr)
         gen = torch.Generator()
         rng = random.Random()
         try:
