@@ -18,12 +18,15 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import re
+import shutil
 import signal
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from ascent import rundir
 from ascent.config import make_config
 from ascent.envs.gym_adapter import cpu_cores
 from ascent.errors import AscentError
@@ -78,6 +81,31 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
     return {"steps": run.steps, "avg100": run.avg100, "stop": run.stop_reason, "seconds": run.train_seconds}
 
 
+def _clear(run_dir: Path) -> None:
+    """Empty ``run_dir`` for a new multi-seed run (``force``). Refused where it holds anything ascent
+    did not write, or a run that is still training (its lock is held)."""
+    def seed_dir(name: str) -> bool:
+        return re.fullmatch(r"seed_\d+/", name) is not None
+
+    seeds = [run_dir / name[:-1] for name in rundir.foreign_files(run_dir) if seed_dir(name)]
+    foreign = [name for name in rundir.foreign_files(run_dir) if name != "seeds.json" and not seed_dir(name)]
+    foreign += [f"{d.name}/{name}" for d in seeds for name in rundir.foreign_files(d)]
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+        raise AscentError(f"--force refuses to clear {run_dir}: it holds files ascent did not write ({shown}); "
+                          "move them or choose another --out")
+    locks: list[rundir.RunLock] = []
+    try:
+        for d in [run_dir, *seeds]:
+            if (d / rundir.LOCK).exists():
+                locks.append(rundir.RunLock(d))  # "in use by another ascent process" while it trains
+        for p in run_dir.iterdir():
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    finally:
+        for lock in locks:
+            lock.release()
+
+
 def train_seeds(
     algo: str,
     env_id: str | None,
@@ -93,8 +121,10 @@ def train_seeds(
     resume: bool = False,
     episodes: int | None = None,
     target: float | str | None = "auto",
+    force: bool = False,
 ) -> MultiSeedResult:
-    """Train (or with ``resume``, continue) one run per seed under ``out``; returns their summary."""
+    """Train (or with ``resume``, continue) one run per seed under ``out``; returns their summary.
+    ``force`` replaces what an earlier run left in ``out`` (ascent's files only)."""
     seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
     if len(seed_list) < 1 or len(set(seed_list)) != len(seed_list):
         raise AscentError(f"seeds must be distinct and at least one, got {seed_list}")
@@ -121,8 +151,10 @@ def train_seeds(
                               "own process each; set env_workers=1 and vector_mode='sync', or workers=1 to "
                               "train the seeds one after another")
         if run_dir.exists() and any(run_dir.iterdir()):
-            raise AscentError(f"run directory {run_dir} is not empty; pass --resume {run_dir} to continue it, "
-                              "or choose another --out")
+            if not force:
+                raise AscentError(f"run directory {run_dir} is not empty; pass --resume {run_dir} to continue it, "
+                                  "--force to replace it, or choose another --out")
+            _clear(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "seeds.json").write_text(json.dumps({"algo": algo, "env_id": env_id, "seeds": seed_list}))
         jobs = [{"algo": algo, "env_id": env_id, "seed": s, "steps": steps, "episodes": episodes, "target": target,

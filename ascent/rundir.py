@@ -12,7 +12,8 @@ from typing import Any
 
 from ascent.errors import AscentError
 
-__all__ = ["RUN_FILES", "RUN_DIRS", "prepare", "RunLock", "is_run_file", "remove_failed_start", "remove_temporary_files"]
+__all__ = ["RUN_FILES", "RUN_DIRS", "prepare", "RunLock", "is_run_file", "remove_failed_start", "remove_temporary_files",
+           "foreign_files"]
 
 RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "evaluations.csv", "model.safetensors", "model.json",
              "checkpoint.safetensors", "checkpoint.json", "run.json", "curves.png", "diagnostics.csv",
@@ -26,7 +27,7 @@ def is_run_file(name: str) -> bool:
     return name in RUN_FILES or (name.startswith(".") and name.endswith(".tmp") and name[1:-4] in RUN_FILES)
 
 
-def _foreign(run_dir: Path) -> list[str]:
+def foreign_files(run_dir: Path) -> list[str]:
     """What in ``run_dir`` ascent did not write."""
     return sorted(p.name + ("/" if p.is_dir() else "") for p in run_dir.iterdir()
                   if not (is_run_file(p.name) or (p.name in RUN_DIRS and p.is_dir())))
@@ -56,7 +57,7 @@ def prepare(run_dir: Path, force: bool) -> tuple[RunLock, bool]:
             if not force:
                 raise AscentError(f"run directory {run_dir} is not empty; pass --resume {run_dir} to continue it, "
                                   "--force to replace it, or choose another --out")
-            foreign = _foreign(run_dir)
+            foreign = foreign_files(run_dir)
             if foreign:
                 shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
                 raise AscentError(f"--force refuses to clear {run_dir}: it holds files ascent did not write "

@@ -187,7 +187,7 @@ def train(
             return train_seeds(algo, None, seeds, steps=steps, episodes=episodes, out=resume, progress=progress,
                                resume=True)
         return train_seeds(algo, env_id, seeds, steps=steps, episodes=episodes, target=target, out=out,
-                           overrides=overrides, preset=preset, device=device, progress=progress)
+                           overrides=overrides, preset=preset, device=device, progress=progress, force=force)
     if resume is not None:
         others = {"seed": seed, "target": None if target == "auto" else target, "overrides": overrides or None,
                   "env_kwargs": env_kwargs, "config": config, "device": device,

@@ -63,6 +63,31 @@ def test_a_multi_seed_run_resumes_like_single_runs(tmp_path):
         assert _rows(a) == _rows(b) and _same_weights(a, b)
 
 
+def test_force_replaces_an_earlier_multi_seed_run_and_nothing_else(tmp_path):
+    out = tmp_path / "m"
+    train_seeds("ppo", "CartPole-v1", [0, 1], steps=256, out=out, progress=False, preset=None, overrides=FAST)
+    with pytest.raises(ascent.AscentError, match="not empty.*--force"):
+        train_seeds("ppo", "CartPole-v1", [2], steps=256, out=out, progress=False, preset=None, overrides=FAST)
+    (out / "seed_1" / "notes.txt").write_text("mine")
+    with pytest.raises(ascent.AscentError, match="seed_1/notes.txt"):
+        ascent.train("ppo", "CartPole-v1", seeds=[2], steps=256, out=out, progress=False, preset=None,
+                     overrides=FAST, force=True)
+    assert (out / "seed_0" / "model.safetensors").exists()  # refused: nothing removed
+    (out / "seed_1" / "notes.txt").unlink()
+    from ascent.rundir import RunLock
+
+    training = RunLock(out / "seed_1")  # as a process still training that seed holds it
+    with pytest.raises(ascent.AscentError, match="in use"):
+        train_seeds("ppo", "CartPole-v1", [2], steps=256, out=out, progress=False, preset=None, overrides=FAST,
+                    force=True)
+    training.release()
+    assert (out / "seed_0" / "model.safetensors").exists()
+    result = ascent.train("ppo", "CartPole-v1", seeds=[2], steps=256, out=out, progress=False, preset=None,
+                          overrides=FAST, force=True)
+    assert sorted(p.name for p in out.iterdir()) == ["curves.png", "seed_2", "seeds.json"]
+    assert result.seed_dirs == [out / "seed_2"]
+
+
 def test_bad_seed_lists_and_configs_are_one_line(tmp_path):
     with pytest.raises(ascent.AscentError, match="distinct"):
         train_seeds("ppo", "CartPole-v1", [1, 1], out=tmp_path / "a")
