@@ -171,24 +171,6 @@ def _train(args: argparse.Namespace) -> int:
     preset: Any = None if args.preset == "none" else args.preset
     if preset not in (None, "auto") and not Path(preset).is_file():
         raise AscentError(f"preset file {preset} not found; give a TOML path, 'auto' or 'none'")
-    if args.seeds is not None:
-        from ascent.multiseed import train_seeds
-
-        if args.seeds < 1:
-            raise AscentError(f"--seeds {args.seeds} must be at least 1")
-        if args.resume is not None:
-            multi = train_seeds(args.algo or "", None, args.seeds, steps=args.steps, episodes=args.episodes,
-                                out=args.resume, progress=not args.quiet, resume=True)
-        else:
-            if args.out is None:
-                raise AscentError("--seeds needs --out DIR (one run directory per seed is written there)")
-            multi = train_seeds(args.algo, args.env_id, args.seeds, steps=args.steps, episodes=args.episodes,
-                                target="auto" if args.target is None else args.target, out=args.out,
-                                overrides=_parse_sets(args.set), preset=preset, device=args.device,
-                                progress=not args.quiet)
-        print(multi)
-        print(f"curves of every seed: {multi.run_dir / 'curves.png'} (one seed's: ascent plot {multi.seed_dirs[0]})")
-        return 0
     sets = _parse_sets(args.set)
     env_kwargs = {k: _toml_or_str(v) for k, v in _parse_sets(args.env_kwargs).items()} or None
     for key, value in (("backend", args.backend), ("workers", args.workers), ("ray_address", args.ray_address),
@@ -196,6 +178,22 @@ def _train(args: argparse.Namespace) -> int:
                        ("wandb", "true" if args.wandb else None)):
         if value is not None:
             sets[key] = str(value) if key != "ray_address" else value
+    if args.seeds is not None:
+        if args.seeds < 1:
+            raise AscentError(f"--seeds {args.seeds} must be at least 1")
+        if args.resume is None and args.out is None:
+            raise AscentError("--seeds needs --out DIR (one run directory per seed is written there)")
+        if args.resume is not None:
+            multi = ascent.train(args.algo or "", seeds=args.seeds, steps=args.steps, episodes=args.episodes,
+                                 resume=args.resume, progress=not args.quiet)
+        else:
+            multi = ascent.train(args.algo, args.env_id, seeds=args.seeds, seed=args.seed, steps=args.steps,
+                                 episodes=args.episodes, target="auto" if args.target is None else args.target,
+                                 out=args.out, overrides=sets, env_kwargs=env_kwargs, config=args.config,
+                                 preset=preset, device=args.device, force=args.force, progress=not args.quiet)
+        print(multi)
+        print(f"curves of every seed: {multi.run_dir / 'curves.png'} (one seed's: ascent plot {multi.seed_dirs[0]})")
+        return 0
     settings: dict[str, Any] = {"seed": args.seed, "steps": args.steps, "episodes": args.episodes,
                                 "target": "auto" if args.target is None else args.target, "config": args.config,
                                 "preset": preset, "device": args.device}
@@ -221,10 +219,17 @@ def _train_text(args: argparse.Namespace) -> int:
         raise AscentError(f"text tasks train with one of {', '.join(ESTIMATORS)}, not {args.algo!r}")
     if args.resume:
         raise AscentError(f"resume a text run with: ascent train --resume {args.resume} [--steps N]")
-    unsupported = [flag for flag, value in (("--seeds", args.seeds),
-                                            ("--episodes", args.episodes), ("--backend", args.backend)) if value]
+    # every flag a text run cannot honour is refused, not dropped
+    unsupported = [flag for flag, value in (
+        ("--seeds", args.seeds), ("--episodes", args.episodes), ("--backend", args.backend),
+        ("--workers", args.workers), ("--ray-address", args.ray_address), ("--env-kwargs", args.env_kwargs),
+        ("--config", args.config), ("--preset", args.preset != "auto"), ("--device", args.device not in (None, "cpu")),
+        ("--target", args.target), ("--tensorboard", args.tensorboard), ("--wandb", args.wandb),
+        ("--diagnose-every", args.diagnose_every)) if value]
     if unsupported:
-        raise AscentError(f"{', '.join(unsupported)}: not for text tasks yet; train without it")
+        raise AscentError(f"{', '.join(unsupported)}: not for text tasks yet; train without it (text settings are "
+                          "--set fields of ascent.text.TextConfig; --set stop_at_accuracy=X stops at a held-out "
+                          "accuracy)")
     sets = {k: _toml_or_str(v) for k, v in _parse_sets(args.set).items()}
     if args.steps is not None:
         sets["updates"] = args.steps

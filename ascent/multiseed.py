@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from ascent import rundir
-from ascent.config import make_config
+from ascent.config import fresh_config
 from ascent.envs.gym_adapter import cpu_cores
 from ascent.errors import AscentError
 from ascent.plots import CurvesDrawer
@@ -88,7 +88,8 @@ def _clear(run_dir: Path) -> None:
         return re.fullmatch(r"seed_\d+/", name) is not None
 
     seeds = [run_dir / name[:-1] for name in rundir.foreign_files(run_dir) if seed_dir(name)]
-    foreign = [name for name in rundir.foreign_files(run_dir) if name != "seeds.json" and not seed_dir(name)]
+    own = ("seeds.json", "report.md", "report.csv", "report.png")  # beside the seeds (ascent report OUT writes the last three)
+    foreign = [name for name in rundir.foreign_files(run_dir) if name not in own and not seed_dir(name)]
     foreign += [f"{d.name}/{name}" for d in seeds for name in rundir.foreign_files(d)]
     if foreign:
         shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
@@ -122,9 +123,11 @@ def train_seeds(
     episodes: int | None = None,
     target: float | str | None = "auto",
     force: bool = False,
+    config: str | Path | None = None,
 ) -> MultiSeedResult:
     """Train (or with ``resume``, continue) one run per seed under ``out``; returns their summary.
-    ``force`` replaces what an earlier run left in ``out`` (ascent's files only)."""
+    ``config`` is a TOML file of config fields, as ``ascent.train``'s; ``force`` replaces what an
+    earlier run left in ``out`` (ascent's files only)."""
     seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
     if len(seed_list) < 1 or len(set(seed_list)) != len(seed_list):
         raise AscentError(f"seeds must be distinct and at least one, got {seed_list}")
@@ -141,9 +144,13 @@ def train_seeds(
     else:
         if env_id is None:
             raise AscentError("seeds=K needs an env id")
-        values = {**(overrides or {}), **({"device": device} if device else {})}
-        cfg = make_config(algo, env_id, values, preset=preset)  # one line for a bad config, before any run starts
+        # one line for a bad config, before any run starts
+        cfg = fresh_config(algo, env_id, config=config, overrides=overrides, steps=steps, episodes=episodes,
+                           target=target, device=device, preset=preset)
         at_once = _at_once(workers, len(seed_list))
+        if at_once > 1 and cfg.backend == "ray":
+            raise AscentError(f"backend='ray': seeds training at once ({at_once} processes) would each start a Ray "
+                              "learner; set workers=1 to train the seeds one after another")
         from ascent.envs.gym_adapter import env_processes_asked
 
         if at_once > 1 and (asked := env_processes_asked(cfg.env_workers, cfg.vector_mode)):
@@ -158,7 +165,8 @@ def train_seeds(
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "seeds.json").write_text(json.dumps({"algo": algo, "env_id": env_id, "seeds": seed_list}))
         jobs = [{"algo": algo, "env_id": env_id, "seed": s, "steps": steps, "episodes": episodes, "target": target,
-                 "out": run_dir / f"seed_{s}", "overrides": overrides, "preset": preset, "device": device,
+                 "out": run_dir / f"seed_{s}", "overrides": overrides, "config": config, "preset": preset,
+                 "device": device,
                  "progress": False, "curves": False} for s in seed_list]
     width = _at_once(workers, len(jobs))
     start = time.perf_counter()

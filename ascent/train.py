@@ -169,26 +169,14 @@ def train(
     ``env_kwargs`` go to ``gym.make`` and are recorded in config.toml.
     ``target`` is the 100-episode average to stop at: "auto" (the env's registered threshold, if it
     has one), None (train to the budget) or a number.
-    ``seeds=K`` (or a list of seeds) trains one ordinary run per seed under ``out/seed_k``, in
-    parallel worker processes (``ascent.multiseed.train_seeds``), and returns a ``MultiSeedResult``;
-    with ``resume=OUT`` it continues every seed.
+    ``seeds=K`` (seeds 0 to K-1, or ``seed`` to ``seed``+K-1; or a list of seeds) trains one ordinary
+    run per seed under ``out/seed_k``, in parallel worker processes (``ascent.multiseed.train_seeds``),
+    and returns a ``MultiSeedResult``; with ``resume=OUT`` it continues every seed.
     """
     env_id, factory, note = _env_source(env_id if env is None else env, env_kwargs)
     if env_kwargs:
         overrides = {**(overrides or {}), "env_kwargs": dict(env_kwargs)}
-    if seeds is not None:
-        from ascent.multiseed import train_seeds
-
-        if factory is not None:
-            raise AscentError("seeds=K takes an env id; register a factory's env with gymnasium.register first")
-        if out is None:
-            raise AscentError("seeds=K needs out=DIR (one run directory per seed is written there)")
-        if resume is not None:
-            return train_seeds(algo, None, seeds, steps=steps, episodes=episodes, out=resume, progress=progress,
-                               resume=True)
-        return train_seeds(algo, env_id, seeds, steps=steps, episodes=episodes, target=target, out=out,
-                           overrides=overrides, preset=preset, device=device, progress=progress, force=force)
-    if resume is not None:
+    if resume is not None:  # a single run's or every seed's
         others = {"seed": seed, "target": None if target == "auto" else target, "overrides": overrides or None,
                   "env_kwargs": env_kwargs, "config": config, "device": device,
                   "force": force or None, "preset": None if preset == "auto" else preset}
@@ -196,6 +184,29 @@ def train(
         if given:
             raise AscentError(f"--resume continues a run as it was configured; it takes --steps or --episodes "
                               f"(a new budget), not {', '.join(given)}; start a new run for other settings")
+    if seeds is not None:
+        from ascent.multiseed import train_seeds
+
+        if factory is not None:
+            raise AscentError("seeds=K takes an env id; register a factory's env with gymnasium.register first")
+        apart = [name for name, value in (("on_update", on_update), ("stop_at_steps", stop_at_steps)) if value is not None]
+        if apart:
+            raise AscentError(f"{', '.join(apart)}: not with seeds=K, whose seeds train in processes of their own; "
+                              "train one seed at a time with ascent.train(seed=k)")
+        if resume is not None:
+            return train_seeds(algo, None, seeds, steps=steps, episodes=episodes, out=resume, progress=progress,
+                               resume=True)
+        if out is None:
+            raise AscentError("seeds=K needs out=DIR (one run directory per seed is written there)")
+        if seed is not None:
+            if not isinstance(seeds, int):
+                raise AscentError(f"seed={seed} with a list of seeds: give the list alone, or seeds=K with seed=S "
+                                  "(seeds S to S+K-1)")
+            seeds = list(range(seed, seed + seeds))
+        return train_seeds(algo, env_id, seeds, steps=steps, episodes=episodes, target=target, out=out,
+                           overrides=overrides, config=config, preset=preset, device=device, progress=progress,
+                           force=force)
+    if resume is not None:
         cfg, run_dir, finished = _resumed_config(Path(resume), algo, steps, episodes)
         if factory is None and (run_dir / "config.toml").read_text().startswith(FACTORY_NOTE):
             raise AscentError(f"{run_dir}'s env was made by a Python factory; resume it from Python with "

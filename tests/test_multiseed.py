@@ -88,6 +88,20 @@ def test_force_replaces_an_earlier_multi_seed_run_and_nothing_else(tmp_path):
     assert result.seed_dirs == [out / "seed_2"]
 
 
+def test_what_many_seeds_cannot_do_is_refused_not_dropped(tmp_path):
+    with pytest.raises(ascent.AscentError, match="on_update: not with seeds=K"):
+        ascent.train("ppo", "CartPole-v1", seeds=2, out=tmp_path / "a", on_update=lambda e: None)
+    with pytest.raises(ascent.AscentError, match="seed=3 with a list"):
+        ascent.train("ppo", "CartPole-v1", seeds=[0, 1], seed=3, out=tmp_path / "a")
+    with pytest.raises(ascent.AscentError, match="backend='ray'"):
+        train_seeds("ppo", "CartPole-v1", 2, out=tmp_path / "a", overrides={"backend": "ray"}, workers=2)
+    assert not (tmp_path / "a").exists()
+    config = tmp_path / "c.toml"
+    config.write_text("algo = 'ppo'\nnum_envs = 2\nnum_steps = 64\nminibatch_size = 64\n")
+    result = ascent.train("ppo", "CartPole-v1", seeds=1, steps=128, out=tmp_path / "c", config=config, progress=False)
+    assert "num_steps = 64" in (result.seed_dirs[0] / "config.toml").read_text()
+
+
 def test_bad_seed_lists_and_configs_are_one_line(tmp_path):
     with pytest.raises(ascent.AscentError, match="distinct"):
         train_seeds("ppo", "CartPole-v1", [1, 1], out=tmp_path / "a")
@@ -112,6 +126,16 @@ def test_cli_seeds_then_report(tmp_path, cli_env):
     assert p.returncode == 0, p.stderr
     assert "IQM final return" in p.stdout and "| multi | CartPole-v1 | 3 |" in p.stdout
     assert (out / "report.png").exists() and (out / "report.csv").exists()
+    # the flags a single run takes reach every seed: --seed starts the seeds' range, and --force
+    # replaces the run above, its report included
+    p = subprocess.run([ascent_bin(), "train", "a2c", "CartPole-v1", "--seeds", "2", "--seed", "7", "--steps", "64",
+                        "--env-kwargs", "sutton_barto_reward=true", "--set", "num_envs=2", "--tensorboard",
+                        "--out", str(out), "--force", "--quiet"], capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 0, p.stderr
+    assert sorted(d.name for d in out.iterdir()) == ["curves.png", "seed_7", "seed_8", "seeds.json"]
+    config = (out / "seed_8" / "config.toml").read_text()
+    assert "sutton_barto_reward = true" in config and "num_envs = 2" in config and "tensorboard = true" in config
+    assert any((out / "seed_8" / "tb").iterdir())
 
 
 def test_seeds_finish_when_this_process_has_a_sigterm_handler_of_its_own(tmp_path):

@@ -372,6 +372,9 @@ def test_the_cli_resumes_evaluates_and_plots_a_text_run(tmp_path) -> None:
     assert kept.returncode == 2 and "not empty" in kept.stderr and "--force" in kept.stderr, kept.stderr
     replaced = cli(*again, "--force")
     assert replaced.returncode == 0 and "in 1 update " in replaced.stdout, replaced.stderr
+    dropped = cli("train", "grpo", "text:reverse", "--device", "cuda", "--target", "0.5", "--out", str(tmp_path / "d"))
+    assert dropped.returncode == 2 and "--device, --target: not for text tasks" in dropped.stderr, dropped.stderr
+    assert "Traceback" not in dropped.stderr and not (tmp_path / "d").exists()
 
 
 def test_a_text_run_stops_once_its_held_out_accuracy_reaches_the_target(tmp_path) -> None:
