@@ -82,8 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--workers", type=int, help="Ray rollout workers (with --backend ray)")
     t.add_argument("--ray-address", help="join this Ray cluster ('auto' or host:port); default: start one here")
     t.add_argument("--seeds", type=int, metavar="K",
-                   help="train K seeds, one ordinary run each in OUT/seed_k, in parallel processes (with --resume OUT: "
-                   "continue them all)")
+                   help="train K seeds (0 to K-1, or from --seed S), one ordinary run each in OUT/seed_k, in parallel "
+                   "processes (with --resume OUT: continue them all)")
 
     e = sub.add_parser("eval", help="evaluate a trained run")
     e.add_argument("run_dir")
