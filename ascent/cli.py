@@ -290,6 +290,9 @@ def _eval(args: argparse.Namespace) -> int:
 def _eval_text(args: argparse.Namespace) -> int:
     from ascent.text.evaluate import evaluate_text
 
+    if args.video or args.frames:
+        raise AscentError(f"{'--video' if args.video else '--frames'}: a text run renders no frames; its eval prints "
+                          "sample completions (ascent eval RUN_DIR)")
     report = evaluate_text(args.run_dir, prompts=200 if args.episodes is None else args.episodes,
                            greedy=not args.stochastic, seed=args.seed)
     if args.json:

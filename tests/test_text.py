@@ -364,6 +364,8 @@ def test_the_cli_resumes_evaluates_and_plots_a_text_run(tmp_path) -> None:
     evaluated = cli("eval", out, "--episodes", "12")
     assert evaluated.returncode == 0, evaluated.stderr
     assert "held-out exact match" in evaluated.stdout and "before," in evaluated.stdout
+    filmed = cli("eval", out, "--video", str(tmp_path / "v"))
+    assert filmed.returncode == 2 and "renders no frames" in filmed.stderr and not (tmp_path / "v").exists()
     plotted = cli("plot", out, "-o", str(tmp_path / "p.png"))
     assert plotted.returncode == 0 and (tmp_path / "p.png").exists(), plotted.stderr
     again = ("train", "grpo", "text:reverse", "--steps", "1", "--set", "warmup_steps=10", "--set", "eval_prompts=10",
