@@ -152,7 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", help="directory for report.md/.csv/.png (default: the first argument)")
 
     c = sub.add_parser("config", help="list an algorithm's config fields and defaults")
-    c.add_argument("algo")
+    c.add_argument("algo", help="reinforce | a2c | ppo | trpo, or a text estimator: grpo | rloo | reinforce_ma | "
+                   "reinforce_value")
+    c.add_argument("--text", action="store_true", help="the text estimator's fields (for reinforce)")
     return p
 
 
@@ -429,13 +431,26 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "diagnose":
             return _diagnose(args)
         if args.command == "config":
-            from ascent.config import describe
+            from ascent.config import CONFIGS, describe
 
-            print(describe(args.algo))
+            if args.algo in CONFIGS and not args.text:
+                print(describe(args.algo))
+                if args.algo == "reinforce":
+                    print("(its text:TASK estimator's fields: ascent config reinforce --text)")
+                return 0
+            from ascent.text.train import ESTIMATORS, describe_text
+
+            if args.algo not in ESTIMATORS:
+                raise AscentError(f"unknown {'text estimator' if args.text else 'algorithm'} {args.algo!r}; choose "
+                                  f"one of {', '.join(ESTIMATORS if args.text else [*CONFIGS, *ESTIMATORS[1:]])}")
+            print(describe_text(args.algo))
             return 0
     except AscentError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of the output left (ascent config ppo | head): not a disk problem
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the exit's flush has nowhere to fail
+        return 141  # as a command ended by SIGPIPE
     except OSError as e:  # a full, read-only or missing disk path met outside ascent's own writes
         where = f" ({e.filename})" if e.filename else ""
         print(f"error: {e.strerror or e}{where}; check the path, its permissions and the free space", file=sys.stderr)

@@ -95,6 +95,7 @@ BAD = [
     (["plot", "/nonexistent/run"], "has no episodes.csv"),
     (["frobnicate"], "invalid choice"),
     (["config", "sac"], "unknown algorithm"),
+    (["config", "ppo", "--text"], "unknown text estimator 'ppo'"),
 ]
 
 
@@ -117,6 +118,24 @@ def test_non_empty_run_dir_is_never_overwritten(trained, cli_env):
     p = run(["train", "reinforce", "CartPole-v1", "--episodes", "5", "--out", str(out)], cli_env)
     assert p.returncode == 2 and "--resume" in p.stderr and "--force" in p.stderr
     assert (out / "episodes.csv").read_bytes() == before
+
+
+def test_config_lists_the_text_estimators_fields_and_a_closed_pipe_is_no_error(cli_env):
+    p = run(["config", "grpo"], cli_env)
+    assert p.returncode == 0 and "grpo text config fields" in p.stdout, p.stderr
+    rows = [line.split() for line in p.stdout.splitlines()[1:]]
+    assert ["clip", "0.2"] == rows[[r[0] for r in rows].index("clip")][:2]  # GRPO's own default, not the field's 0
+    assert all(len(r) > 2 for r in rows), "every field says what it is"
+    p = run(["config", "reinforce"], cli_env)
+    assert "reinforce config fields" in p.stdout and "ascent config reinforce --text" in p.stdout
+    assert "reinforce text config fields" in run(["config", "reinforce", "--text"], cli_env).stdout
+    # a reader that has left before the output comes (as ascent config ppo | head -1 does after its
+    # line): the exit a pipe's writer gets, and no error line (the real script: the test shim relays)
+    from conftest import real_ascent_bin
+
+    shell = subprocess.run(f"{real_ascent_bin()} config ppo | true; echo ${{PIPESTATUS[0]}}", shell=True,
+                           executable="/bin/bash", capture_output=True, text=True, env=cli_env, timeout=120)
+    assert shell.stdout.strip() in ("0", "141") and shell.stderr == "", shell.stderr
 
 
 def test_help_lists_commands(cli_env):

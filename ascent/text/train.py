@@ -57,12 +57,12 @@ class TextConfig:
     task: str = field(default="addition", metadata={"doc": "addition, addition3 (three-digit numbers) or reverse "
                                                          "(exact-match reward), or addition-partial / "
                                                          "reverse-partial (partial credit)"})
-    seed: int = 0
-    updates: int = 200
+    seed: int = field(default=0, metadata={"doc": "seeds the warm-up, the prompts and the samples"})
+    updates: int = field(default=200, metadata={"doc": "the budget: updates (--steps on the command line)"})
     prompts: int = field(default=16, metadata={"doc": "prompts per update"})
     group: int = field(default=8, metadata={"doc": "G, completions sampled per prompt"})
-    temperature: float = 1.0
-    lr: float = 3e-4
+    temperature: float = field(default=1.0, metadata={"doc": "sampling temperature of the completions trained on"})
+    lr: float = field(default=3e-4, metadata={"doc": "Adam step size of the RL updates"})
     anneal_lr: bool = field(default=False, metadata={"doc": "decay lr linearly from lr at the first update to "
                                                             "lr/updates at the last, as the control algorithms' "
                                                             "anneal_lr"})
@@ -79,11 +79,11 @@ class TextConfig:
     warmup_until: float = field(default=0.2, metadata={"doc": "end the warm-up once the greedy exact match on "
                                                               "training prompts reaches this (0: all warmup_steps), "
                                                               "so RL starts where it succeeds sometimes"})
-    eval_every: int = 10
-    eval_prompts: int = 200
-    max_grad_norm: float = 1.0
-    d_model: int = 64
-    layers: int = 2
+    eval_every: int = field(default=10, metadata={"doc": "updates between held-out evaluations"})
+    eval_prompts: int = field(default=200, metadata={"doc": "held-out prompts per evaluation (greedy exact match)"})
+    max_grad_norm: float = field(default=1.0, metadata={"doc": "clip the gradient's global norm to this"})
+    d_model: int = field(default=64, metadata={"doc": "the built-in transformer's width"})
+    layers: int = field(default=2, metadata={"doc": "the built-in transformer's blocks"})
     model_path: str = field(default="", metadata={"doc": "a local Hugging Face causal LM directory (save_pretrained: "
                                                          "model and tokenizer) to train instead of the built-in "
                                                          "transformer (d_model, layers); needs ascent[text]"})
@@ -231,6 +231,14 @@ def load_text_model(run_dir: str | Path) -> tuple[nn.Module, Tokenizer, TextConf
     except RuntimeError as e:
         raise AscentError(f"{run_dir}/model.safetensors does not fit its config ({str(e).splitlines()[0]})") from None
     return model.eval(), tok, cfg, task_name
+
+
+def describe_text(estimator: str) -> str:
+    """Every text config field with the estimator's default and its meaning, for ``ascent config``."""
+    cfg = TextConfig.for_estimator(estimator)
+    rows = [f"  {f.name:<22} {json.dumps(getattr(cfg, f.name)):<14} {f.metadata.get('doc', '')}" for f in fields(cfg)]
+    return (f"{estimator} text config fields (name, default, meaning; ascent train {estimator} text:TASK "
+            "--set KEY=VALUE):\n" + "\n".join(rows))
 
 
 def _to_toml(cfg: TextConfig, task: Task) -> str:
