@@ -185,14 +185,11 @@ def _train(args: argparse.Namespace) -> int:
             raise AscentError(f"--seeds {args.seeds} must be at least 1")
         if args.resume is None and args.out is None:
             raise AscentError("--seeds needs --out DIR (one run directory per seed is written there)")
-        if args.resume is not None:
-            multi = ascent.train(args.algo or "", seeds=args.seeds, steps=args.steps, episodes=args.episodes,
-                                 resume=args.resume, progress=not args.quiet)
-        else:
-            multi = ascent.train(args.algo, args.env_id, seeds=args.seeds, seed=args.seed, steps=args.steps,
-                                 episodes=args.episodes, target="auto" if args.target is None else args.target,
-                                 out=args.out, overrides=sets, env_kwargs=env_kwargs, config=args.config,
-                                 preset=preset, device=args.device, force=args.force, progress=not args.quiet)
+        # a resume is given every flag too, so that it refuses new settings as a single run's does
+        multi = ascent.train(args.algo or "", args.env_id, seeds=args.seeds, seed=args.seed, steps=args.steps,
+                             episodes=args.episodes, target="auto" if args.target is None else args.target,
+                             out=args.out, overrides=sets, env_kwargs=env_kwargs, config=args.config, preset=preset,
+                             device=args.device, force=args.force, resume=args.resume, progress=not args.quiet)
         print(multi)
         print(f"curves of every seed: {multi.run_dir / 'curves.png'} (one seed's: ascent plot {multi.seed_dirs[0]})")
         return 0
