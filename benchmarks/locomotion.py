@@ -156,14 +156,17 @@ def report(args: argparse.Namespace) -> None:
              "| training min per run | published at 1M | ≥ published? | SB3 at the zoo's settings here: det. eval, "
              "min (ascent's wall time / SB3's) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    fig, axes = plt.subplots(2, len(ENVS), figsize=(4.2 * len(ENVS), 7.5), squeeze=False)
+    # a column per env that has runs, in the benchmark's order (a report of one env: one column)
+    shown = [env for env in ENVS if any(e == env for _, e in groups)] + sorted(
+        {e for _, e in groups if e not in ENVS})
+    fig, axes = plt.subplots(2, max(len(shown), 1), figsize=(4.2 * max(len(shown), 1) + 0.8, 7.5), squeeze=False)
     for (algo, env), dirs in sorted(groups.items(), key=lambda kv: (kv[0][0], ENVS.index(kv[0][1])
                                                                       if kv[0][1] in ENVS else 99)):
         seeds = [int(d.name.rsplit("-s", 1)[1]) for d in dirs]
         det = [evals[(algo, env, s)][0] for s in seeds if (algo, env, s) in evals]
         sto = [evals[(algo, env, s)][1] for s in seeds if (algo, env, s) in evals]
         last, walls = [], []
-        col = ENVS.index(env) if env in ENVS else 0
+        col = shown.index(env)
         for i, d in enumerate(dirs):
             eps = _rows(d / "episodes.csv")
             ret = np.asarray(eps.get("return", []))
@@ -189,7 +192,7 @@ def report(args: argparse.Namespace) -> None:
         lines.append(f"| {algo.upper()} | {env} | {len(dirs)} | {_mean_std(det)} | {_mean_std(sto)} | {_mean_std(last)} "
                      f"| {statistics.mean(walls) if walls else float('nan'):.1f} | {PUBLISHED.get((algo, env), '—')} "
                      f"| {verdict} | {versus} |")
-    for col, env in enumerate(ENVS):
+    for col, env in enumerate(shown):
         axes[0][col].set(title=env, xlabel="env steps", ylabel="training return (100-episode average)")
         axes[1][col].set(xlabel="wall minutes", ylabel="training return (100-episode average)")
         for row in (0, 1):
