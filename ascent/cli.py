@@ -122,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--seeds", type=int, default=3)
     sw.add_argument("--steps", type=int, help="env-step budget per trial")
     sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="fixed config fields")
+    sw.add_argument("--env-kwargs", action="append", default=[], metavar="KEY=VALUE",
+                    help="keyword argument for gym.make, in every trial; repeatable")
     sw.add_argument("--backend", choices=["local", "ray"], default="local", help="'ray': trials as parallel Ray tasks")
     sw.add_argument("--ray-address", default="")
     sw.add_argument("--out", required=True, help="sweep directory")
@@ -133,6 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--space", help="TOML search space (default: ascent.tune.SPACES[ALGO])")
     tu.add_argument("--seeds", type=int, default=1, help="seeds per trial")
     tu.add_argument("--steps", type=int, help="env steps per trial and seed (default: the config's budget)")
+    tu.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config field fixed in every trial (and written into best.toml); repeatable")
+    tu.add_argument("--env-kwargs", action="append", default=[], metavar="KEY=VALUE",
+                    help="keyword argument for gym.make, in every trial; repeatable")
     tu.add_argument("--backend", choices=["local", "ray"], default="local",
                     help="'ray': trials in parallel as Ray tasks (no pruning)")
     tu.add_argument("--ray-address", default="")
@@ -156,6 +162,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "reinforce_value")
     c.add_argument("--text", action="store_true", help="the text estimator's fields (for reinforce)")
     return p
+
+
+def _fixed_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """A sweep's or a search's fixed fields: its --set fields, and its --env-kwargs as env_kwargs."""
+    fields: dict[str, Any] = dict(_parse_sets(args.set))
+    env_kwargs = {k: _toml_or_str(v) for k, v in _parse_sets(args.env_kwargs).items()}
+    if env_kwargs:
+        fields["env_kwargs"] = env_kwargs
+    return fields
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -406,14 +421,15 @@ def main(argv: list[str] | None = None) -> int:
             from ascent.sweep import parse_grid, sweep
 
             print(sweep(args.algo, args.env_id, parse_grid(args.grid), args.seeds, args.out, steps=args.steps,
-                        backend=args.backend, ray_address=args.ray_address, overrides=_parse_sets(args.set)))
+                        backend=args.backend, ray_address=args.ray_address, overrides=_fixed_fields(args)))
             print(f"sweep: {Path(args.out) / 'report.md'}, report.png")
             return 0
         if args.command == "tune":
             from ascent.tune import tune
 
             result = tune(args.algo, args.env_id, args.trials, args.out, space=args.space, seeds=args.seeds,
-                          steps=args.steps, backend=args.backend, ray_address=args.ray_address)
+                          steps=args.steps, backend=args.backend, ray_address=args.ray_address,
+                          overrides=_fixed_fields(args))
             print(f"best of {len(result['trials'])} trials: {result['best_score']:.2f} (defaults "
                   f"{result['default_score']:.2f}): {result['best']}")
             print(f"preset: {Path(args.out) / 'best.toml'}; report: {Path(args.out) / 'report.md'}, trials.png")

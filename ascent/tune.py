@@ -153,8 +153,11 @@ def _ray_trial(algo: str, env_id: str, values: dict[str, Any], seeds: int, steps
 
 
 def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | Path | None = None, seeds: int = 1,
-         steps: int | None = None, backend: str = "local", ray_address: str = "", seed: int = 0) -> dict[str, Any]:
-    """Run the search; returns {"best": values, "best_score": s, "default_score": s, "trials": [...]}."""
+         steps: int | None = None, backend: str = "local", ray_address: str = "", seed: int = 0,
+         overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run the search; returns {"best": values, "best_score": s, "default_score": s, "trials": [...]}.
+    ``overrides`` are config fields fixed in every trial (``--set``), the defaults' trial included,
+    and written into best.toml with the best values."""
     optuna = _import_optuna()
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -162,10 +165,13 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
     if trials < 1 or seeds < 1:
         raise AscentError("--trials and --seeds must be at least 1")
     grid = load_space(space, algo)
-    base = make_config(algo, env_id)  # the defaults with the preset: trial 0
+    fixed = dict(overrides or {})
+    base = make_config(algo, env_id, fixed)  # the defaults with the preset and the fixed fields: trial 0
     for key in grid:
         if not hasattr(base, key):
             raise AscentError(f"search space names {key!r}, which is not a {algo} config field")
+        if key in fixed:
+            raise AscentError(f"{key} is both fixed (--set) and searched (the space); drop one")
     steps = steps or base.total_steps
     study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=seed),
                                 pruner=optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=2))
@@ -181,7 +187,7 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
         print(f"trial {number}: {state}, score {score:.2f}", file=sys.stderr)
 
     # trial 0 is the defaults themselves, scored the same way, outside the sampler's space
-    record(0, defaults, _score(algo, env_id, {}, seeds, steps, out / "trials" / "trial_0"), "complete")
+    record(0, defaults, _score(algo, env_id, fixed, seeds, steps, out / "trials" / "trial_0"), "complete")
     trials -= 1
 
     if backend == "ray":
@@ -193,8 +199,8 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
         done = 0
         while done < trials:  # batches of asked trials, no pruning across processes
             batch = [study.ask() for _ in range(min(width, trials - done))]
-            sampled = [_checked(algo, env_id, _suggest(t, grid)) for t in batch]
-            scores = ray.get([task.remote(algo, env_id, v, seeds, steps,
+            sampled = [_checked(algo, env_id, _suggest(t, grid), fixed) for t in batch]
+            scores = ray.get([task.remote(algo, env_id, {**fixed, **v}, seeds, steps,
                                           str(out / "trials" / f"trial_{t.number + 1}")) for t, v in zip(batch, sampled)])
             for t, v, s in zip(batch, sampled, scores):
                 study.tell(t, s)
@@ -203,14 +209,14 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
     else:
         for _ in range(trials):
             trial = study.ask()
-            values = _checked(algo, env_id, _suggest(trial, grid))
+            values = _checked(algo, env_id, _suggest(trial, grid), fixed)
 
             def report(step: int, value: float, trial: Any = trial) -> bool:
                 trial.report(value, step)
                 return not trial.should_prune()
 
             number = trial.number + 1
-            score = _score(algo, env_id, values, seeds, steps, out / "trials" / f"trial_{number}", report)
+            score = _score(algo, env_id, {**fixed, **values}, seeds, steps, out / "trials" / f"trial_{number}", report)
             if score == -math.inf:
                 study.tell(trial, state=optuna.trial.TrialState.PRUNED)
                 record(number, values, score, "pruned")
@@ -223,7 +229,7 @@ def tune(algo: str, env_id: str, trials: int, out: str | Path, *, space: str | P
     best = max(complete, key=lambda r: r["score"])
     best_values = {k: best[k] for k in grid}
     default_score = next(r["score"] for r in rows if r["trial"] == 0)
-    _write(out, algo, env_id, best_values, best["score"], default_score, rows, list(grid), steps, seeds)
+    _write(out, algo, env_id, {**fixed, **best_values}, best["score"], default_score, rows, list(grid), steps, seeds)
     return {"best": best_values, "best_score": best["score"], "default_score": default_score, "trials": rows}
 
 
@@ -233,16 +239,16 @@ def _in_space(value: Any, spec: dict[str, Any]) -> bool:
     return spec["low"] <= value <= spec["high"] and (value > 0 or not spec.get("log"))
 
 
-def _checked(algo: str, env_id: str, values: dict[str, Any]) -> dict[str, Any]:
+def _checked(algo: str, env_id: str, values: dict[str, Any], fixed: dict[str, Any]) -> dict[str, Any]:
     """A sampled config that does not validate (a minibatch that does not divide the batch) is
     mended to the nearest valid one rather than wasted."""
     try:
-        make_config(algo, env_id, values)
+        make_config(algo, env_id, {**fixed, **values})
     except AscentError:
         if "minibatch_size" in values and "num_steps" in values:
             values = {**values, "minibatch_size": math.gcd(int(values["minibatch_size"]),
                                                              int(values["num_steps"]))}
-        make_config(algo, env_id, values)
+        make_config(algo, env_id, {**fixed, **values})
     return values
 
 

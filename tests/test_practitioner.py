@@ -143,6 +143,29 @@ def test_tune_finds_a_config_at_least_as_good_as_the_defaults(tmp_path: Path) ->
     assert run.config.lr == pytest.approx(best["lr"])
 
 
+def test_tune_and_sweep_hold_the_fields_and_env_kwargs_they_are_given_fixed(tmp_path: Path) -> None:
+    pytest.importorskip("optuna")
+    space = tmp_path / "space.toml"
+    space.write_text("[lr]\nlow = 1e-4\nhigh = 3e-2\nlog = true\n")
+    fixed = ["--set", "num_envs=2", "--set", "num_steps=128", "--set", "minibatch_size=64",
+             "--env-kwargs", "sutton_barto_reward=true"]
+    p = _cli("tune", "ppo", "CartPole-v1", "--trials", "2", "--steps", "512", "--space", str(space), *fixed,
+             "--out", str(tmp_path / "t"))
+    assert p.returncode == 0, p.stderr
+    best = tomllib.loads((tmp_path / "t" / "best.toml").read_text())
+    assert best["num_envs"] == 2 and best["env_kwargs"] == {"sutton_barto_reward": True}  # the preset keeps them
+    for trial in ("trial_0", "trial_1"):  # the defaults' trial too
+        config = tomllib.loads((tmp_path / "t" / "trials" / trial / "seed_0" / "config.toml").read_text())
+        assert config["num_steps"] == 128 and config["env_kwargs"] == {"sutton_barto_reward": True}
+    p = _cli("tune", "ppo", "CartPole-v1", "--space", str(space), "--set", "lr=0.01", "--out", str(tmp_path / "u"))
+    assert p.returncode == 2 and "lr is both fixed" in p.stderr and not (tmp_path / "u").exists()
+    p = _cli("sweep", "ppo", "CartPole-v1", "--grid", "lr=1e-3", "--seeds", "1", "--steps", "256", *fixed,
+             "--out", str(tmp_path / "s"))
+    assert p.returncode == 0, p.stderr
+    config = tomllib.loads(next((tmp_path / "s").rglob("config.toml")).read_text())
+    assert config["num_envs"] == 2 and config["env_kwargs"] == {"sutton_barto_reward": True}
+
+
 def test_wandb_logs_offline_into_the_run_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     pytest.importorskip("wandb")
     monkeypatch.setenv("WANDB_MODE", "offline")
