@@ -107,12 +107,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description="ascent diagnose RUN_DIR  |  ascent diagnose ALGO ENV_ID [--steps N --points P]  |  "
                                    "ascent diagnose text:TASK (the sequence estimators at one warmed-up policy)")
     d.add_argument("target", nargs="+", help="RUN_DIR, or ALGO ENV_ID to train briefly and diagnose along the way")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--steps", type=int, default=20_000, help="training budget (ALGO ENV_ID form)")
-    d.add_argument("--points", type=int, default=4, help="diagnoses along the training (ALGO ENV_ID form)")
+    # the defaults are filled in by form (_diagnose), so that a flag the form ignores is refused
+    d.add_argument("--seed", type=int, help="the run's seed (ALGO ENV_ID and text:TASK forms; default 0)")
+    d.add_argument("--steps", type=int, help="training budget (ALGO ENV_ID form; default 20,000)")
+    d.add_argument("--points", type=int, help="diagnoses along the training (ALGO ENV_ID form; default 4)")
     d.add_argument("--batches", type=int, default=20)
-    d.add_argument("--episodes", type=int, default=8, help="episodes per batch")
-    d.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    d.add_argument("--episodes", type=int, help="episodes per batch (RUN_DIR and ALGO ENV_ID forms; default 8)")
+    d.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config field (ALGO ENV_ID form), or warmup_steps / model_path (text:TASK form)")
     d.add_argument("--out", help="directory for diagnostics.csv/.png (default: the run directory)")
 
     sw = sub.add_parser("sweep", help="a grid of configs over K seeds; one run directory per trial, a report")
@@ -354,9 +356,20 @@ def _diagnose(args: argparse.Namespace) -> int:
     import ascent
     from ascent.diagnostics import format_table, run_diagnosis
 
+    text = len(args.target) == 1 and args.target[0].startswith("text:")
+    form = "text:TASK" if text else "RUN_DIR" if len(args.target) == 1 else "ALGO ENV_ID"
+    ignored = {"text:TASK": ("steps", "points", "episodes"), "RUN_DIR": ("seed", "steps", "points", "set"),
+               "ALGO ENV_ID": ()}[form]
+    given = [f"--{name}" for name in ignored if getattr(args, name) not in (None, [])]
+    if given:
+        raise AscentError(f"{', '.join(given)}: not for the {form} form of diagnose, which would ignore it")
+    args.seed = 0 if args.seed is None else args.seed
+    args.steps = 20_000 if args.steps is None else args.steps
+    args.points = 4 if args.points is None else args.points
+    args.episodes = 8 if args.episodes is None else args.episodes
     if args.batches < 2 or args.episodes < 1 or args.points < 1:
         raise AscentError("--batches must be >= 2, --episodes and --points >= 1")
-    if len(args.target) == 1 and args.target[0].startswith("text:"):
+    if text:
         from ascent.text.diagnose import diagnose_task, format_rows
         from ascent.text.tasks import TASKS
 
