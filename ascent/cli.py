@@ -278,6 +278,12 @@ def _eval(args: argparse.Namespace) -> int:
     from ascent.evaluate import evaluate
     from ascent.text.train import is_text_run
 
+    if args.deterministic and args.stochastic:
+        raise AscentError("--deterministic and --stochastic: give one (an eval is stochastic unless --deterministic; "
+                          "a video deterministic unless --stochastic)")
+    if args.json and (args.video or args.frames):
+        raise AscentError(f"--json prints an evaluation's numbers; {'--video' if args.video else '--frames'} records "
+                          "files instead: give one or the other")
     if is_text_run(args.run_dir):
         return _eval_text(args)
     args.episodes = 20 if args.episodes is None else args.episodes

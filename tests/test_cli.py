@@ -96,6 +96,8 @@ BAD = [
     (["frobnicate"], "invalid choice"),
     (["config", "sac"], "unknown algorithm"),
     (["config", "ppo", "--text"], "unknown text estimator 'ppo'"),
+    (["eval", "/nonexistent/run", "--deterministic", "--stochastic"], "give one"),
+    (["eval", "/nonexistent/run", "--json", "--video", "v"], "--json prints"),
     (["diagnose", "/nonexistent/run", "--steps", "100"], "--steps: not for the RUN_DIR form"),
     (["diagnose", "text:addition", "--episodes", "4"], "--episodes: not for the text:TASK form"),
 ]
