@@ -80,6 +80,16 @@ def load(run_dir: str | Path) -> Agent:
     path = Path(run_dir)
     if not path.exists() and not path.with_suffix(".safetensors").exists():
         raise AscentError(f"no run directory or model at {path}; give a run directory (the --out of ascent train)")
+    if path.is_dir() and (path / "seeds.json").exists() and not (path / "model.safetensors").exists():
+        seeds = sorted(p.name for p in path.glob("seed_*") if (p / "model.safetensors").exists())
+        raise AscentError(f"{path} is a multi-seed run; give one seed's run directory"
+                          + (f", e.g. {path / seeds[0]}" if seeds else " (none has finished yet)"))
+    if path.is_dir():
+        from ascent.text.train import is_text_run
+
+        if is_text_run(path):
+            raise AscentError(f"{path} is a text run: ascent eval {path} evaluates it; loading and export are for "
+                              "control policies (its model loads with ascent.text.load_text_model)")
     stem = path / "model" if path.is_dir() else path.with_suffix("")
     tensors, meta = load_tensors(stem, "model")
     bad = _bad_metadata(meta)

@@ -338,15 +338,23 @@ def _plot(args: argparse.Namespace) -> int:
     from ascent.plots import plot_runs
     from ascent.text.train import is_text_run
 
-    text = [is_text_run(r) for r in args.run_dirs]
+    # a multi-seed run's directory stands for its seeds (its own curves.png is drawn from them)
+    dirs: list[str] = []
+    for r in args.run_dirs:
+        seeds = [d for d in Path(r).glob("seed_*") if d.name[5:].isdigit() and (d / "episodes.csv").exists()]
+        if (Path(r) / "seeds.json").exists() and seeds:
+            dirs.extend(str(d) for d in sorted(seeds, key=lambda d: int(d.name[5:])))
+        else:
+            dirs.append(r)
+    text = [is_text_run(r) for r in dirs]
     if any(text) and not all(text):
         raise AscentError("plot text runs and control runs apart: their curves have different axes")
     if all(text):
         from ascent.plots import plot_text_runs
 
-        fig = plot_text_runs(args.run_dirs)
+        fig = plot_text_runs(dirs)
     else:
-        fig = plot_runs(args.run_dirs, x=args.x)
+        fig = plot_runs(dirs, x=args.x)
     first = Path(args.run_dirs[0])
     out = Path(args.output) if args.output else (
         first / "curves.png" if len(args.run_dirs) == 1 else first.parent / f"{first.resolve().name}-compare.png")

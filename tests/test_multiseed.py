@@ -126,6 +126,12 @@ def test_cli_seeds_then_report(tmp_path, cli_env):
     assert p.returncode == 0, p.stderr
     assert "IQM final return" in p.stdout and "| multi | CartPole-v1 | 3 |" in p.stdout
     assert (out / "report.png").exists() and (out / "report.csv").exists()
+    # the run's directory stands for its seeds where one run's directory is expected
+    p = subprocess.run([ascent_bin(), "plot", str(out), "-o", str(tmp_path / "all.png")], capture_output=True,
+                       text=True, env=cli_env)
+    assert p.returncode == 0 and (tmp_path / "all.png").stat().st_size > 10_000, p.stderr
+    p = subprocess.run([ascent_bin(), "eval", str(out)], capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 2 and f"multi-seed run; give one seed's run directory, e.g. {out / 'seed_0'}" in p.stderr
     # the flags a single run takes reach every seed: --seed starts the seeds' range, and --force
     # replaces the run above, its report included
     p = subprocess.run([ascent_bin(), "train", "a2c", "CartPole-v1", "--seeds", "2", "--seed", "7", "--steps", "64",

@@ -364,6 +364,8 @@ def test_the_cli_resumes_evaluates_and_plots_a_text_run(tmp_path) -> None:
     evaluated = cli("eval", out, "--episodes", "12")
     assert evaluated.returncode == 0, evaluated.stderr
     assert "held-out exact match" in evaluated.stdout and "before," in evaluated.stdout
+    exported = cli("export", out, "-o", str(tmp_path / "x.onnx"))
+    assert exported.returncode == 2 and "is a text run" in exported.stderr, exported.stderr
     filmed = cli("eval", out, "--video", str(tmp_path / "v"))
     assert filmed.returncode == 2 and "renders no frames" in filmed.stderr and not (tmp_path / "v").exists()
     plotted = cli("plot", out, "-o", str(tmp_path / "p.png"))
