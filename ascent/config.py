@@ -487,10 +487,11 @@ def make_config(
     overrides: dict[str, Any] | None = None,
     preset: str | Path | None = "auto",
 ) -> Config:
-    """Resolve a config: defaults < preset < overrides. Raises AscentError on any bad key or value."""
+    """Resolve a config: defaults < preset < overrides. Raises AscentError on any bad key or value.
+    ``preset``: "auto" (the shipped preset for ALGO-ENV, if any), None or "none", or a TOML path."""
     cls = config_class(algo)
     values: dict[str, Any] = {}
-    path = preset_path(algo, env_id) if preset == "auto" else preset
+    path = preset_path(algo, env_id) if preset == "auto" else None if preset == "none" else preset
     if path is not None:
         values.update(_read_ortho_init(load_preset(path)))
     values.update(_read_ortho_init(dict(overrides or {})))

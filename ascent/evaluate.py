@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from ascent.envs import make_env
+from ascent.errors import AscentError
 from ascent.policy import ActorCritic
 
 __all__ = ["evaluate", "run_episodes"]
@@ -23,6 +24,8 @@ def run_episodes(
 
     Counting only each env's first episode avoids the bias towards short episodes that taking
     whichever episodes finish first would have."""
+    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
+        raise AscentError(f"episodes={episodes!r}: evaluate at least 1 episode")
     per_round = min(num_envs or 32, episodes)
     env = make_env(env_id, per_round, backend=backend, env_kwargs=env_kwargs, training=False)
     returns: list[float] = []
@@ -72,8 +75,9 @@ def record_video(agent_or_run: Any, video_dir: str, episodes: int = 1, determini
     from gymnasium.wrappers import RecordVideo
 
     from ascent.agent import Agent, load
-    from ascent.errors import AscentError
 
+    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
+        raise AscentError(f"episodes={episodes!r}: record at least 1 episode")
     agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
     try:
         env = _rendering_env(agent)

@@ -77,3 +77,11 @@ def test_force_clears_an_evaluated_run_as_one_of_its_own(tmp_path) -> None:
     ascent.train("ppo", "CartPole-v1", seed=3, steps=1024, target=None, out=tmp_path / "r", progress=False,
                  overrides=values, force=True)
     assert [int(r["step"]) for r in _rows(tmp_path / "r" / "evaluations.csv")] == [1024]
+
+
+def test_preset_none_is_accepted_as_a_word_and_evaluating_no_episodes_is_one_line(tmp_path) -> None:
+    run = ascent.train("ppo", "CartPole-v1", steps=256, preset="none", out=tmp_path / "r", progress=False)
+    assert run.config.num_envs == ascent.make_config("ppo", "CartPole-v1", preset=None).num_envs
+    for episodes in (0, -1):
+        with pytest.raises(ascent.AscentError, match="at least 1 episode"):
+            ascent.evaluate(run.run_dir, episodes=episodes)
