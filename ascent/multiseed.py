@@ -124,10 +124,11 @@ def train_seeds(
     target: float | str | None = "auto",
     force: bool = False,
     config: str | Path | None = None,
+    curves: bool = True,
 ) -> MultiSeedResult:
     """Train (or with ``resume``, continue) one run per seed under ``out``; returns their summary.
     ``config`` is a TOML file of config fields, as ``ascent.train``'s; ``force`` replaces what an
-    earlier run left in ``out`` (ascent's files only)."""
+    earlier run left in ``out`` (ascent's files only); ``curves=False`` skips ``out/curves.png``."""
     seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
     if len(seed_list) < 1 or len(set(seed_list)) != len(seed_list):
         raise AscentError(f"seeds must be distinct and at least one, got {seed_list}")
@@ -178,7 +179,7 @@ def train_seeds(
     drawer: CurvesDrawer | None = None
     try:
         if width == 1:
-            drawer = CurvesDrawer(nice=10)
+            drawer = CurvesDrawer(enabled=curves, nice=10)
             results = [_one(job) for job in jobs]
         else:
             # fork: the workers inherit the imported torch and ascent, so a run costs no second import.
@@ -187,7 +188,7 @@ def train_seeds(
             # steps took 62.7 s with env_workers = 0, 23.4 s with 1); more is refused above
             share = max(1, cpu_cores() // width)
             with multiprocessing.get_context("fork").Pool(width, initializer=_worker_start, initargs=(share,)) as pool:
-                drawer = CurvesDrawer(nice=10)  # after the fork, where it starts the helper: no worker holds its pipe
+                drawer = CurvesDrawer(enabled=curves, nice=10)  # after the fork, where it starts the helper: no worker holds its pipe
                 for job, result in zip(jobs, pool.imap(_one, jobs)):
                     results.append(result)
                     if progress and "error" not in result:

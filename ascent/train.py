@@ -195,7 +195,7 @@ def train(
                               "train one seed at a time with ascent.train(seed=k)")
         if resume is not None:
             return train_seeds(algo, None, seeds, steps=steps, episodes=episodes, out=resume, progress=progress,
-                               resume=True)
+                               resume=True, curves=curves)
         if out is None:
             raise AscentError("seeds=K needs out=DIR (one run directory per seed is written there)")
         if seed is not None:
@@ -205,7 +205,7 @@ def train(
             seeds = list(range(seed, seed + seeds))
         return train_seeds(algo, env_id, seeds, steps=steps, episodes=episodes, target=target, out=out,
                            overrides=overrides, config=config, preset=preset, device=device, progress=progress,
-                           force=force)
+                           force=force, curves=curves)
     if resume is not None:
         cfg, run_dir, finished = _resumed_config(Path(resume), algo, steps, episodes)
         if factory is None and (run_dir / "config.toml").read_text().startswith(FACTORY_NOTE):

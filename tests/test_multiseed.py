@@ -98,8 +98,10 @@ def test_what_many_seeds_cannot_do_is_refused_not_dropped(tmp_path):
     assert not (tmp_path / "a").exists()
     config = tmp_path / "c.toml"
     config.write_text("algo = 'ppo'\nnum_envs = 2\nnum_steps = 64\nminibatch_size = 64\n")
-    result = ascent.train("ppo", "CartPole-v1", seeds=1, steps=128, out=tmp_path / "c", config=config, progress=False)
+    result = ascent.train("ppo", "CartPole-v1", seeds=1, steps=128, out=tmp_path / "c", config=config, progress=False,
+                          curves=False)
     assert "num_steps = 64" in (result.seed_dirs[0] / "config.toml").read_text()
+    assert not (tmp_path / "c" / "curves.png").exists()  # curves=False holds for the seeds' figure too
 
 
 def test_bad_seed_lists_and_configs_are_one_line(tmp_path):
