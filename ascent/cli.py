@@ -482,7 +482,7 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.algo not in ESTIMATORS:
                 raise AscentError(f"unknown {'text estimator' if args.text else 'algorithm'} {args.algo!r}; choose "
-                                  f"one of {', '.join(ESTIMATORS if args.text else [*CONFIGS, *ESTIMATORS[1:]])}")
+                                  f"one of {', '.join(ESTIMATORS if args.text else dict.fromkeys([*CONFIGS, *ESTIMATORS]))}")
             print(describe_text(args.algo))
             return 0
     except AscentError as e:
