@@ -481,8 +481,11 @@ def main(argv: list[str] | None = None) -> int:
             from ascent.text.train import ESTIMATORS, describe_text
 
             if args.algo not in ESTIMATORS:
-                raise AscentError(f"unknown {'text estimator' if args.text else 'algorithm'} {args.algo!r}; choose "
-                                  f"one of {', '.join(ESTIMATORS if args.text else dict.fromkeys([*CONFIGS, *ESTIMATORS]))}")
+                from ascent.errors import suggest
+
+                names = list(ESTIMATORS if args.text else dict.fromkeys([*CONFIGS, *ESTIMATORS]))
+                raise AscentError(f"unknown {'text estimator' if args.text else 'algorithm'} {args.algo!r}"
+                                  f"{suggest(args.algo, names)}; choose one of {', '.join(names)}")
             print(describe_text(args.algo))
             return 0
     except AscentError as e:
