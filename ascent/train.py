@@ -180,7 +180,8 @@ def train(
         others = {"seed": seed, "target": None if target == "auto" else target, "overrides": overrides or None,
                   "env_kwargs": env_kwargs, "config": config, "device": device,
                   "force": force or None, "preset": None if preset == "auto" else preset}
-        given = [k for k, v in others.items() if v is not None]
+        flags = {"overrides": "--set", "env_kwargs": "--env-kwargs"}  # each named as Python and the CLI call it
+        given = [f"{k} ({flags.get(k, '--' + k)})" for k, v in others.items() if v is not None]
         if given:
             raise AscentError(f"--resume continues a run as it was configured; it takes --steps or --episodes "
                               f"(a new budget), not {', '.join(given)}; start a new run for other settings")
