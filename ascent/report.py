@@ -52,13 +52,18 @@ class Run:
     path: Path
     algo: str
     env_id: str
-    steps: np.ndarray  # env step at the end of each episode
-    returns: np.ndarray
+    steps: np.ndarray  # env step at the end of each episode (a text run: samples drawn at each evaluation)
+    returns: np.ndarray  # each episode's return (a text run: each evaluation's held-out exact match)
+    window: int = 100  # the trailing values "final" and the curves average (a text run: 1, its last evaluation)
 
     @property
     def final(self) -> float:
-        """Mean return of the last 100 episodes."""
-        return float(self.returns[-100:].mean())
+        """Mean return of the last 100 episodes (a text run: its last held-out accuracy)."""
+        return float(self.returns[-self.window:].mean())
+
+    @property
+    def text(self) -> bool:
+        return self.env_id.startswith("text:")
 
 
 def find_runs(paths: Sequence[str | Path]) -> list[Run]:
@@ -70,6 +75,11 @@ def find_runs(paths: Sequence[str | Path]) -> list[Run]:
         dirs = [p] if (p / "episodes.csv").exists() else sorted(d.parent for d in p.rglob("episodes.csv"))
         for d in dirs:
             cfg = tomllib.loads((d / "config.toml").read_text()) if (d / "config.toml").exists() else {}
+            if "estimator" in cfg:  # a text run: its episodes.csv holds sampled completions, not returns
+                text = _text_run(d, cfg)
+                if text is not None:
+                    runs.append(text)
+                continue
             eps = read_csv(d / "episodes.csv")
             if not eps.get("return"):
                 continue
@@ -78,6 +88,18 @@ def find_runs(paths: Sequence[str | Path]) -> list[Run]:
     if not runs:
         raise AscentError(f"no run directories with episodes under {', '.join(map(str, paths))}")
     return runs
+
+
+def _text_run(d: Path, cfg: dict) -> Run | None:
+    """A text run's held-out accuracy at each evaluation, against the samples drawn by then."""
+    updates = read_csv(d / "updates.csv") if (d / "updates.csv").exists() else {}
+    accuracy = np.asarray(updates.get("eval/accuracy", []))
+    if not accuracy.size:
+        return None
+    evaluated = ~np.isnan(accuracy)
+    samples = np.asarray(updates["samples"])[evaluated]  # (a running count)
+    task = cfg.get("task_name") or cfg.get("task", "?")  # the task's own name, a user's task's too
+    return Run(d, str(cfg["estimator"]), f"text:{task}", samples, accuracy[evaluated], window=1)
 
 
 def _group_key(run: Run, roots: Sequence[Path], by: str) -> str:
@@ -103,8 +125,10 @@ def report(paths: Sequence[str | Path], out: str | Path | None = None, group_by:
     groups: dict[str, list[Run]] = {}
     for r in runs:
         groups.setdefault(_group_key(r, roots, group_by), []).append(r)
-    lines = ["| group | env | runs | IQM final return [95% CI] | median [95% CI] | mean |",
-             "|---|---|---|---|---|---|"]
+    accuracies = all(r.text for r in runs)
+    lines = [f"| group | env | runs | IQM final {'held-out accuracy' if accuracies else 'return'} [95% CI] "
+             "| median [95% CI] | mean |", "|---|---|---|---|---|---|"]
+    fmt = ".3f" if accuracies else ".1f"
     rows = []
     for g, rs in groups.items():
         by_env: dict[str, list[float]] = {}
@@ -116,12 +140,12 @@ def report(paths: Sequence[str | Path], out: str | Path | None = None, group_by:
         mean = float(np.concatenate(strata).mean())
         envs = ", ".join(by_env)
         if len(rs) < 2:  # one run has no spread to bootstrap: say so rather than print [x, x]
-            lines.append(f"| {g} | {envs} | 1 | {i[0]:.1f} [no interval: 1 run] | {m[0]:.1f} [no interval: 1 run] "
-                         f"| {mean:.1f} |")
+            lines.append(f"| {g} | {envs} | 1 | {i[0]:{fmt}} [no interval: 1 run] | {m[0]:{fmt}} [no interval: 1 run] "
+                         f"| {mean:{fmt}} |")
             i, m = (i[0], float("nan"), float("nan")), (m[0], float("nan"), float("nan"))
         else:
-            lines.append(f"| {g} | {envs} | {len(rs)} | {i[0]:.1f} [{i[1]:.1f}, {i[2]:.1f}] "
-                         f"| {m[0]:.1f} [{m[1]:.1f}, {m[2]:.1f}] | {mean:.1f} |")
+            lines.append(f"| {g} | {envs} | {len(rs)} | {i[0]:{fmt}} [{i[1]:{fmt}}, {i[2]:{fmt}}] "
+                         f"| {m[0]:{fmt}} [{m[1]:{fmt}}, {m[2]:{fmt}}] | {mean:{fmt}} |")
         rows.append({"group": g, "env": envs, "runs": len(rs), "iqm": i[0], "iqm_low": i[1], "iqm_high": i[2],
                      "median": m[0], "median_low": m[1], "median_high": m[2], "mean": mean})
     names = list(groups)
@@ -170,7 +194,7 @@ def _plot(groups: dict[str, list[Run]], path: Path, reps: int) -> None:
     for g, rs in groups.items():
         end = min(r.steps[-1] for r in rs)
         grid = np.linspace(0, end, 60)
-        curves = np.stack([np.interp(grid, r.steps, moving_average(r.returns)) for r in rs])  # [runs, 60]
+        curves = np.stack([np.interp(grid, r.steps, moving_average(r.returns, r.window)) for r in rs])  # [runs, 60]
         point = np.array([iqm(c) for c in curves.T])
         boots = np.stack([[iqm(c) for c in curves[rng.integers(0, len(rs), len(rs))].T] for _ in range(min(reps, 300))])
         lo, hi = np.quantile(boots, [0.025, 0.975], axis=0)
@@ -183,8 +207,11 @@ def _plot(groups: dict[str, list[Run]], path: Path, reps: int) -> None:
         plo, phi = np.quantile(pb, [0.025, 0.975], axis=0)
         ax_p.plot(taus, prof, label=g)
         ax_p.fill_between(taus, plo, phi, alpha=0.25)
-    ax_c.set(title="100-episode average return (IQM, 95% bootstrap CI)", xlabel="env steps", ylabel="return")
-    ax_p.set(title="performance profile", xlabel="final return τ", ylabel="fraction of runs > τ")
+    text = all(r.text for rs in groups.values() for r in rs)
+    metric = "held-out accuracy" if text else "return"
+    ax_c.set(title=f"{'held-out exact match' if text else '100-episode average return'} (IQM, 95% bootstrap CI)",
+             xlabel="samples" if text else "env steps", ylabel=metric)
+    ax_p.set(title="performance profile", xlabel=f"final {metric} τ", ylabel="fraction of runs > τ")
     for ax in (ax_c, ax_p):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

@@ -464,3 +464,19 @@ def test_anneal_lr_decays_linearly_and_a_resumed_run_keeps_the_schedule(tmp_path
     _train_killed_in_update(cfg, tmp_path / "cut", 3, monkeypatch)
     resume_text(tmp_path / "cut")
     assert _rows(whole / "updates.csv", "time") == _rows(tmp_path / "cut" / "updates.csv", "time")
+
+
+def test_ascent_report_compares_text_runs_by_their_last_held_out_accuracy(tmp_path) -> None:
+    from ascent.report import report
+
+    short = {**SHORT, "updates": 4, "eval_every": 2}
+    for name, estimator, seed in (("grpo/s0", "grpo", 0), ("grpo/s1", "grpo", 1), ("rloo/s0", "rloo", 0)):
+        train_text(TextConfig.for_estimator(estimator, **{**short, "seed": seed}), tmp_path / name)
+    last = {d: float(list(csv.DictReader(open(tmp_path / d / "updates.csv")))[-1]["eval/accuracy"])
+            for d in ("grpo/s0", "grpo/s1", "rloo/s0")}
+    text = report([tmp_path / "grpo", tmp_path / "rloo"], out=tmp_path / "rep")
+    assert "IQM final held-out accuracy" in text and "text:" in text
+    rows = {r["group"]: r for r in csv.DictReader(open(tmp_path / "rep" / "report.csv"))}
+    assert float(rows["grpo"]["mean"]) == pytest.approx((last["grpo/s0"] + last["grpo/s1"]) / 2)
+    assert float(rows["rloo"]["mean"]) == pytest.approx(last["rloo/s0"])
+    assert (tmp_path / "rep" / "report.png").stat().st_size > 10_000
