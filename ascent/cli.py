@@ -403,6 +403,11 @@ def _diagnose(args: argparse.Namespace) -> int:
         print(format_rows(diagnose_task(TASKS[name](), out, batches=args.batches, seed=args.seed, **sets)))
     elif len(args.target) == 1:
         run_dir = Path(args.target[0])
+        from ascent.text.train import is_text_run
+
+        if is_text_run(run_dir):
+            raise AscentError(f"{run_dir} is a text run; ascent diagnose text:TASK measures the text estimators' "
+                              "gradients at a warmed-up policy")
         stats = run_diagnosis(run_dir, step=-1, batches=args.batches, episodes=args.episodes, out_dir=args.out)
         print(format_table(stats))
         out = Path(args.out or run_dir)
@@ -444,6 +449,10 @@ def main(argv: list[str] | None = None) -> int:
 
             print(export(args.run_dir, args.output, args.format, args.distribution))
             return 0
+        if args.command in ("sweep", "tune") and args.env_id.startswith("text:"):
+            raise AscentError(f"ascent {args.command} trains control algorithms; for text estimators train a run per "
+                              "setting and seed (ascent train ESTIMATOR text:TASK --seed K --set ...) and compare "
+                              "them with ascent report")
         if args.command == "sweep":
             from ascent.sweep import parse_grid, sweep
 

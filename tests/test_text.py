@@ -364,6 +364,11 @@ def test_the_cli_resumes_evaluates_and_plots_a_text_run(tmp_path) -> None:
     evaluated = cli("eval", out, "--episodes", "12")
     assert evaluated.returncode == 0, evaluated.stderr
     assert "held-out exact match" in evaluated.stdout and "before," in evaluated.stdout
+    for command, says in ((["diagnose", out], "ascent diagnose text:TASK"),
+                          (["sweep", "grpo", "text:reverse", "--out", str(tmp_path / "s")], "trains control algorithms"),
+                          (["tune", "grpo", "text:reverse", "--out", str(tmp_path / "t")], "trains control algorithms")):
+        refused = cli(*command)
+        assert refused.returncode == 2 and says in refused.stderr and "Traceback" not in refused.stderr, refused.stderr
     exported = cli("export", out, "-o", str(tmp_path / "x.onnx"))
     assert exported.returncode == 2 and "is a text run" in exported.stderr, exported.stderr
     filmed = cli("eval", out, "--video", str(tmp_path / "v"))
