@@ -182,10 +182,10 @@ def _train(args: argparse.Namespace) -> int:
         raise AscentError("train needs ALGO and ENV_ID, e.g. ascent train ppo CartPole-v1 (or --resume RUN_DIR)")
     if args.env_id is not None and args.env_id.startswith("text:"):
         return _train_text(args)
-    if args.resume is not None and args.algo is None and args.seeds is None:
-        from ascent.text.train import is_text_run
+    if args.resume is not None and args.algo is None:
+        from ascent.text.train import is_text_multi_seed, is_text_run
 
-        if is_text_run(args.resume):
+        if (args.seeds is None and is_text_run(args.resume)) or is_text_multi_seed(args.resume):
             return _resume_text(args)
     preset: Any = None if args.preset == "none" else args.preset
     if preset not in (None, "auto") and not Path(preset).is_file():
@@ -237,7 +237,7 @@ def _train_text(args: argparse.Namespace) -> int:
         raise AscentError(f"resume a text run with: ascent train --resume {args.resume} [--steps N]")
     # every flag a text run cannot honour is refused, not dropped
     unsupported = [flag for flag, value in (
-        ("--seeds", args.seeds), ("--episodes", args.episodes), ("--backend", args.backend),
+        ("--episodes", args.episodes), ("--backend", args.backend),
         ("--workers", args.workers), ("--ray-address", args.ray_address), ("--env-kwargs", args.env_kwargs),
         ("--config", args.config), ("--preset", args.preset != "auto"), ("--device", args.device not in (None, "cpu")),
         ("--target", args.target), ("--tensorboard", args.tensorboard), ("--wandb", args.wandb),
@@ -252,26 +252,46 @@ def _train_text(args: argparse.Namespace) -> int:
     if args.seed is not None:
         sets["seed"] = args.seed
     cfg = TextConfig.for_estimator(args.algo, task=args.env_id.split(":", 1)[1], **sets)
+    if args.seeds is not None:
+        from ascent.text.train import train_text_seeds
+
+        if args.seeds < 1:
+            raise AscentError(f"--seeds {args.seeds} must be at least 1")
+        if args.out is None:
+            raise AscentError("--seeds needs --out DIR (one run directory per seed is written there)")
+        results = train_text_seeds(cfg, list(range(cfg.seed, cfg.seed + args.seeds)), args.out,
+                                   progress=not args.quiet, force=args.force)
+        for result in results:
+            print(f"{args.algo} on {args.env_id}: {_text_summary(result)}")
+        print(f"compare the seeds: ascent report {args.out}; their curves: ascent plot {args.out}")
+        return 0
     out = Path(args.out or f"runs/{args.algo}-{cfg.task}-s{cfg.seed}")
     result = train_text(cfg, out, progress=not args.quiet, force=args.force)
-    print(f"{args.algo} on {args.env_id}: held-out exact match {result['accuracy_before']:.1%} -> "
-          f"{result['accuracy']:.1%} in {result['updates']} update{'' if result['updates'] == 1 else 's'} "
-          f"({result['seconds']:.1f} s); run directory {out}")
+    print(f"{args.algo} on {args.env_id}: {_text_summary(result)}")
     return 0
 
 
 def _resume_text(args: argparse.Namespace) -> int:
-    from ascent.text.train import resume_text
+    from ascent.text.train import is_text_multi_seed, resume_text, resume_text_seeds
 
     others = [flag for flag, value in (("--episodes", args.episodes), ("--set", args.set), ("--seed", args.seed),
-                                       ("--out", args.out)) if value]
+                                       ("--out", args.out), ("--force", args.force)) if value]
     if others:
         raise AscentError(f"--resume continues a text run as it was configured; it takes --steps (a new budget of "
                           f"updates), not {', '.join(others)}")
-    result = resume_text(args.resume, updates=args.steps, progress=not args.quiet)
-    print(f"held-out exact match {result['accuracy_before']:.1%} -> {result['accuracy']:.1%} in {result['updates']} "
-          f"updates ({result['seconds']:.1f} s); run directory {result['run_dir']}")
+    if is_text_multi_seed(args.resume):
+        results = resume_text_seeds(args.resume, updates=args.steps, progress=not args.quiet)
+    else:
+        results = [resume_text(args.resume, updates=args.steps, progress=not args.quiet)]
+    for result in results:
+        print(_text_summary(result))
     return 0
+
+
+def _text_summary(result: dict[str, Any]) -> str:
+    n = result["updates"]
+    return (f"held-out exact match {result['accuracy_before']:.1%} -> {result['accuracy']:.1%} in {n} "
+            f"update{'' if n == 1 else 's'} ({result['seconds']:.1f} s); run directory {result['run_dir']}")
 
 
 def _eval(args: argparse.Namespace) -> int:

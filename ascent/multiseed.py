@@ -81,8 +81,8 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
     return {"steps": run.steps, "avg100": run.avg100, "stop": run.stop_reason, "seconds": run.train_seconds}
 
 
-def _clear(run_dir: Path) -> None:
-    """Empty ``run_dir`` for a new multi-seed run (``force``). Refused where it holds anything ascent
+def clear_run_directory(run_dir: Path) -> None:
+    """Empty ``run_dir`` for a new multi-seed run (``force``; control or text). Refused where it holds anything ascent
     did not write, or a run that is still training (its lock is held)."""
     def seed_dir(name: str) -> bool:
         return re.fullmatch(r"seed_\d+/", name) is not None
@@ -162,7 +162,7 @@ def train_seeds(
             if not force:
                 raise AscentError(f"run directory {run_dir} is not empty; pass --resume {run_dir} to continue it, "
                                   "--force to replace it, or choose another --out")
-            _clear(run_dir)
+            clear_run_directory(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "seeds.json").write_text(json.dumps({"algo": algo, "env_id": env_id, "seeds": seed_list}))
         jobs = [{"algo": algo, "env_id": env_id, "seed": s, "steps": steps, "episodes": episodes, "target": target,

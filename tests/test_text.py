@@ -485,3 +485,28 @@ def test_ascent_report_compares_text_runs_by_their_last_held_out_accuracy(tmp_pa
     assert float(rows["grpo"]["mean"]) == pytest.approx((last["grpo/s0"] + last["grpo/s1"]) / 2)
     assert float(rows["rloo"]["mean"]) == pytest.approx(last["rloo/s0"])
     assert (tmp_path / "rep" / "report.png").stat().st_size > 10_000
+
+
+def test_a_text_run_of_several_seeds_is_reported_plotted_and_resumed_as_one(tmp_path) -> None:
+    import subprocess
+
+    def cli(*args):
+        return subprocess.run([ascent_bin(), *args], capture_output=True, text=True, timeout=300)
+
+    out = tmp_path / "m"
+    first = cli("train", "rloo", "text:reverse", "--seeds", "2", "--seed", "3", "--steps", "2", "--set", "warmup_steps=10",
+                "--set", "eval_prompts=10", "--set", "prompts=4", "--set", "group=4", "--out", str(out), "--quiet")
+    assert first.returncode == 0 and first.stdout.count("in 2 updates") == 2, first.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["seed_3", "seed_4", "seeds.json"]
+    reported = cli("report", str(out))
+    assert reported.returncode == 0 and "| m | text:" in reported.stdout and " 2 | " in reported.stdout, reported.stderr
+    assert cli("plot", str(out), "-o", str(tmp_path / "p.png")).returncode == 0 and (tmp_path / "p.png").exists()
+    # a run stopped before its second seed's first checkpoint: that seed is trained from the start
+    for p in (out / "seed_4").iterdir():
+        p.unlink()
+    resumed = cli("train", "--resume", str(out), "--steps", "3", "--quiet")
+    assert resumed.returncode == 0 and resumed.stdout.count("in 3 updates") == 2, resumed.stderr
+    config = (out / "seed_4" / "config.toml").read_text()
+    assert "seed = 4" in config and "updates = 3" in config and (out / "seed_4" / "model.safetensors").exists()
+    again = cli("train", "rloo", "text:reverse", "--seeds", "2", "--steps", "1", "--out", str(out))
+    assert again.returncode == 2 and "--force" in again.stderr

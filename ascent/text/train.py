@@ -19,6 +19,7 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
+from dataclasses import replace as dataclasses_replace
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +44,8 @@ from ascent.returns import group_normalized_advantages, leave_one_out_advantages
 from ascent.text.model import CharTokenizer, TinyCausalLM, Tokenizer, sample_texts, token_log_probs
 from ascent.text.tasks import TASKS, Task, accuracy, supervised_warmup
 
-__all__ = ["TextConfig", "train_text", "resume_text", "load_text_model", "ESTIMATORS", "advantages", "is_text_run"]
+__all__ = ["TextConfig", "train_text", "resume_text", "train_text_seeds", "resume_text_seeds", "load_text_model",
+           "ESTIMATORS", "advantages", "is_text_run", "is_text_multi_seed"]
 
 ESTIMATORS = ("reinforce", "reinforce_ma", "reinforce_value", "rloo", "grpo")
 
@@ -209,6 +211,58 @@ def resume_text(run_dir: str | Path, *, updates: int | None = None, task: Task |
         run = _TextRun.restore(cfg, task, tensors, meta, run_dir)
         print(f"resumed {run_dir} at update {run.update}", file=sys.stderr)
         return run.train(run_dir, progress, [True])
+
+
+def train_text_seeds(cfg: TextConfig, seeds: list[int], out: str | Path, *, task: Task | None = None,
+                     progress: bool = False, force: bool = False) -> list[dict[str, Any]]:
+    """``cfg`` once per seed, one after another (a text run already uses every core), each an
+    ordinary run in ``out/seed_k``, with ``out/seeds.json`` as a multi-seed control run has it:
+    ``ascent report OUT`` and ``ascent plot OUT`` take the whole, ``resume_text_seeds`` continues it."""
+    from ascent.multiseed import clear_run_directory
+
+    out = Path(out)
+    if len(seeds) < 1 or len(set(seeds)) != len(seeds):
+        raise AscentError(f"seeds must be distinct and at least one, got {seeds}")
+    if out.exists() and any(out.iterdir()):
+        if not force:
+            raise AscentError(f"run directory {out} is not empty; pass --resume {out} to continue it, --force to "
+                              "replace it, or choose another --out")
+        clear_run_directory(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "seeds.json").write_text(json.dumps({"algo": cfg.estimator, "env_id": f"text:{cfg.task}",
+                                                "seeds": list(seeds), "config": asdict(cfg)}))
+    return _each_seed(out, cfg, list(seeds), None, task, progress)
+
+
+def resume_text_seeds(out: str | Path, *, updates: int | None = None, task: Task | None = None,
+                      progress: bool = False) -> list[dict[str, Any]]:
+    """Continue ``train_text_seeds``'s run: each seed from its checkpoint, and a seed that had
+    none yet (the run stopped before it got that far) from the start."""
+    out = Path(out)
+    saved = json.loads((out / "seeds.json").read_text())
+    return _each_seed(out, TextConfig(**saved["config"]), list(saved["seeds"]), updates, task, progress)
+
+
+def _each_seed(out: Path, cfg: TextConfig, seeds: list[int], updates: int | None, task: Task | None,
+               progress: bool) -> list[dict[str, Any]]:
+    results = []
+    for s in seeds:
+        d = out / f"seed_{s}"
+        if (d / "checkpoint.safetensors").exists():
+            results.append(resume_text(d, updates=updates, task=task, progress=progress))
+        else:  # force: what a seed stopped before its first checkpoint left is its own files
+            seeded = dataclasses_replace(cfg, seed=s, updates=updates or cfg.updates)
+            results.append(train_text(seeded, d, task=task, progress=progress, force=True))
+    return results
+
+
+def is_text_multi_seed(out: str | Path) -> bool:
+    """Whether ``out`` holds ``train_text_seeds``'s runs (its seeds.json names a text task)."""
+    path = Path(out) / "seeds.json"
+    try:
+        return path.exists() and str(json.loads(path.read_text()).get("env_id", "")).startswith("text:")
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def is_text_run(run_dir: str | Path) -> bool:
