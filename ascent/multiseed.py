@@ -81,8 +81,19 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
     return {"steps": run.steps, "avg100": run.avg100, "stop": run.stop_reason, "seconds": run.train_seconds}
 
 
-def clear_run_directory(run_dir: Path) -> None:
-    """Empty ``run_dir`` for a new multi-seed run (``force``; control or text). Refused where it holds anything ascent
+def prepare_seeds_directory(run_dir: Path, force: bool) -> None:
+    """``run_dir`` made ready for a new multi-seed run (control or text): created, or found empty,
+    or with ``force`` cleared of an earlier run."""
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not force:
+            raise AscentError(f"run directory {run_dir} is not empty; pass --resume {run_dir} to continue it, "
+                              "--force to replace it, or choose another --out")
+        _clear_run_directory(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _clear_run_directory(run_dir: Path) -> None:
+    """Empty ``run_dir`` for a new multi-seed run (``force``). Refused where it holds anything ascent
     did not write, or a run that is still training (its lock is held)."""
     def seed_dir(name: str) -> bool:
         return re.fullmatch(r"seed_\d+/", name) is not None
@@ -158,12 +169,7 @@ def train_seeds(
             raise AscentError(f"{asked}: seeds training at once ({at_once} processes) step their envs in their "
                               "own process each; set env_workers=1 and vector_mode='sync', or workers=1 to "
                               "train the seeds one after another")
-        if run_dir.exists() and any(run_dir.iterdir()):
-            if not force:
-                raise AscentError(f"run directory {run_dir} is not empty; pass --resume {run_dir} to continue it, "
-                                  "--force to replace it, or choose another --out")
-            clear_run_directory(run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
+        prepare_seeds_directory(run_dir, force)
         (run_dir / "seeds.json").write_text(json.dumps({"algo": algo, "env_id": env_id, "seeds": seed_list}))
         jobs = [{"algo": algo, "env_id": env_id, "seed": s, "steps": steps, "episodes": episodes, "target": target,
                  "out": run_dir / f"seed_{s}", "overrides": overrides, "config": config, "preset": preset,

@@ -218,17 +218,12 @@ def train_text_seeds(cfg: TextConfig, seeds: list[int], out: str | Path, *, task
     """``cfg`` once per seed, one after another (a text run already uses every core), each an
     ordinary run in ``out/seed_k``, with ``out/seeds.json`` as a multi-seed control run has it:
     ``ascent report OUT`` and ``ascent plot OUT`` take the whole, ``resume_text_seeds`` continues it."""
-    from ascent.multiseed import clear_run_directory
+    from ascent.multiseed import prepare_seeds_directory
 
     out = Path(out)
     if len(seeds) < 1 or len(set(seeds)) != len(seeds):
         raise AscentError(f"seeds must be distinct and at least one, got {seeds}")
-    if out.exists() and any(out.iterdir()):
-        if not force:
-            raise AscentError(f"run directory {out} is not empty; pass --resume {out} to continue it, --force to "
-                              "replace it, or choose another --out")
-        clear_run_directory(out)
-    out.mkdir(parents=True, exist_ok=True)
+    prepare_seeds_directory(out, force)
     (out / "seeds.json").write_text(json.dumps({"algo": cfg.estimator, "env_id": f"text:{cfg.task}",
                                                 "seeds": list(seeds), "config": asdict(cfg)}))
     return _each_seed(out, cfg, list(seeds), None, task, progress)
