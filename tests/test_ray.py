@@ -117,6 +117,10 @@ def test_sweep_on_ray_writes_trials_and_report(tmp_path, cli_env):
         for seed in (0, 1):
             assert (tmp_path / "s" / combo / f"seed_{seed}" / "model.safetensors").exists()
     assert (tmp_path / "s" / "report.png").exists()
+    # no grid: one config over many seeds, each seed a Ray task
+    text = sweep("a2c", "CartPole-v1", {}, 2, tmp_path / "n", steps=1000, backend="ray")
+    assert "| default | CartPole-v1 | 2 |" in text
+    assert all((tmp_path / "n" / "default" / f"seed_{k}" / "model.safetensors").exists() for k in (0, 1))
 
 
 def test_without_ray_the_error_names_the_extra(tmp_path):
