@@ -197,6 +197,8 @@ def _train(args: argparse.Namespace) -> int:
                        ("wandb", "true" if args.wandb else None)):
         if value is not None:
             sets[key] = str(value) if key != "ray_address" else value
+    if args.seeds is None and args.resume is not None and (Path(args.resume) / "seeds.json").exists():
+        args.seeds = len(json.loads((Path(args.resume) / "seeds.json").read_text())["seeds"])  # resumed whole
     if args.seeds is not None:
         if args.seeds < 1:
             raise AscentError(f"--seeds {args.seeds} must be at least 1")

@@ -147,6 +147,9 @@ def test_cli_seeds_then_report(tmp_path, cli_env):
     p = subprocess.run([ascent_bin(), "train", "--resume", str(out), "--seeds", "2", "--set", "lr=1"],
                        capture_output=True, text=True, env=cli_env)
     assert p.returncode == 2 and "not overrides (--set)" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    p = subprocess.run([ascent_bin(), "train", "--resume", str(out), "--steps", "128"],  # no --seeds: it is one
+                       capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 0 and "2 seeds" in p.stdout and p.stderr.count("step budget 128 reached") == 2, p.stderr
 
 
 def test_seeds_finish_when_this_process_has_a_sigterm_handler_of_its_own(tmp_path):
