@@ -148,11 +148,19 @@ def train_seeds(
         if not (run_dir / "seeds.json").exists():
             raise AscentError(f"cannot resume {run_dir}: no seeds.json there; is it a multi-seed run?")
         saved = json.loads((run_dir / "seeds.json").read_text())
-        seed_list = [s for s in saved["seeds"] if (run_dir / f"seed_{s}" / "checkpoint.safetensors").exists()]
-        if not seed_list:
-            raise AscentError(f"cannot resume {run_dir}: none of its seeds has a checkpoint yet")
+        seed_list = list(saved["seeds"])
+        # a seed the run stopped before (no checkpoint) starts from the config every seed shares,
+        # which the first seed to start wrote before its first update
+        configs = [run_dir / f"seed_{s}" / "config.toml" for s in seed_list
+                   if (run_dir / f"seed_{s}" / "config.toml").exists()]
+        if not configs:
+            raise AscentError(f"cannot resume {run_dir}: none of its seeds has started; start it again with --force")
         jobs = [{"algo": saved["algo"], "resume": run_dir / f"seed_{s}", "steps": steps, "episodes": episodes,
-                 "progress": False, "curves": False} for s in seed_list]
+                 "progress": False, "curves": False}
+                if (run_dir / f"seed_{s}" / "checkpoint.safetensors").exists() else
+                {"algo": saved["algo"], "env_id": saved["env_id"], "seed": s, "config": configs[0], "steps": steps,
+                 "episodes": episodes, "out": run_dir / f"seed_{s}", "force": True, "progress": False, "curves": False}
+                for s in seed_list]
     else:
         if env_id is None:
             raise AscentError("seeds=K needs an env id")

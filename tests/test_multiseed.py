@@ -58,8 +58,12 @@ def test_a_multi_seed_run_resumes_like_single_runs(tmp_path):
                         preset=None, overrides={**FAST, "checkpoint_every": 1})
     half = train_seeds("ppo", "CartPole-v1", 2, steps=1024, target=None, out=tmp_path / "half", progress=False,
                        preset=None, overrides={**FAST, "checkpoint_every": 1})
+    import shutil
+
+    shutil.rmtree(half.run_dir / "seed_1")  # as if the run had stopped before its second seed started
     resumed = ascent.train("ppo", resume=half.run_dir, seeds=2, steps=2048, out=half.run_dir, progress=False)
-    for a, b in zip(whole.seed_dirs, resumed.seed_dirs):
+    assert [d.name for d in resumed.seed_dirs] == ["seed_0", "seed_1"]
+    for a, b in zip(whole.seed_dirs, resumed.seed_dirs):  # seed 0 resumed, seed 1 started from the shared config
         assert _rows(a) == _rows(b) and _same_weights(a, b)
 
 
