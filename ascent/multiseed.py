@@ -170,7 +170,8 @@ def train_seeds(
         at_once = _at_once(workers, len(seed_list))
         if at_once > 1 and cfg.backend == "ray":
             raise AscentError(f"backend='ray': seeds training at once ({at_once} processes) would each start a Ray "
-                              "learner; set workers=1 to train the seeds one after another")
+                              "learner; run the seeds as Ray tasks with ascent sweep ALGO ENV --seeds K --backend ray, "
+                              "or train them one after another (train_seeds(..., workers=1))")
         from ascent.envs.gym_adapter import env_processes_asked
 
         if at_once > 1 and (asked := env_processes_asked(cfg.env_workers, cfg.vector_mode)):
