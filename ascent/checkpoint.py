@@ -27,7 +27,7 @@ from ascent.errors import AscentError
 from ascent.files import atomic_write
 
 __all__ = ["atomic_write", "save_tensors", "load_tensors", "FORMAT_VERSION", "Counters", "save_model",
-           "save_checkpoint", "restore", "mend_readable_copy"]
+           "save_checkpoint", "restore", "tidy_after_kill"]
 
 FORMAT_VERSION = 1
 
@@ -50,12 +50,23 @@ def save_tensors(stem: Path, tensors: dict[str, torch.Tensor], meta: dict[str, A
     atomic_write(stem.with_suffix(".json"), text.encode())
 
 
-def mend_readable_copy(stem: Path, kind: str) -> None:
-    """Rewrite ``stem.json`` from ``stem.safetensors`` where they differ: a kill between the two
-    writes of ``save_tensors`` leaves the readable copy one version behind (or absent)."""
-    _, meta = load_tensors(stem, kind)
+def tidy_after_kill(run_dir: Path, kind: str) -> None:
+    """What a kill inside ``save_tensors`` or ``atomic_write`` leaves for a resume to mend, with the
+    run's lock held: the temporary ``.NAME.tmp`` files, and a ``checkpoint.json`` one version behind
+    ``checkpoint.safetensors`` (or absent), rewritten from it. Reads the checkpoint's header only:
+    the caller has loaded, and so checked, the checkpoint already."""
+    from ascent.rundir import remove_temporary_files
+
+    remove_temporary_files(run_dir)
+    path = run_dir / "checkpoint.safetensors"
+    with open(path, "rb") as f:
+        head = f.read(8)
+        blob = head + f.read(struct.unpack("<Q", head)[0] if len(head) == 8 else 0)
+    meta = _read_metadata(blob, path)
+    if meta.get("format") != f"ascent-{kind}":
+        raise AscentError(f"{path} is not an ascent {kind} (format {meta.get('format')!r})")
     text = json.dumps(meta, indent=1).encode()
-    copy = stem.with_suffix(".json")
+    copy = path.with_suffix(".json")
     if not copy.exists() or copy.read_bytes() != text:
         atomic_write(copy, text)
 

@@ -25,7 +25,7 @@ from ascent import rundir
 from ascent.accel import Gradient
 from ascent.algos import ALGORITHMS
 from ascent.build import build_policy, check_observations, resolve_device, versions
-from ascent.checkpoint import Counters, mend_readable_copy, read_counters, restore, save_checkpoint, save_model
+from ascent.checkpoint import Counters, read_counters, restore, save_checkpoint, save_model, tidy_after_kill
 from ascent.config import Config, budget_cap, check_sizes, fresh_config, load_preset, make_config, to_toml
 from ascent.envs import make_env
 from ascent.envs.gym_adapter import cpu_cores
@@ -218,7 +218,7 @@ def train(
         if finished and all((run_dir / f).exists() for f in ("model.safetensors", "run.json")):
             if os.access(run_dir, os.W_OK):  # (a finished run on a read-only disk is still readable)
                 with rundir.RunLock(run_dir):
-                    _tidy_after_kill(run_dir)
+                    tidy_after_kill(run_dir, "checkpoint")
             done = _finished_result(run_dir, cfg)
             print(f"{run_dir} is finished ({done.stop_reason}); nothing changed; extend it with: "
                   f"ascent train --resume {run_dir} --steps N", file=sys.stderr)
@@ -262,7 +262,7 @@ def train(
             finally:
                 lock.release()
         with rundir.RunLock(run_dir):
-            _tidy_after_kill(run_dir)
+            tidy_after_kill(run_dir, "checkpoint")
             return _loop(cfg, module, env, dev, run_dir, True, progress, log_every, stop_at_steps, finished=finished,
                          on_update=on_update, curves=curves)
     finally:
@@ -298,13 +298,6 @@ def _env_source(env: Any, env_kwargs: dict[str, Any] | None) -> tuple[str | None
             f"{FACTORY_NOTE[2:]} {where}, which this file cannot record: rerun or resume it\n"
             f"from Python with the same factory (ascent.train(..., env=factory)); env_id names what it made")
     raise AscentError(f"env= takes an id, an EnvSpec or a factory, not {type(env).__name__}")
-
-
-def _tidy_after_kill(run_dir: Path) -> None:
-    """What a kill mid-write leaves for a resume to mend (the run's lock held): temporary files,
-    and a readable checkpoint.json one checkpoint behind the checkpoint itself."""
-    rundir.remove_temporary_files(run_dir)
-    mend_readable_copy(run_dir / "checkpoint", "checkpoint")
 
 
 def _finished_result(run_dir: Path, cfg: Config) -> RunResult:

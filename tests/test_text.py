@@ -342,6 +342,11 @@ def test_a_finished_text_run_resumed_changes_nothing_and_a_new_budget_extends_it
     assert resume_text(run)["updates"] == 2
     assert "is finished" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+    # a kill between the final checkpoint and its readable copy: the resume mends what it left
+    (run / "checkpoint.json").write_text("{}")
+    (run / ".checkpoint.json.tmp").write_bytes(before["checkpoint.json"][:50])
+    assert resume_text(run)["updates"] == 2
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
     assert resume_text(run, updates=3)["updates"] == 3
     assert len(_rows(run / "updates.csv")) == 1 + 3 and "updates = 3" in (run / "config.toml").read_text()
     with pytest.raises(AscentError, match="behind it"):

@@ -34,6 +34,7 @@ from ascent.checkpoint import (
     python_rng_meta,
     python_rng_state,
     save_tensors,
+    tidy_after_kill,
     unflatten_state,
 )
 from ascent.errors import AscentError
@@ -197,6 +198,7 @@ def resume_text(run_dir: str | Path, *, updates: int | None = None, task: Task |
         raise AscentError(f"{run_dir} was trained on the task {task_name!r}, not {task.name!r}")
     with RunLock(run_dir):
         tensors, meta = load_tensors(run_dir / "checkpoint", "text-checkpoint")
+        tidy_after_kill(run_dir, "text-checkpoint")
         if updates is not None:
             if updates < int(meta["update"]):
                 raise AscentError(f"{run_dir} is at update {meta['update']}; a new budget of {updates} updates "
