@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ascent import rundir
 from ascent.checkpoint import load_tensors
 from ascent.config import make_config
 from ascent.distributions import ActionSpec
@@ -80,10 +81,11 @@ def load(run_dir: str | Path) -> Agent:
     path = Path(run_dir)
     if not path.exists() and not path.with_suffix(".safetensors").exists():
         raise AscentError(f"no run directory or model at {path}; give a run directory (the --out of ascent train)")
-    if path.is_dir() and (path / "seeds.json").exists() and not (path / "model.safetensors").exists():
-        seeds = sorted(p.name for p in path.glob("seed_*") if (p / "model.safetensors").exists())
+    seeded = rundir.seed_dirs(path)
+    if seeded is not None and not (path / "model.safetensors").exists():
+        done = [d for d in seeded if (d / "model.safetensors").exists()]
         raise AscentError(f"{path} is a multi-seed run; give one seed's run directory"
-                          + (f", e.g. {path / seeds[0]}" if seeds else " (none has finished yet)"))
+                          + (f", e.g. {done[0]}" if done else " (none has finished yet)"))
     if path.is_dir():
         from ascent.text.train import is_text_run
 

@@ -15,6 +15,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from ascent import rundir
 from ascent.errors import AscentError
 
 __all__ = ["main"]
@@ -166,10 +167,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """--env-kwargs KEY=VALUE ..., each value a TOML literal where it is one (else the string)."""
+    return {k: _toml_or_str(v) for k, v in _parse_sets(args.env_kwargs).items()}
+
+
 def _fixed_fields(args: argparse.Namespace) -> dict[str, Any]:
     """A sweep's or a search's fixed fields: its --set fields, and its --env-kwargs as env_kwargs."""
     fields: dict[str, Any] = dict(_parse_sets(args.set))
-    env_kwargs = {k: _toml_or_str(v) for k, v in _parse_sets(args.env_kwargs).items()}
+    env_kwargs = _env_kwargs(args)
     if env_kwargs:
         fields["env_kwargs"] = env_kwargs
     return fields
@@ -191,14 +197,14 @@ def _train(args: argparse.Namespace) -> int:
     if preset not in (None, "auto") and not Path(preset).is_file():
         raise AscentError(f"preset file {preset} not found; give a TOML path, 'auto' or 'none'")
     sets = _parse_sets(args.set)
-    env_kwargs = {k: _toml_or_str(v) for k, v in _parse_sets(args.env_kwargs).items()} or None
+    env_kwargs = _env_kwargs(args) or None
     for key, value in (("backend", args.backend), ("workers", args.workers), ("ray_address", args.ray_address),
                        ("diagnose_every", args.diagnose_every), ("tensorboard", "true" if args.tensorboard else None),
                        ("wandb", "true" if args.wandb else None)):
         if value is not None:
             sets[key] = str(value) if key != "ray_address" else value
-    if args.seeds is None and args.resume is not None and (Path(args.resume) / "seeds.json").exists():
-        args.seeds = len(json.loads((Path(args.resume) / "seeds.json").read_text())["seeds"])  # resumed whole
+    if args.seeds is None and args.resume is not None and (seeded := rundir.seed_dirs(args.resume)) is not None:
+        args.seeds = len(seeded)  # a multi-seed run resumes whole
     if args.seeds is not None:
         if args.seeds < 1:
             raise AscentError(f"--seeds {args.seeds} must be at least 1")
@@ -363,11 +369,8 @@ def _plot(args: argparse.Namespace) -> int:
     # a multi-seed run's directory stands for its seeds (its own curves.png is drawn from them)
     dirs: list[str] = []
     for r in args.run_dirs:
-        seeds = [d for d in Path(r).glob("seed_*") if d.name[5:].isdigit() and (d / "episodes.csv").exists()]
-        if (Path(r) / "seeds.json").exists() and seeds:
-            dirs.extend(str(d) for d in sorted(seeds, key=lambda d: int(d.name[5:])))
-        else:
-            dirs.append(r)
+        seeds = [str(d) for d in rundir.seed_dirs(r) or [] if (d / "episodes.csv").exists()]
+        dirs.extend(seeds or [r])
     text = [is_text_run(r) for r in dirs]
     if any(text) and not all(text):
         raise AscentError("plot text runs and control runs apart: their curves have different axes")

@@ -16,6 +16,11 @@ __all__ = ["evaluate", "run_episodes"]
 
 
 @torch.no_grad()
+def _check_episodes(episodes: Any, verb: str) -> None:
+    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
+        raise AscentError(f"episodes={episodes!r}: {verb} at least 1 episode")
+
+
 def run_episodes(
     policy: ActorCritic, env_id: str, episodes: int, *, seed: int = 10_000, deterministic: bool = False,
     num_envs: int | None = None, backend: str = "gymnasium", env_kwargs: dict | None = None,
@@ -24,8 +29,7 @@ def run_episodes(
 
     Counting only each env's first episode avoids the bias towards short episodes that taking
     whichever episodes finish first would have."""
-    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
-        raise AscentError(f"episodes={episodes!r}: evaluate at least 1 episode")
+    _check_episodes(episodes, "evaluate")
     per_round = min(num_envs or 32, episodes)
     env = make_env(env_id, per_round, backend=backend, env_kwargs=env_kwargs, training=False)
     returns: list[float] = []
@@ -76,8 +80,7 @@ def record_video(agent_or_run: Any, video_dir: str, episodes: int = 1, determini
 
     from ascent.agent import Agent, load
 
-    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
-        raise AscentError(f"episodes={episodes!r}: record at least 1 episode")
+    _check_episodes(episodes, "record")
     agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
     try:
         env = _rendering_env(agent)

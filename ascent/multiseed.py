@@ -98,9 +98,10 @@ def _clear_run_directory(run_dir: Path) -> None:
     def seed_dir(name: str) -> bool:
         return re.fullmatch(r"seed_\d+/", name) is not None
 
-    seeds = [run_dir / name[:-1] for name in rundir.foreign_files(run_dir) if seed_dir(name)]
+    others = rundir.foreign_files(run_dir)  # what a single run would not have written
+    seeds = [run_dir / name[:-1] for name in others if seed_dir(name)]
     own = ("seeds.json", "report.md", "report.csv", "report.png")  # beside the seeds (ascent report OUT writes the last three)
-    foreign = [name for name in rundir.foreign_files(run_dir) if name not in own and not seed_dir(name)]
+    foreign = [name for name in others if name not in own and not seed_dir(name)]
     foreign += [f"{d.name}/{name}" for d in seeds for name in rundir.foreign_files(d)]
     if foreign:
         shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")

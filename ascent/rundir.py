@@ -4,6 +4,7 @@ locked for as long as one process trains in it, and removed again if the run fai
 from __future__ import annotations
 
 import errno
+import json
 import os
 import shutil
 from datetime import datetime
@@ -13,7 +14,7 @@ from typing import Any
 from ascent.errors import AscentError
 
 __all__ = ["RUN_FILES", "RUN_DIRS", "prepare", "RunLock", "is_run_file", "remove_failed_start", "remove_temporary_files",
-           "foreign_files"]
+           "foreign_files", "seed_dirs"]
 
 RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "evaluations.csv", "model.safetensors", "model.json",
              "checkpoint.safetensors", "checkpoint.json", "run.json", "curves.png", "diagnostics.csv",
@@ -124,3 +125,13 @@ def remove_temporary_files(run_dir: Path) -> None:
     another process's temporary file is a write in progress."""
     for name in RUN_FILES:
         (run_dir / f".{name}.tmp").unlink(missing_ok=True)
+
+
+def seed_dirs(run_dir: str | Path) -> list[Path] | None:
+    """A multi-seed run's seed directories (``OUT/seed_k`` for each seed its ``seeds.json`` names,
+    in that order, made or not yet), or None where ``run_dir`` is not a multi-seed run."""
+    path = Path(run_dir) / "seeds.json"
+    try:
+        return [Path(run_dir) / f"seed_{s}" for s in json.loads(path.read_text())["seeds"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None

@@ -185,8 +185,8 @@ def train(
         if given:
             raise AscentError(f"--resume continues a run as it was configured; it takes --steps or --episodes "
                               f"(a new budget), not {', '.join(given)}; start a new run for other settings")
-    if seeds is None and resume is not None and (Path(resume) / "seeds.json").exists():
-        seeds = len(json.loads((Path(resume) / "seeds.json").read_text())["seeds"])  # a multi-seed run resumes whole
+    if seeds is None and resume is not None and (seeded := rundir.seed_dirs(resume)) is not None:
+        seeds = len(seeded)  # a multi-seed run resumes whole
     if seeds is not None:
         from ascent.multiseed import train_seeds
 
