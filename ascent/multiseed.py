@@ -152,14 +152,14 @@ def train_seeds(
         seed_list = list(saved["seeds"])
         # a seed the run stopped before (no checkpoint) starts from the config every seed shares,
         # which the first seed to start wrote before its first update
-        configs = [run_dir / f"seed_{s}" / "config.toml" for s in seed_list
-                   if (run_dir / f"seed_{s}" / "config.toml").exists()]
-        if not configs:
+        shared = next((run_dir / f"seed_{s}" / "config.toml" for s in seed_list
+                       if (run_dir / f"seed_{s}" / "config.toml").exists()), None)
+        if shared is None:
             raise AscentError(f"cannot resume {run_dir}: none of its seeds has started; start it again with --force")
         jobs = [{"algo": saved["algo"], "resume": run_dir / f"seed_{s}", "steps": steps, "episodes": episodes,
                  "progress": False, "curves": False}
                 if (run_dir / f"seed_{s}" / "checkpoint.safetensors").exists() else
-                {"algo": saved["algo"], "env_id": saved["env_id"], "seed": s, "config": configs[0], "steps": steps,
+                {"algo": saved["algo"], "env_id": saved["env_id"], "seed": s, "config": shared, "steps": steps,
                  "episodes": episodes, "out": run_dir / f"seed_{s}", "force": True, "progress": False, "curves": False}
                 for s in seed_list]
     else:

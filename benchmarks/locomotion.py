@@ -157,8 +157,8 @@ def report(args: argparse.Namespace) -> None:
              "min (ascent's wall time / SB3's) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     # a column per env that has runs, in the benchmark's order (a report of one env: one column)
-    shown = [env for env in ENVS if any(e == env for _, e in groups)] + sorted(
-        {e for _, e in groups if e not in ENVS})
+    envs = {env for _, env in groups}
+    shown = [env for env in ENVS if env in envs] + sorted(envs - set(ENVS))
     fig, axes = plt.subplots(2, max(len(shown), 1), figsize=(4.2 * max(len(shown), 1) + 0.8, 7.5), squeeze=False)
     for (algo, env), dirs in sorted(groups.items(), key=lambda kv: (kv[0][0], ENVS.index(kv[0][1])
                                                                       if kv[0][1] in ENVS else 99)):
