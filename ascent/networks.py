@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["mlp", "ACTIVATIONS", "WEIGHT_INITS", "RunningNorm", "ImageEncoder", "image_layout", "clip_in_place"]
+__all__ = ["mlp", "ACTIVATIONS", "WEIGHT_INITS", "RunningNorm", "ImageEncoder", "image_layout", "clip_in_place", "moments_added"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
@@ -145,6 +145,22 @@ def _merged_moments(mean, var, count, batch_mean, batch_var, n):  # type: ignore
     return mean + delta * n / total, (var * count + batch_var * n + delta**2 * count * n / total) / total, total
 
 
+def moments_added(before: tuple[np.ndarray, np.ndarray, np.ndarray], after: tuple[np.ndarray, np.ndarray, np.ndarray]
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, variance, count) of the rows that took running moments from ``before`` to ``after``:
+    ``_merged_moments`` solved for its batch. A Ray worker starts each collection from the
+    learner's moments and sends back only what its own steps added, so that the learner can merge
+    every worker's share of the batch into the moments it broadcast."""
+    mean0, var0, count0 = (np.asarray(a, dtype=np.float64) for a in before)
+    mean1, var1, count1 = (np.asarray(a, dtype=np.float64) for a in after)
+    n = count1 - count0
+    if n <= 0:
+        return mean0.copy(), np.zeros_like(var0), np.zeros_like(count0)
+    mean = (mean1 * count1 - mean0 * count0) / n
+    sum_sq = var1 * count1 - var0 * count0 - (mean - mean0) ** 2 * count0 * n / count1
+    return mean, np.maximum(sum_sq / n, 0.0), n
+
+
 def clip_in_place(a: np.ndarray, bound: float) -> np.ndarray:
     """``np.clip(a, -bound, bound)`` written into ``a``: as maximum then minimum, since np.clip's
     argument handling costs several times its arithmetic on the rows of one env step."""
@@ -199,6 +215,28 @@ class RunningNorm(nn.Module):
         tensors = (self.mean, self.var, self.count)
         for tensor, value in zip(tensors, _merged_moments(*tensors, x.mean(0), x.var(0, unbiased=False), x.shape[0])):
             tensor[...] = value
+
+    def moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A copy of (mean, var, count), as float64 NumPy arrays."""
+        return (self.mean.detach().cpu().numpy().copy(), self.var.detach().cpu().numpy().copy(),
+                self.count.detach().cpu().numpy().copy())
+
+    def set_moments(self, mean: np.ndarray, var: np.ndarray, count: np.ndarray) -> None:
+        """Replace (mean, var, count), in place (NumPy views of the buffers stay valid)."""
+        with torch.no_grad():
+            for tensor, value in zip((self.mean, self.var, self.count), (mean, var, count)):
+                tensor.copy_(torch.as_tensor(value, dtype=torch.float64))
+
+    def merge(self, mean: np.ndarray, var: np.ndarray, count: np.ndarray) -> None:
+        """Merge the moments of ``count`` more rows (as ``moments_added`` gives them)."""
+        if float(count) <= 0:
+            return
+        # copied: Ray hands back read-only arrays
+        batch = [torch.tensor(a, dtype=torch.float64, device=self.mean.device) for a in (mean, var, count)]
+        tensors = (self.mean, self.var, self.count)
+        with torch.no_grad():
+            for tensor, value in zip(tensors, _merged_moments(*tensors, *batch)):
+                tensor[...] = value
 
     def numpy_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """NumPy views of the (mean, var, count) buffers, writing through to them (for a compiled

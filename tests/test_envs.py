@@ -381,3 +381,37 @@ def test_a_run_resumed_with_env_workers_continues_exactly(tmp_path):
     resumed = ascent.train("ppo", resume=tmp_path / "split", progress=False, curves=False)
     a, b = load_file(whole.run_dir / "model.safetensors"), load_file(resumed.run_dir / "model.safetensors")
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_moments_added_recovers_a_batch_and_shares_merge_to_the_whole():
+    # a Ray worker sends back what its steps added to the broadcast moments; the learner merges
+    # every worker's share: the result must be the moments of all the rows, as on one machine
+    from ascent.networks import RunningNorm, moments_added
+
+    rng = np.random.default_rng(0)
+    seen, share_a, share_b = (rng.normal(3.0, 2.0, size=(n, 4)) * [1, 10, 0.1, 1] for n in (500, 37, 64))
+    start = RunningNorm((4,))
+    start.update(torch.from_numpy(seen))
+    broadcast = start.moments()
+    shares = []
+    for share in (share_a, share_b):
+        worker = RunningNorm((4,))
+        worker.set_moments(*broadcast)
+        for rows in np.array_split(share, 7):  # step by step, as a collector updates
+            worker.update(torch.from_numpy(rows))
+        added = moments_added(broadcast, worker.moments())
+        np.testing.assert_allclose(added[0], share.mean(0), rtol=1e-10)
+        np.testing.assert_allclose(added[1], share.var(0), rtol=1e-9)
+        assert float(added[2]) == pytest.approx(len(share), rel=1e-12)
+        shares.append(added)
+    for added in shares:
+        start.merge(*added)
+    one_machine = RunningNorm((4,))  # its prior (count 1e-4) included
+    one_machine.update(torch.from_numpy(np.concatenate([seen, share_a, share_b])))
+    for merged, whole in zip(start.moments(), one_machine.moments()):
+        np.testing.assert_allclose(merged, whole, rtol=1e-10)
+    everything = np.concatenate([seen, share_a, share_b])
+    np.testing.assert_allclose(start.mean.numpy(), everything.mean(0), rtol=1e-6)  # the prior's weight
+    unchanged = moments_added(broadcast, broadcast)  # a worker that added nothing changes nothing
+    start.merge(*unchanged)
+    np.testing.assert_allclose(start.mean.numpy(), one_machine.mean.numpy(), rtol=1e-10)

@@ -6,7 +6,9 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
+import torch
 from conftest import ascent_bin
 
 import ascent
@@ -49,6 +51,58 @@ def test_workers_run_at_the_drivers_priority():
     assert "RAY_worker_niceness" not in os.environ  # the driver's own environment is left as it was
     for w in collector.workers:
         ray.kill(w)
+
+
+def test_running_statistics_on_ray_are_those_one_machine_collects():
+    # normalize_obs and scale_rewards: the learner merges what each worker's steps added to the
+    # moments it broadcast. With one worker, its moments after every collection must be those of
+    # a local collector that steps the same envs from the same seed and keeps its own moments.
+    from ascent.build import build_policy
+    from ascent.config import make_config
+    from ascent.distributed.ray_collector import RayCollector
+    from ascent.envs import make_env
+    from ascent.rollout import Collector
+    from ascent.seeds import derive_seed
+
+    cfg = make_config("ppo", "CartPole-v1", {"backend": "ray", "workers": 1, "num_envs": 2, "minibatch_size": 64,
+                                             "normalize_obs": True, "scale_rewards": True})
+    env = make_env("CartPole-v1", 1)
+    learner = build_policy(cfg, env.obs_dim, env.action)
+    env.close()
+    collector = RayCollector(cfg, learner, workers=1)
+    seed = derive_seed(cfg.seed, "ray worker", 0)
+    torch.manual_seed(seed)  # as the worker builds its env and policy
+    local_env = make_env("CartPole-v1", 2, backend=cfg.env_backend, vector_mode="sync")
+    local_policy = build_policy(cfg, local_env.obs_dim, local_env.action)
+    local_policy.load_state_dict(learner.state_dict())
+    local = Collector(local_env, local_policy, seed=seed, gamma=cfg.gamma, scale_rewards=True)
+    try:
+        for _ in range(3):
+            remote_rollout, local_rollout = collector.collect(64), local.collect(64)
+            torch.testing.assert_close(remote_rollout.obs, local_rollout.obs)
+            torch.testing.assert_close(remote_rollout.rewards, local_rollout.rewards)
+            for merged, own in [*zip(learner.obs_norm.moments(), local_policy.obs_norm.moments()),
+                                *zip(collector.return_norm.moments(), local.scaler.norm.moments())]:
+                np.testing.assert_allclose(merged, own, rtol=1e-9)
+        assert float(learner.obs_norm.count) == pytest.approx(2 + 3 * 64 * 2, abs=1e-3)  # reset, then every step
+    finally:
+        collector.close()
+        local_env.close()
+
+
+def test_normalised_ppo_on_ray_learns_and_resumes(tmp_path):
+    from safetensors.torch import load_file
+
+    sets = {"backend": "ray", "workers": 2, "normalize_obs": True, "scale_rewards": True}
+    ascent.train("ppo", "CartPole-v1", seed=0, steps=60_000, target=195, out=tmp_path / "n", progress=False,
+                 overrides=sets, stop_at_steps=4096)
+    saved = load_file(tmp_path / "n" / "checkpoint.safetensors")
+    assert float(saved["scaler.count"]) > 4000  # the learner's return moments, for the resume
+    run = ascent.train("ppo", resume=tmp_path / "n", progress=False)
+    assert run.solved, run
+    agent = ascent.load(run.run_dir)
+    assert float(agent.policy.obs_norm.count) >= run.steps  # both workers' observations, merged
+    assert ascent.evaluate(run.run_dir, episodes=10)["mean_return"] > 150
 
 
 @pytest.fixture

@@ -6,6 +6,14 @@ Ray's object store once (one object, fetched by every worker), each worker colle
 the envs for the same number of steps, and the learner concatenates the returned arrays along
 the env axis into one ``Rollout``. No algorithm code knows which backend produced it.
 
+Running statistics (``normalize_obs``'s observation moments, ``scale_rewards``' return moments)
+are the learner's, as RLlib's filters are the driver's: each worker starts a collection from the
+moments the learner broadcast, normalises with them as they update over its own steps, and sends
+back only what its steps added (``moments_added``). The learner merges every worker's share in
+worker order, so after each iteration its moments are those of every observation (every return)
+collected, as on one machine. Each env's running discounted return stays with its worker, like
+the env itself.
+
 Faults: workers are created with unlimited restarts. When one dies mid-collection, Ray restarts
 its process (a fresh env, its episodes in progress lost); the collector logs the event and asks
 the restarted worker for its share again, so the batch keeps its shape and the run goes on.
@@ -22,6 +30,7 @@ import numpy as np
 import torch
 
 from ascent.errors import AscentError
+from ascent.networks import RunningNorm, moments_added
 from ascent.rollout import Rollout
 from ascent.seeds import derive_seed
 
@@ -82,16 +91,26 @@ class _Worker:
         self.env = make_env(cfg.env_id, num_envs, backend=cfg.env_backend, vector_mode="sync",
                             env_kwargs=cfg.env_kwargs)
         self.policy = build_policy(cfg, self.env.obs_dim, self.env.action, self.env.image)
-        self.collector = Collector(self.env, self.policy, seed=seed, gamma=cfg.gamma)
+        self.collector = Collector(self.env, self.policy, seed=seed, gamma=cfg.gamma,
+                                   scale_rewards=cfg.scale_rewards)
 
     def pid(self) -> int:
         return os.getpid()
 
-    def collect(self, weights: dict[str, torch.Tensor], num_steps: int | None) -> dict[str, Any]:
-        self.policy.load_state_dict(weights)
+    def collect(self, weights: dict[str, torch.Tensor], num_steps: int | None,
+                return_moments: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+        self.policy.load_state_dict(weights)  # the observation moments with them
+        obs_norm, scaler = self.policy.obs_norm, self.collector.scaler
+        if scaler is not None and return_moments is not None:
+            scaler.norm.set_moments(*return_moments)
+        obs_before = obs_norm.moments() if obs_norm.enabled else None
+        return_before = scaler.norm.moments() if scaler is not None else None
         t = time.perf_counter()
         ro = self.collector.collect_episodes() if num_steps is None else self.collector.collect(num_steps)
         out = {f: getattr(ro, f).numpy() for f in _FIELDS}
+        out["obs_moments"] = None if obs_before is None else moments_added(obs_before, obs_norm.moments())
+        out["return_moments"] = (None if return_before is None or scaler is None
+                                 else moments_added(return_before, scaler.norm.moments()))
         out["episodes"] = ro.episodes
         out["seconds"] = time.perf_counter() - t
         return out
@@ -104,8 +123,6 @@ class RayCollector:
         if cfg.num_envs % workers:
             raise AscentError(f"num_envs={cfg.num_envs} does not split over {workers} workers; "
                               "pick num_envs a multiple of --workers")
-        if cfg.normalize_obs or cfg.scale_rewards:
-            raise AscentError("normalize_obs and scale_rewards are not yet supported with --backend ray")
         ray = self.ray = init_ray(address, num_cpus=max(os.cpu_count() or 1, workers))
         from ascent.config import to_dict
 
@@ -120,6 +137,8 @@ class RayCollector:
         self.last_seconds: list[float] = []
         self.broadcast_seconds = 0.0
         self._seed: int | None = cfg.seed
+        # the learner's return moments for scale_rewards (the observation moments are the policy's)
+        self.return_norm = RunningNorm((), clip=10.0) if cfg.scale_rewards else None
 
     def pids(self) -> list[int]:
         return self.ray.get([w.pid.remote() for w in self.workers])
@@ -128,7 +147,8 @@ class RayCollector:
         t = time.perf_counter()
         weights = self.ray.put({k: v.detach().cpu() for k, v in self.policy.state_dict().items()})
         self.broadcast_seconds = time.perf_counter() - t
-        pending = {i: w.collect.remote(weights, num_steps) for i, w in enumerate(self.workers)}
+        return_moments = None if self.return_norm is None else self.return_norm.moments()
+        pending = {i: w.collect.remote(weights, num_steps, return_moments) for i, w in enumerate(self.workers)}
         results: dict[int, dict] = {}
         tries = dict.fromkeys(pending, 0)
         lost_since: dict[int, float] = {}  # when each failing worker first failed in this collection
@@ -152,8 +172,13 @@ class RayCollector:
                 # a restarting actor refuses calls for a while (longer on a busy machine): back off
                 time.sleep(min(0.05 * 2 ** tries[i], 2.0))
                 tries[i] += 1
-                pending[i] = self.workers[i].collect.remote(weights, num_steps)
+                pending[i] = self.workers[i].collect.remote(weights, num_steps, return_moments)
         parts = [results[i] for i in range(len(self.workers))]
+        for p in parts:  # in worker order, so that a run's moments do not depend on which finished first
+            if p["obs_moments"] is not None:
+                self.policy.obs_norm.merge(*p["obs_moments"])
+            if p["return_moments"] is not None and self.return_norm is not None:
+                self.return_norm.merge(*p["return_moments"])
         self.last_seconds = [p["seconds"] for p in parts]
         if num_steps is None:  # complete episodes: pad every part to the longest
             T = max(p["obs"].shape[0] for p in parts)
@@ -179,11 +204,17 @@ class RayCollector:
                 "ray/broadcast_seconds": self.broadcast_seconds}
 
     def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-        """The workers' envs cannot be copied: a resume starts fresh episodes from the seed."""
-        return {"tracker": {"returns": [], "lengths": []}, "seed": self._seed}, {}
+        """The workers' envs cannot be copied: a resume starts fresh episodes from the seed, with
+        the learner's running statistics (the observation moments are saved with the policy)."""
+        tensors = {} if self.return_norm is None else {f"scaler.{k}": v.clone() for k, v in
+                                                       self.return_norm.state_dict().items()}
+        return {"tracker": {"returns": [], "lengths": []}, "seed": self._seed}, tensors
 
     def load(self, meta: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
         self._seed = meta.get("seed")
+        if self.return_norm is not None:
+            self.return_norm.load_state_dict({k[len("scaler."):]: v for k, v in tensors.items()
+                                              if k.startswith("scaler.")})
 
     def close(self) -> None:
         for w in self.workers:
