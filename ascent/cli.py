@@ -17,6 +17,7 @@ from typing import Any
 
 from ascent import rundir
 from ascent.errors import AscentError
+from ascent.logging import counted
 
 __all__ = ["main"]
 
@@ -297,9 +298,8 @@ def _resume_text(args: argparse.Namespace) -> int:
 
 
 def _text_summary(result: dict[str, Any]) -> str:
-    n = result["updates"]
-    return (f"held-out exact match {result['accuracy_before']:.1%} -> {result['accuracy']:.1%} in {n} "
-            f"update{'' if n == 1 else 's'} ({result['seconds']:.1f} s); run directory {result['run_dir']}")
+    return (f"held-out exact match {result['accuracy_before']:.1%} -> {result['accuracy']:.1%} in "
+            f"{counted(result['updates'], 'update')} ({result['seconds']:.1f} s); run directory {result['run_dir']}")
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -333,7 +333,7 @@ def _eval(args: argparse.Namespace) -> int:
     else:
         kind = "deterministic" if args.deterministic else "stochastic"
         print(f"{report['env_id']}: mean return {report['mean_return']:.2f} ± {report['std_return']:.2f} "
-              f"over {report['episodes']} {kind} episodes")
+              f"over {counted(report['episodes'], kind + ' episode')}")
     return 0
 
 

@@ -11,7 +11,13 @@ from typing import Any, TextIO
 
 from ascent.files import atomic_write
 
-__all__ = ["CsvLog", "Progress", "read_csv", "truncate_csv"]
+__all__ = ["CsvLog", "Progress", "counted", "read_csv", "truncate_csv"]
+
+
+
+def counted(n: int, noun: str) -> str:
+    """``n`` and the noun, singular for one: '1 update', '2,048 steps'."""
+    return f"{n:,} {noun}{'' if n == 1 else 's'}"
 
 
 class CsvLog:
@@ -91,6 +97,7 @@ class Progress:
         self.tty = self.stream.isatty() or _in_notebook()  # Jupyter renders "\r" as an in-place update
         self._last = 0.0
         self._every = 0.2 if self.tty else 5.0
+        self._line = ""
 
     def update(self, steps: int, total: int, episodes: int | list[int], avg100: float | None, sps: float,
                force: bool = False, total_episodes: int = 0) -> None:
@@ -112,6 +119,9 @@ class Progress:
             shown = f"episodes {episodes:>6,d}"
         line = (f"[{bar}] steps {steps:>9,d}  {shown}  avg100 {avg}  {sps:>9,.0f} steps/s  "
                 f"ETA {_eta(steps, total, count, total_episodes, sps, seeds)}")
+        if line == self._line:  # a forced final line that the last one already said
+            return
+        self._line = line
         if self.tty:
             self.stream.write("\r" + line)
         else:

@@ -31,7 +31,7 @@ from ascent.envs import make_env
 from ascent.envs.gym_adapter import cpu_cores
 from ascent.errors import AscentError
 from ascent.files import atomic_write
-from ascent.logging import read_csv
+from ascent.logging import counted, read_csv
 from ascent.plots import CurvesDrawer
 from ascent.policy import ActorCritic
 from ascent.recording import Recorder
@@ -92,7 +92,7 @@ class RunResult:
         avg = "n/a" if self.avg100 is None else f"{self.avg100:.1f}"
         return (
             f"{self.config.algo} on {self.config.env_id} (seed {self.config.seed}): {self.stop_reason}; "
-            f"{self.steps:,} steps, {self.episodes:,} episodes, {self.updates:,} updates in "
+            f"{counted(self.steps, 'step')}, {counted(self.episodes, 'episode')}, {counted(self.updates, 'update')} in "
             f"{self.train_seconds:.1f} s ({self.steps / max(self.train_seconds, 1e-9):,.0f} steps/s); "
             f"100-episode average {avg}; run directory {self.run_dir}"
         )

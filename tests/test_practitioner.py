@@ -322,3 +322,11 @@ def test_the_update_runs_on_update_threads_and_collection_on_torch_threads(tmp_p
         share_cores(None)
     with pytest.raises(AscentError, match="update_threads=-2"):
         ascent.make_config("ppo", "CartPole-v1", overrides={"update_threads": -2})
+
+
+def test_the_summary_counts_in_words_and_the_log_says_each_line_once(tmp_path: Path, capsys) -> None:
+    run = ascent.train("ppo", "CartPole-v1", seed=0, steps=256, out=tmp_path / "one", target=None,
+                       overrides={"num_envs": 1, "num_steps": 256, "minibatch_size": 64, "epochs": 1})
+    assert run.updates == 1 and ", 1 update in " in str(run), str(run)
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("[")]
+    assert lines and len(lines) == len(set(lines)), lines  # the forced final line is not a repeat
