@@ -415,3 +415,27 @@ def test_moments_added_recovers_a_batch_and_shares_merge_to_the_whole():
     unchanged = moments_added(broadcast, broadcast)  # a worker that added nothing changes nothing
     start.merge(*unchanged)
     np.testing.assert_allclose(start.mean.numpy(), one_machine.mean.numpy(), rtol=1e-10)
+
+
+@pytest.mark.parametrize("offset, std, prior", [(0.0, 1.0, 1e2), (1e6, 1e-3, 1e7), (1e3, 10.0, 1e8), (-5e4, 1e2, 1e6)])
+def test_merged_shares_match_one_machine_far_from_zero_and_late_in_a_run(offset, std, prior):
+    # the share's own moments lose digits to cancellation when the broadcast count dwarfs it, but
+    # the merge weighs them by that share of the count: the learner's moments stay one machine's
+    from ascent.networks import RunningNorm, moments_added
+
+    rng = np.random.default_rng(1)
+    start = (np.full(3, offset + 0.5 * std), np.full(3, 1.3 * std**2), np.array(prior))
+    learner, one_machine = RunningNorm((3,)), RunningNorm((3,))
+    learner.set_moments(*start)
+    one_machine.set_moments(*start)
+    for share in (rng.normal(offset, std, size=(1024, 3)) for _ in range(2)):
+        worker = RunningNorm((3,))
+        worker.set_moments(*start)
+        for rows in np.array_split(share, 32):
+            worker.update(torch.from_numpy(rows))
+            one_machine.update(torch.from_numpy(rows))
+        learner.merge(*moments_added(start, worker.moments()))
+    (mean, var, count), (mean1, var1, count1) = learner.moments(), one_machine.moments()
+    assert np.max(np.abs(mean - mean1)) < 1e-6 * std
+    np.testing.assert_allclose(var, var1, rtol=1e-9)
+    assert float(count) == float(count1)
