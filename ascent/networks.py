@@ -150,7 +150,9 @@ def moments_added(before: tuple[np.ndarray, np.ndarray, np.ndarray], after: tupl
     """(mean, variance, count) of the rows that took running moments from ``before`` to ``after``:
     ``_merged_moments`` solved for its batch. A Ray worker starts each collection from the
     learner's moments and sends back only what its own steps added, so that the learner can merge
-    every worker's share of the batch into the moments it broadcast."""
+    every worker's share of the batch into the moments it broadcast. The difference loses digits
+    to cancellation when ``before``'s count dwarfs the batch, but merging weighs the batch by its
+    share of the count, so the merged moments keep one machine's (tests/test_envs.py)."""
     mean0, var0, count0 = (np.asarray(a, dtype=np.float64) for a in before)
     mean1, var1, count1 = (np.asarray(a, dtype=np.float64) for a in after)
     n = count1 - count0
