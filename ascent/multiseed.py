@@ -15,7 +15,6 @@ checkpoint) or one seed at a time (``ascent train --resume OUT/seed_k``).
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 import os
 import re
@@ -146,9 +145,9 @@ def train_seeds(
         raise AscentError(f"seeds must be distinct and at least one, got {seed_list}")
     run_dir = Path(out)
     if resume:
-        if not (run_dir / "seeds.json").exists():
+        saved = rundir.read_seeds_file(run_dir)
+        if saved is None:
             raise AscentError(f"cannot resume {run_dir}: no seeds.json there; is it a multi-seed run?")
-        saved = json.loads((run_dir / "seeds.json").read_text())
         seed_list = list(saved["seeds"])
         # a seed the run stopped before (no checkpoint) starts from the config every seed shares,
         # which the first seed to start wrote before its first update
@@ -180,7 +179,7 @@ def train_seeds(
                               "own process each; set env_workers=1 and vector_mode='sync', or workers=1 to "
                               "train the seeds one after another")
         prepare_seeds_directory(run_dir, force)
-        (run_dir / "seeds.json").write_text(json.dumps({"algo": algo, "env_id": env_id, "seeds": seed_list}))
+        rundir.write_seeds_file(run_dir, {"algo": algo, "env_id": env_id, "seeds": seed_list})
         jobs = [{"algo": algo, "env_id": env_id, "seed": s, "steps": steps, "episodes": episodes, "target": target,
                  "out": run_dir / f"seed_{s}", "overrides": overrides, "config": config, "preset": preset,
                  "device": device,
@@ -213,7 +212,7 @@ def train_seeds(
         errors = [r["error"] for r in results if "error" in r]
         if errors:
             raise AscentError(f"{len(errors)} of {len(jobs)} seeds failed; the first: {errors[0]}")
-        all_seeds = [run_dir / f"seed_{s}" for s in json.loads((run_dir / "seeds.json").read_text())["seeds"]]
+        all_seeds = rundir.seed_dirs(run_dir) or []
         try:
             drawer.draw([d for d in all_seeds if (d / "episodes.csv").exists()], run_dir / "curves.png", x="steps")
         except Exception as e:  # noqa: BLE001 - a plot must never cost the runs

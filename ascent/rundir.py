@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 from ascent.errors import AscentError
+from ascent.files import atomic_write
 
 __all__ = ["RUN_FILES", "RUN_DIRS", "prepare", "RunLock", "is_run_file", "remove_failed_start", "remove_temporary_files",
-           "foreign_files", "seed_dirs"]
+           "foreign_files", "seed_dirs", "read_seeds_file", "write_seeds_file"]
 
 RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "evaluations.csv", "model.safetensors", "model.json",
              "checkpoint.safetensors", "checkpoint.json", "run.json", "curves.png", "diagnostics.csv",
@@ -127,11 +128,23 @@ def remove_temporary_files(run_dir: Path) -> None:
         (run_dir / f".{name}.tmp").unlink(missing_ok=True)
 
 
+def write_seeds_file(run_dir: Path, record: dict[str, Any]) -> None:
+    """A multi-seed run's ``seeds.json``: its algorithm, env and seeds (a text run's config too)."""
+    atomic_write(run_dir / "seeds.json", json.dumps(record).encode())
+
+
+def read_seeds_file(run_dir: str | Path) -> dict[str, Any] | None:
+    """``write_seeds_file``'s record, or None where ``run_dir`` is not a multi-seed run (no
+    readable ``seeds.json`` with a list of seeds)."""
+    try:
+        record = json.loads((Path(run_dir) / "seeds.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) and isinstance(record.get("seeds"), list) else None
+
+
 def seed_dirs(run_dir: str | Path) -> list[Path] | None:
     """A multi-seed run's seed directories (``OUT/seed_k`` for each seed its ``seeds.json`` names,
     in that order, made or not yet), or None where ``run_dir`` is not a multi-seed run."""
-    path = Path(run_dir) / "seeds.json"
-    try:
-        return [Path(run_dir) / f"seed_{s}" for s in json.loads(path.read_text())["seeds"]]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
+    record = read_seeds_file(run_dir)
+    return None if record is None else [Path(run_dir) / f"seed_{s}" for s in record["seeds"]]

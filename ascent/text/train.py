@@ -42,6 +42,7 @@ from ascent.files import atomic_write
 from ascent.logging import truncate_csv
 from ascent.optim import adam
 from ascent.returns import group_normalized_advantages, leave_one_out_advantages
+from ascent.rundir import read_seeds_file, write_seeds_file
 from ascent.text.model import CharTokenizer, TinyCausalLM, Tokenizer, sample_texts, token_log_probs
 from ascent.text.tasks import TASKS, Task, accuracy, supervised_warmup
 
@@ -226,8 +227,8 @@ def train_text_seeds(cfg: TextConfig, seeds: list[int], out: str | Path, *, task
     if len(seeds) < 1 or len(set(seeds)) != len(seeds):
         raise AscentError(f"seeds must be distinct and at least one, got {seeds}")
     prepare_seeds_directory(out, force)
-    (out / "seeds.json").write_text(json.dumps({"algo": cfg.estimator, "env_id": f"text:{cfg.task}",
-                                                "seeds": list(seeds), "config": asdict(cfg)}))
+    write_seeds_file(out, {"algo": cfg.estimator, "env_id": f"text:{cfg.task}", "seeds": list(seeds),
+                           "config": asdict(cfg)})
     return _each_seed(out, cfg, list(seeds), None, task, progress)
 
 
@@ -236,7 +237,9 @@ def resume_text_seeds(out: str | Path, *, updates: int | None = None, task: Task
     """Continue ``train_text_seeds``'s run: each seed from its checkpoint, and a seed that had
     none yet (the run stopped before it got that far) from the start."""
     out = Path(out)
-    saved = json.loads((out / "seeds.json").read_text())
+    saved = read_seeds_file(out)
+    if saved is None or "config" not in saved:
+        raise AscentError(f"cannot resume {out}: no seeds.json of a multi-seed text run there")
     return _each_seed(out, TextConfig(**saved["config"]), list(saved["seeds"]), updates, task, progress)
 
 
@@ -255,11 +258,8 @@ def _each_seed(out: Path, cfg: TextConfig, seeds: list[int], updates: int | None
 
 def is_text_multi_seed(out: str | Path) -> bool:
     """Whether ``out`` holds ``train_text_seeds``'s runs (its seeds.json names a text task)."""
-    path = Path(out) / "seeds.json"
-    try:
-        return path.exists() and str(json.loads(path.read_text()).get("env_id", "")).startswith("text:")
-    except (OSError, ValueError, AttributeError):
-        return False
+    saved = read_seeds_file(out)
+    return saved is not None and str(saved.get("env_id", "")).startswith("text:")
 
 
 def is_text_run(run_dir: str | Path) -> bool:
