@@ -14,7 +14,6 @@ from ascent.files import atomic_write
 __all__ = ["CsvLog", "Progress", "counted", "read_csv", "truncate_csv"]
 
 
-
 def counted(n: int, noun: str) -> str:
     """``n`` and the noun, singular for one: '1 update', '2,048 steps'."""
     return f"{n:,} {noun}{'' if n == 1 else 's'}"

@@ -214,8 +214,11 @@ class RunningNorm(nn.Module):
                 array[...] = value
             return
         x = x.reshape(-1, *self.mean.shape).to(torch.float64)
+        self._merge_tensors(x.mean(0), x.var(0, unbiased=False), x.shape[0])
+
+    def _merge_tensors(self, batch_mean: torch.Tensor, batch_var: torch.Tensor, n: int | torch.Tensor) -> None:
         tensors = (self.mean, self.var, self.count)
-        for tensor, value in zip(tensors, _merged_moments(*tensors, x.mean(0), x.var(0, unbiased=False), x.shape[0])):
+        for tensor, value in zip(tensors, _merged_moments(*tensors, batch_mean, batch_var, n)):
             tensor[...] = value
 
     def moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -227,18 +230,17 @@ class RunningNorm(nn.Module):
         """Replace (mean, var, count), in place (NumPy views of the buffers stay valid)."""
         with torch.no_grad():
             for tensor, value in zip((self.mean, self.var, self.count), (mean, var, count)):
-                tensor.copy_(torch.as_tensor(value, dtype=torch.float64))
+                tensor.copy_(torch.tensor(value, dtype=torch.float64))  # a copy: Ray hands over read-only arrays
 
     def merge(self, mean: np.ndarray, var: np.ndarray, count: np.ndarray) -> None:
         """Merge the moments of ``count`` more rows (as ``moments_added`` gives them)."""
         if float(count) <= 0:
             return
         # copied: Ray hands back read-only arrays
-        batch = [torch.tensor(a, dtype=torch.float64, device=self.mean.device) for a in (mean, var, count)]
-        tensors = (self.mean, self.var, self.count)
+        batch_mean, batch_var, n = (torch.tensor(a, dtype=torch.float64, device=self.mean.device)
+                                    for a in (mean, var, count))
         with torch.no_grad():
-            for tensor, value in zip(tensors, _merged_moments(*tensors, *batch)):
-                tensor[...] = value
+            self._merge_tensors(batch_mean, batch_var, n)
 
     def numpy_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """NumPy views of the (mean, var, count) buffers, writing through to them (for a compiled

@@ -29,9 +29,22 @@ import torch
 from ascent import kernels
 from ascent.envs import BatchedEnv
 from ascent.envs.wrappers import EpisodeTracker, RewardScaler
+from ascent.networks import RunningNorm
 from ascent.policy import ActorCritic
 
-__all__ = ["Rollout", "Collector", "add_values", "value_observations"]
+__all__ = ["Rollout", "Collector", "add_values", "value_observations", "return_moments_tensors",
+           "load_return_moments"]
+
+
+def return_moments_tensors(norm: RunningNorm) -> dict[str, torch.Tensor]:
+    """The reward scaler's return moments as a checkpoint names them, whichever collector (local
+    or Ray) saved them, so that a checkpoint resumes on either backend."""
+    return {f"scaler.{k}": v.clone() for k, v in norm.state_dict().items()}
+
+
+def load_return_moments(norm: RunningNorm, tensors: dict[str, torch.Tensor]) -> None:
+    """``return_moments_tensors``' inverse."""
+    norm.load_state_dict({k[len("scaler."):]: v for k, v in tensors.items() if k.startswith("scaler.")})
 
 
 @dataclass
@@ -267,7 +280,7 @@ class Collector:
             tensors["collector.obs"] = self._obs
         if self.scaler is not None:
             meta["scaler_ret"] = self.scaler.ret.tolist()
-            tensors.update({f"scaler.{k}": v for k, v in self.scaler.norm.state_dict().items()})
+            tensors.update(return_moments_tensors(self.scaler.norm))
         return meta, tensors
 
     def load(self, meta: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
@@ -277,8 +290,7 @@ class Collector:
         if self.scaler is not None:
             if "scaler_ret" in meta:
                 self.scaler.ret.copy_(torch.tensor(meta["scaler_ret"], dtype=torch.float64))
-            self.scaler.norm.load_state_dict({k[len("scaler."):]: v for k, v in tensors.items()
-                                              if k.startswith("scaler.")})
+            load_return_moments(self.scaler.norm, tensors)
         obs = tensors.get("collector.obs")
         self._obs = None if obs is None else obs.to(self.device)
 

@@ -31,7 +31,7 @@ import torch
 
 from ascent.errors import AscentError
 from ascent.networks import RunningNorm, moments_added
-from ascent.rollout import Rollout
+from ascent.rollout import Rollout, load_return_moments, return_moments_tensors
 from ascent.seeds import derive_seed
 
 __all__ = ["RayCollector", "import_ray", "init_ray"]
@@ -103,14 +103,14 @@ class _Worker:
         obs_norm, scaler = self.policy.obs_norm, self.collector.scaler
         if scaler is not None and return_moments is not None:
             scaler.norm.set_moments(*return_moments)
-        obs_before = obs_norm.moments() if obs_norm.enabled else None
-        return_before = scaler.norm.moments() if scaler is not None else None
+        norms = {"obs_moments": obs_norm if obs_norm.enabled else None,
+                 "return_moments": None if scaler is None else scaler.norm}
+        before = {key: norm.moments() for key, norm in norms.items() if norm is not None}
         t = time.perf_counter()
         ro = self.collector.collect_episodes() if num_steps is None else self.collector.collect(num_steps)
         out = {f: getattr(ro, f).numpy() for f in _FIELDS}
-        out["obs_moments"] = None if obs_before is None else moments_added(obs_before, obs_norm.moments())
-        out["return_moments"] = (None if return_before is None or scaler is None
-                                 else moments_added(return_before, scaler.norm.moments()))
+        for key, norm in norms.items():  # what this collection's steps added to each
+            out[key] = None if norm is None else moments_added(before[key], norm.moments())
         out["episodes"] = ro.episodes
         out["seconds"] = time.perf_counter() - t
         return out
@@ -138,7 +138,7 @@ class RayCollector:
         self.broadcast_seconds = 0.0
         self._seed: int | None = cfg.seed
         # the learner's return moments for scale_rewards (the observation moments are the policy's)
-        self.return_norm = RunningNorm((), clip=10.0) if cfg.scale_rewards else None
+        self.return_norm = RunningNorm(()) if cfg.scale_rewards else None
 
     def pids(self) -> list[int]:
         return self.ray.get([w.pid.remote() for w in self.workers])
@@ -206,15 +206,13 @@ class RayCollector:
     def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
         """The workers' envs cannot be copied: a resume starts fresh episodes from the seed, with
         the learner's running statistics (the observation moments are saved with the policy)."""
-        tensors = {} if self.return_norm is None else {f"scaler.{k}": v.clone() for k, v in
-                                                       self.return_norm.state_dict().items()}
+        tensors = {} if self.return_norm is None else return_moments_tensors(self.return_norm)
         return {"tracker": {"returns": [], "lengths": []}, "seed": self._seed}, tensors
 
     def load(self, meta: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
         self._seed = meta.get("seed")
         if self.return_norm is not None:
-            self.return_norm.load_state_dict({k[len("scaler."):]: v for k, v in tensors.items()
-                                              if k.startswith("scaler.")})
+            load_return_moments(self.return_norm, tensors)
 
     def close(self) -> None:
         for w in self.workers:
