@@ -59,9 +59,9 @@ class Agent:
         return gym.spaces.flatten(self._space, obs)
 
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
-        """Actions for raw observations (unclipped; envs clip Box actions to their bounds)."""
+        """The env's actions for raw observations (unclipped; envs clip Box actions to their bounds)."""
         x, single = self._obs(obs)
-        a = self.policy.act(x, deterministic=deterministic).numpy()
+        a = self.policy.action.to_env(self.policy.act(x, deterministic=deterministic).numpy())
         return a[0] if single else a
 
     def value(self, obs: Any) -> np.ndarray:

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from torch.distributions import Bernoulli, Categorical, Distribution, Independent, Normal
@@ -27,6 +28,9 @@ class ActionSpec:
 
     kind: ``"discrete"`` (``n`` choices), ``"box"`` (a float vector of ``shape``, bounds low/high),
     ``"multi_discrete"`` (one choice from each of ``nvec``) or ``"multi_binary"`` (``n`` bits).
+    ``start``: a Discrete's first value, or a MultiDiscrete's per component (Gymnasium's
+    ``start``); empty when every one is 0. The policy samples choices from 0, as indices into its
+    logits, and ``to_env`` adds ``start`` where an action leaves for the env.
     """
 
     kind: str
@@ -35,6 +39,16 @@ class ActionSpec:
     low: list[float] = field(default_factory=list)
     high: list[float] = field(default_factory=list)
     nvec: tuple[int, ...] = ()
+    start: tuple[int, ...] = ()
+
+    @property
+    def offset(self) -> int | tuple[int, ...]:
+        """What ``to_env`` adds: a Discrete's one ``start``, a MultiDiscrete's one per component."""
+        return self.start[0] if self.kind == "discrete" and self.start else self.start
+
+    def to_env(self, choices: np.ndarray) -> np.ndarray:
+        """The env's actions for the policy's choices (one action, or one per row)."""
+        return choices + np.asarray(self.offset, dtype=choices.dtype) if self.start else choices
 
     @property
     def param_dim(self) -> int:
@@ -47,12 +61,12 @@ class ActionSpec:
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "n": self.n, "shape": list(self.shape), "low": self.low, "high": self.high,
-                "nvec": list(self.nvec)}
+                "nvec": list(self.nvec), "start": list(self.start)}
 
     @classmethod
     def from_dict(cls, d: dict) -> ActionSpec:
         return cls(d["kind"], int(d["n"]), tuple(d["shape"]), list(d["low"]), list(d["high"]),
-                   tuple(int(k) for k in d.get("nvec", ())))
+                   tuple(int(k) for k in d.get("nvec", ())), tuple(int(k) for k in d.get("start", ())))
 
 
 def categorical(logits: torch.Tensor) -> Distribution:

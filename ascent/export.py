@@ -1,9 +1,9 @@
 """Export a trained policy for deployment: ONNX or TorchScript, observation normalisation included.
 
 The exported graph maps raw observations ``[B, obs_dim]`` (float32) to the deterministic action
-(argmax of the logits, per component for MultiDiscrete, the bits whose logit is positive for
-MultiBinary, or the Gaussian mean, unclipped: exactly what ``Agent.act(obs, deterministic=True)``
-returns), or with ``distribution=True`` to the distribution's parameters (logits, or mean and
+(argmax of the logits, per component for MultiDiscrete, plus the space's ``start``; the bits
+whose logit is positive for MultiBinary; or the Gaussian mean, unclipped: exactly what
+``Agent.act(obs, deterministic=True)`` returns), or with ``distribution=True`` to the distribution's parameters (logits, or mean and
 log-std). Image policies take the flat pixel vector, as the rollout stores it.
 """
 
@@ -29,6 +29,7 @@ class DeployedPolicy(nn.Module):
     mean: torch.Tensor
     std: torch.Tensor
     log_std: torch.Tensor
+    offset: torch.Tensor
 
     def __init__(self, policy: ActorCritic, distribution: bool = False) -> None:
         super().__init__()
@@ -43,6 +44,9 @@ class DeployedPolicy(nn.Module):
         self.nvec = list(policy.action.nvec)
         self.discrete = self.kind != "box"
         self.distribution = distribution
+        self.shifted = bool(policy.action.start)  # the env's first action value is not 0
+        if self.shifted:
+            self.register_buffer("offset", torch.tensor(policy.action.offset, dtype=torch.long))
         if not self.discrete:
             self.register_buffer("log_std", policy.head.log_std.detach().clone())
 
@@ -54,9 +58,11 @@ class DeployedPolicy(nn.Module):
         if self.discrete and self.distribution:
             return out
         if self.kind == "discrete":
-            return torch.argmax(out, -1)
+            choice = torch.argmax(out, -1)
+            return choice + self.offset if self.shifted else choice
         if self.kind == "multi_discrete":
-            return torch.stack([torch.argmax(x, -1) for x in torch.split(out, self.nvec, -1)], -1)
+            choices = torch.stack([torch.argmax(x, -1) for x in torch.split(out, self.nvec, -1)], -1)
+            return choices + self.offset if self.shifted else choices
         if self.kind == "multi_binary":
             return (out > 0).to(out.dtype)
         if self.distribution:

@@ -73,10 +73,55 @@ def test_bernoulli_sampler_and_distribution_match_the_formula():
 
 
 def test_action_specs_round_trip_and_size_the_actor():
-    for spec, width in ((ActionSpec("multi_discrete", nvec=NVEC), 9), (ActionSpec("multi_binary", n=5), 5)):
+    for spec, width in ((ActionSpec("multi_discrete", nvec=NVEC), 9), (ActionSpec("multi_binary", n=5), 5),
+                        (ActionSpec("discrete", n=4, start=(-2,)), 4),
+                        (ActionSpec("multi_discrete", nvec=NVEC, start=(1, 0, -3)), 9)):
         assert ActionSpec.from_dict(spec.to_dict()) == spec
         policy = ActorCritic(3, spec)
         assert policy.actor[-1].out_features == width
+    # a model saved before ``start`` was recorded loads as starting at 0
+    old = {k: v for k, v in ActionSpec("discrete", n=4).to_dict().items() if k != "start"}
+    assert ActionSpec.from_dict(old) == ActionSpec("discrete", n=4)
+
+
+def test_actions_shift_by_the_spaces_start_on_the_way_to_the_env():
+    from ascent.envs.gym_adapter import action_spec
+
+    choices = np.array([0, 2, 1])
+    discrete = action_spec(gym.spaces.Discrete(3, start=-1))
+    assert discrete.to_env(choices).tolist() == [-1, 1, 0]
+    assert discrete.to_env(np.int64(2)) == 1  # one action, as Agent.act returns it
+    multi = action_spec(gym.spaces.MultiDiscrete([3, 2], start=[10, -1]))
+    assert multi.to_env(np.array([[0, 1], [2, 0]])).tolist() == [[10, 0], [12, -1]]
+    plain = action_spec(gym.spaces.MultiDiscrete([3, 2]))
+    assert plain.start == () and plain.to_env(choices) is choices
+    with pytest.raises(ascent.AscentError, match="flat MultiDiscrete"):
+        action_spec(gym.spaces.MultiDiscrete([[2, 2], [2, 2]]))
+
+
+@pytest.mark.parametrize("env_id, kwargs", [("ascent/DictCue-v0", {"start": -1}),
+                                             ("ascent/DigitMatch-v0", {"start": [5, -2]})])
+def test_actions_that_start_elsewhere_than_0_learn_load_and_export(env_id, kwargs, tmp_path):
+    """The env raises on an action outside its space, so training, ``Agent.act`` and the
+    exported graph must each hand it the shifted values."""
+    run = ascent.train("ppo", env_id, seed=0, steps=4096, out=tmp_path / "run", progress=False, env_kwargs=kwargs,
+                       overrides={"num_envs": 8, "num_steps": 16, "minibatch_size": 64, "lr": 1e-3})
+    assert ascent.evaluate(run.run_dir, episodes=100, seed=7)["mean_return"] >= 0.9
+    agent = ascent.load(run.run_dir)
+    env = gym.make(env_id, **kwargs)
+    scores, flat = [], []
+    for i in range(40):
+        obs, _ = env.reset(seed=100 + i)
+        flat.append(gym.spaces.flatten(env.observation_space, obs))
+        action = agent.act(obs, deterministic=True)
+        assert env.action_space.contains(action), action
+        scores.append(env.step(action)[1])
+    assert np.mean(scores) >= 0.9
+    from ascent.export import export
+
+    graph = torch.jit.load(str(export(run.run_dir, tmp_path / "p.pt", fmt="torchscript")))
+    batch = np.stack(flat).astype(np.float32)
+    np.testing.assert_array_equal(graph(torch.as_tensor(batch)).numpy(), agent.act(batch, deterministic=True))
 
 
 @pytest.mark.parametrize("space, width, flatten", [

@@ -134,13 +134,13 @@ def _import_env_module(env_id: str, module: str) -> None:
 
 def action_spec(space: gym.Space) -> ActionSpec:
     if isinstance(space, gym.spaces.Discrete):
-        if int(space.start) != 0:
-            raise AscentError(f"unsupported action space {space}: a Discrete action space must start at 0")
-        return ActionSpec("discrete", n=int(space.n))
+        start = int(space.start)
+        return ActionSpec("discrete", n=int(space.n), start=(start,) if start else ())
     if isinstance(space, gym.spaces.MultiDiscrete):
-        if space.nvec.ndim != 1 or np.any(space.start != 0):
-            raise AscentError(f"unsupported action space {space}; ascent supports a flat MultiDiscrete starting at 0")
-        return ActionSpec("multi_discrete", nvec=tuple(int(k) for k in space.nvec))
+        if space.nvec.ndim != 1:
+            raise AscentError(f"unsupported action space {space}; ascent supports a flat MultiDiscrete(nvec)")
+        starts = tuple(int(k) for k in space.start)
+        return ActionSpec("multi_discrete", nvec=tuple(int(k) for k in space.nvec), start=starts if any(starts) else ())
     if isinstance(space, gym.spaces.MultiBinary):
         if len(space.shape) != 1:
             raise AscentError(f"unsupported action space {space}; ascent supports a flat MultiBinary(n)")
@@ -386,7 +386,7 @@ class GymnasiumVecEnv:
         if self.action.kind == "box":
             # The sampled action keeps its log-prob; only what the env receives is clipped.
             return np.clip(a.reshape(self.num_envs, *self.action.shape), self._low, self._high)
-        return a
+        return self.action.to_env(a)
 
     def step_into(self, actions: np.ndarray, obs: np.ndarray, next_obs: np.ndarray, reward: np.ndarray,
                   terminated: np.ndarray, truncated: np.ndarray, check: bool = True) -> None:

@@ -9,7 +9,8 @@
 
 One-step tasks for the richer spaces, each solved at return 1 and a coin flip's worth below:
 - ``ascent/BitCopy-v0``: MultiBinary(4) actions; copy the observed bits (reward = share copied).
-- ``ascent/DigitMatch-v0``: MultiDiscrete([3, 3]) actions; name the two observed digits.
+- ``ascent/DigitMatch-v0``: MultiDiscrete([3, 3]) actions; name the two observed digits (``start``
+  shifts the actions' values).
 - ``ascent/DictCue-v0`` / ``ascent/TupleCue-v0``: a Dict (Tuple) observation of a Discrete(3)
   cue and a distracting Box; Discrete(3) actions, reward 1 for naming the cue.
 - ``ascent/PixelCue-v0``: a 10x10 uint8 image with one bright 2x2 square; Discrete(2) actions,
@@ -141,9 +142,13 @@ class BitCopy(_OneStep):
 
 
 class DigitMatch(_OneStep):
-    def __init__(self) -> None:
+    """Name both digits shown one-hot; ``start`` shifts each component's action values, as
+    ``MultiDiscrete(nvec, start=...)`` does, and an action outside the space is an error."""
+
+    def __init__(self, start: tuple[int, int] = (0, 0)) -> None:
         self.observation_space = gym.spaces.Box(0.0, 1.0, (6,), np.float32)
-        self.action_space = gym.spaces.MultiDiscrete([3, 3])
+        self.start = np.asarray(start, dtype=np.int64)
+        self.action_space = gym.spaces.MultiDiscrete([3, 3], start=self.start)
 
     def _draw(self) -> np.ndarray:
         self._digits = self.np_random.integers(0, 3, 2)
@@ -152,16 +157,21 @@ class DigitMatch(_OneStep):
         return obs
 
     def _score(self, action: Any) -> float:
-        return float(np.mean(np.asarray(action).reshape(-1) == self._digits))
+        if not self.action_space.contains(np.asarray(action, dtype=np.int64)):
+            raise ValueError(f"action {action} is not in {self.action_space}")
+        return float(np.mean(np.asarray(action).reshape(-1) - self.start == self._digits))
 
 
 class CueObs(_OneStep):
-    def __init__(self, container: str = "dict") -> None:
+    """Repeat the cue; ``start`` shifts the action values (``Discrete(3, start=...)``), and an
+    action outside the space is an error."""
+
+    def __init__(self, container: str = "dict", start: int = 0) -> None:
         cue, noise = gym.spaces.Discrete(3), gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.container = container
+        self.container, self.start = container, start
         self.observation_space = (gym.spaces.Dict({"cue": cue, "noise": noise}) if container == "dict"
                                   else gym.spaces.Tuple((cue, noise)))
-        self.action_space = gym.spaces.Discrete(3)
+        self.action_space = gym.spaces.Discrete(3, start=start)
 
     def _draw(self) -> Any:
         self._cue = int(self.np_random.integers(0, 3))
@@ -169,7 +179,9 @@ class CueObs(_OneStep):
         return {"cue": self._cue, "noise": noise} if self.container == "dict" else (self._cue, noise)
 
     def _score(self, action: Any) -> float:
-        return float(int(action) == self._cue)
+        if not self.action_space.contains(action):
+            raise ValueError(f"action {action!r} is not in {self.action_space}")
+        return float(int(action) - self.start == self._cue)
 
 
 class PixelCue(_OneStep):
