@@ -161,9 +161,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "and env (the only grouping that accepts runs of different envs)")
     r.add_argument("-o", "--output", help="directory for report.md/.csv/.png (default: the first argument)")
 
-    c = sub.add_parser("config", help="list an algorithm's config fields and defaults")
+    c = sub.add_parser("config", help="list an algorithm's config fields and defaults, or the config a run on ENV uses")
     c.add_argument("algo", help="reinforce | a2c | ppo | trpo, or a text estimator: grpo | rloo | reinforce_ma | "
                    "reinforce_value")
+    c.add_argument("env_id", nargs="?", help="an env: print the config ascent train ALGO ENV would run (its preset "
+                   "applied) as a file for --config")
     c.add_argument("--text", action="store_true", help="the text estimator's fields (for reinforce)")
     return p
 
@@ -507,13 +509,22 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "config":
             from ascent.config import CONFIGS, describe
 
-            if args.algo in CONFIGS and not args.text:
+            text_task = args.env_id is not None and args.env_id.startswith("text:")
+            if args.algo in CONFIGS and not args.text and args.env_id is not None and not text_task:
+                from ascent.config import describe_for_env
+
+                print(describe_for_env(args.algo, args.env_id), end="")
+                return 0
+            if args.algo in CONFIGS and not args.text and not text_task:
                 print(describe(args.algo))
                 if args.algo == "reinforce":
                     print("(its text:TASK estimator's fields: ascent config reinforce --text)")
                 return 0
             from ascent.text.train import ESTIMATORS, describe_text
 
+            if text_task and args.algo not in ESTIMATORS:
+                raise AscentError(f"{args.env_id} is a text task, which {args.algo} does not train; "
+                                  f"use one of {', '.join(ESTIMATORS)}, e.g. ascent config grpo {args.env_id}")
             if args.algo not in ESTIMATORS:
                 from ascent.errors import suggest
 

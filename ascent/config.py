@@ -11,9 +11,11 @@ budget at N / 50), and a resume's extension at N more steps: for smoke-testing s
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import os
 import re
+import textwrap
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
@@ -604,9 +606,40 @@ def _toml_value(v: Any) -> str:
 def to_toml(cfg: Config, note: str = "") -> str:
     """The resolved config as TOML (None fields are left out and come back as their default);
     ``note`` becomes a comment at the top."""
-    lines = [f"# {line}" for line in note.splitlines()]
+    lines = [f"# {line}".rstrip() for line in note.splitlines()]
     lines += [f"{k} = {_toml_value(v)}" for k, v in to_dict(cfg).items() if v is not None]
     return "\n".join(lines) + "\n"
+
+
+def shipped_presets(algo: str) -> list[str]:
+    """The envs ascent ships a preset for with ``algo``: ids, and ``atari`` / ``minatar`` for the
+    suites' shared presets."""
+    names = (p.name for p in (resources.files("ascent") / "presets").iterdir())
+    return sorted((n[len(algo) + 1:-len(".toml")].replace("MinAtar-", "MinAtar/") for n in names
+                   if n.startswith(f"{algo}-") and n.endswith(".toml")), key=str.lower)
+
+
+def describe_for_env(algo: str, env_id: str) -> str:
+    """``ascent config ALGO ENV``: the config ``ascent train ALGO ENV`` would run, as a config file,
+    headed by where its values come from (the preset's own notes included)."""
+    cfg = fresh_config(algo, env_id)
+    path = preset_path(algo, env_id)
+    if path is None:
+        envs = [e for e in shipped_presets(algo) if e not in ("atari", "minatar")]
+        near = difflib.get_close_matches(env_id, envs, n=1, cutoff=0.8)  # a misspelt id, not any other env
+        head = [f"{algo} on {env_id}: no preset ships for this pair, so these are {algo}'s defaults"
+                + (f" (a preset ships for {near[0]})." if near else ".")]
+        notes: list[str] = []
+    else:
+        preset = load_preset(path)
+        default = dataclasses.asdict(config_class(algo)())
+        changed = [k for k in preset if k in default and getattr(cfg, k) != default[k]]
+        head = [f"{algo} on {env_id}: the defaults with the shipped preset {path.name}, which sets "
+                + ", ".join(changed) + "."]
+        notes = [line[1:].strip() for line in path.read_text().splitlines() if line.startswith("#")]
+    head.append(f"To change them: save this file, edit it, and run ascent train {algo} {env_id} --config FILE.")
+    wrapped = [w for line in head for w in textwrap.wrap(line, 96)]
+    return to_toml(cfg, "\n".join(wrapped + ([""] + notes if notes else [])))
 
 
 def describe(algo: str) -> str:
@@ -618,4 +651,7 @@ def describe(algo: str) -> str:
     for f in dataclasses.fields(cls):
         doc = f.metadata.get("doc") or base_docs.get(f.name, "")
         rows.append(f"  {f.name:<22} {_toml_value(getattr(default, f.name)) if getattr(default, f.name) is not None else 'none':<14} {doc}")
-    return f"{algo} config fields (name, default, meaning):\n" + "\n".join(rows)
+    presets = shipped_presets(algo)
+    tail = (f"\n\npresets shipped for {algo} (ascent config {algo} ENV prints the config a run on ENV uses): "
+            + ", ".join(presets)) if presets else ""
+    return f"{algo} config fields (name, default, meaning):\n" + "\n".join(rows) + tail

@@ -103,9 +103,38 @@ def test_version_and_config_explain_every_field() -> None:
     from ascent.config import describe
 
     for algo in ("reinforce", "a2c", "ppo", "trpo"):
-        text = describe(algo)
-        for line in text.splitlines()[1:]:
+        fields, _, presets = describe(algo).partition("\n\n")
+        for line in fields.splitlines()[1:]:
             assert len(line.split(None, 2)) == 3, f"{algo}: no meaning for {line.split()[0]}"
+        assert presets.startswith(f"presets shipped for {algo}") and "CartPole-v1" in presets
+
+
+def test_config_for_an_env_is_the_file_that_reruns_what_train_would_use(tmp_path: Path) -> None:
+    """``ascent config ALGO ENV`` prints, as a --config file, exactly the config ``ascent train ALGO
+    ENV`` resolves, headed by the preset it comes from, the fields that preset changes and its
+    notes; a pair without a preset says so, and names the preset a misspelt id was meant for."""
+    from ascent.config import fresh_config
+
+    for algo, env_id, preset in (("ppo", "LunarLander-v3", "ppo-LunarLander-v3.toml"),
+                                 ("ppo", "ALE/Breakout-v5", "ppo-atari.toml"),
+                                 ("trpo", "Hopper-v5", "trpo-Hopper-v5.toml"), ("a2c", "Acrobot-v1", None)):
+        p = _cli("config", algo, env_id)
+        assert p.returncode == 0, p.stderr
+        path = tmp_path / f"{algo}-{env_id.replace('/', '-')}.toml"
+        path.write_text(p.stdout)
+        assert fresh_config(algo, env_id, config=path) == fresh_config(algo, env_id)
+        head = p.stdout.split("\n#\n")[0].replace("\n# ", " ")
+        if preset is None:
+            assert "no preset ships for this pair" in head and "(a preset ships" not in head
+        else:
+            assert f"the shipped preset {preset}" in head and "source:" in p.stdout
+    assert "which sets num_envs, num_steps, epochs, gae_lambda, gamma, ent_coef." in _cli(
+        "config", "ppo", "LunarLander-v3").stdout.replace("\n# ", " ")
+    near = _cli("config", "ppo", "Lunarlander-v3").stdout.replace("\n# ", " ")
+    assert "no preset ships for this pair" in near and "(a preset ships for LunarLander-v3)" in near
+    assert _cli("config", "reinforce", "text:addition").stdout.startswith("reinforce text config fields")
+    wrong = _cli("config", "ppo", "text:addition")
+    assert wrong.returncode == 2 and wrong.stderr.count("\n") == 1 and "ppo does not train" in wrong.stderr
 
 
 def test_plot_writes_beside_the_first_run_and_report_refuses_mixed_envs(tmp_path: Path) -> None:

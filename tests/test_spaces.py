@@ -374,6 +374,22 @@ def test_a_namespace_without_its_package_names_the_extra(monkeypatch):
         check_env_id("MinAtar/Breakout-v1")
 
 
+def test_a_gymnasium_env_without_its_simulator_names_the_extra(monkeypatch, tmp_path):
+    """LunarLander imports Box2D when it is made: without it, training stops in one line that
+    names ascent's extra (a prebuilt wheel), not Gymnasium's hint to build box2d-py from source."""
+    import sys
+
+    from ascent.errors import AscentError
+
+    for name in [m for m in sys.modules if m.startswith("gymnasium.envs.box2d") or m.startswith("Box2D")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "Box2D", None)  # as if not installed
+    with pytest.raises(AscentError, match=r"^LunarLander-v3 needs Box2D, which is not installed: "
+                                          r"pip install 'ascent\[box2d\]'$"):
+        ascent.train("ppo", "LunarLander-v3", steps=64, out=tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_shared_encoder_runs_once_for_both_networks_and_trains(tmp_path):
     """share_encoder: one CNN feeds actor and critic; evaluate_actions equals dist() and value();
     the value loss reaches the shared features; the run trains, reloads and evaluates the same."""

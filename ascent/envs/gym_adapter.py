@@ -32,6 +32,10 @@ _NAMESPACES = {
     "ALE/": ("ale_py", None, "atari"),
     "NoFrameskip-v4": ("ale_py", None, "atari"),  # a suffix: the v4 Atari ids
 }
+# Gymnasium's env families whose simulator is an optional package: (its name, ascent's extra for it).
+# Gymnasium's own hint for Box2D builds box2d-py from source (it needs swig and a compiler); the
+# extra installs the prebuilt wheel.
+_SIMULATORS = {"gymnasium.envs.box2d.": ("Box2D", "box2d"), "gymnasium.envs.mujoco.": ("MuJoCo", "mujoco")}
 # Modules a namespace's package imports at its own import but uses only to draw: minatar imports
 # seaborn (and with it scipy.stats) for the colour palette of its rgb_array frames, 2-3 s of every
 # MinAtar run's start-up; they are bound lazily (loaded at first use, as --video does)
@@ -104,12 +108,23 @@ def _make(make_one: Callable[[], gym.Env], env_id: str) -> gym.Env:
         env = make_one()
     except AscentError:
         raise
+    except gym.error.DependencyNotInstalled as e:
+        raise AscentError(_missing_simulator(env_id, e)) from None
     except Exception as e:  # noqa: BLE001 - the user's env or kwargs: one line, not a traceback
         raise AscentError(f"making env {env_id} raised {type(e).__name__}: {e}") from None
     if not isinstance(env, gym.Env):
         raise AscentError(f"the env factory for {env_id} returned {type(env).__name__}, not a gymnasium.Env; "
                           "give env=lambda: gym.make(...)")
     return env
+
+
+def _missing_simulator(env_id: str, error: Exception) -> str:
+    spec = gym.registry.get(env_id.split(":", 1)[-1])
+    entry = str(getattr(spec, "entry_point", ""))
+    for prefix, (package, extra) in _SIMULATORS.items():
+        if entry.startswith(prefix):
+            return f"{env_id} needs {package}, which is not installed: pip install 'ascent[{extra}]'"
+    return f"making env {env_id} needs a package that is not installed: {error}"
 
 
 def _a(noun: str) -> str:
