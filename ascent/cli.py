@@ -231,7 +231,8 @@ def _train(args: argparse.Namespace) -> int:
         fresh_config(args.algo, args.env_id, overrides={**sets, **({"env_kwargs": env_kwargs} if env_kwargs else {})},
                      **settings)
     result = ascent.train(args.algo or "", args.env_id, out=args.out, overrides=sets, env_kwargs=env_kwargs,
-                          force=args.force, resume=args.resume, progress=not args.quiet, **settings)
+                          force=args.force, resume=args.resume, progress=not args.quiet, on_signal="return",
+                          **settings)
     print(result)
     print(f"curves: {result.run_dir / 'curves.png'}")
     return 0 if not result.stop_reason.startswith("stopped by SIG") else 130

@@ -638,7 +638,7 @@ def describe_for_env(algo: str, env_id: str) -> str:
                 + ", ".join(changed) + "."]
         notes = [line[1:].strip() for line in path.read_text().splitlines() if line.startswith("#")]
     head.append(f"To change them: save this file, edit it, and run ascent train {algo} {env_id} --config FILE.")
-    wrapped = [w for line in head for w in textwrap.wrap(line, 96)]
+    wrapped = [w for line in head for w in textwrap.wrap(line, 96, break_on_hyphens=False)]
     return to_toml(cfg, "\n".join(wrapped + ([""] + notes if notes else [])))
 
 

@@ -195,7 +195,9 @@ def train_seeds(
     try:
         if width == 1:
             drawer = CurvesDrawer(enabled=curves, nice=10)
-            results = [_one(job) for job in jobs]
+            # a Ctrl-C or SIGTERM, once the seed in training is saved, ends the seeds here as it
+            # would end any script (resume continues them all)
+            results = [_one({**job, "on_signal": "raise"}) for job in jobs]
         else:
             # fork: the workers inherit the imported torch and ascent, so a run costs no second import.
             # They are daemonic: a preset's env_workers = 0 steps a seed's envs in its worker, as the
@@ -204,7 +206,8 @@ def train_seeds(
             share = max(1, cpu_cores() // width)
             with multiprocessing.get_context("fork").Pool(width, initializer=_worker_start, initargs=(share,)) as pool:
                 drawer = CurvesDrawer(enabled=curves, nice=10)  # after the fork, where it starts the helper: no worker holds its pipe
-                for job, result in zip(jobs, pool.imap(_one, jobs)):
+                # a worker's seed stopped by a signal comes back saved; the worker lives on for the pool
+                for job, result in zip(jobs, pool.imap(_one, [{**job, "on_signal": "return"} for job in jobs])):
                     results.append(result)
                     if progress and "error" not in result:
                         print(f"{Path(job.get('out') or job['resume']).name}: {result['stop']}; "

@@ -108,6 +108,15 @@ class RunResult:
         return f"<table>{body}</table>"
 
 
+class _SignalStop(BaseException):
+    """A run stopped by SIGINT or SIGTERM, its checkpoint saved: raised past the run's own cleanup
+    (its lock, its envs, its Ray workers) to ``train``, which hands the signal on."""
+
+    def __init__(self, result: RunResult, signum: int) -> None:
+        super().__init__(result.stop_reason)
+        self.result, self.signum = result, signum
+
+
 class _StopFlag:
     """SIGINT/SIGTERM set a flag; the loop finishes the current update, saves, and exits."""
 
@@ -154,6 +163,7 @@ def train(
     env_kwargs: dict[str, Any] | None = None,
     on_update: Callable[[UpdateEvent], bool | None] | None = None,
     curves: bool = True,
+    on_signal: str = "raise",
 ) -> Any:
     """Train ``algo`` on ``env_id`` and return the run's result; every file lands in the run directory.
 
@@ -172,7 +182,30 @@ def train(
     ``seeds=K`` (seeds 0 to K-1, or ``seed`` to ``seed``+K-1; or a list of seeds) trains one ordinary
     run per seed under ``out/seed_k``, in parallel worker processes (``ascent.multiseed.train_seeds``),
     and returns a ``MultiSeedResult``; with ``resume=OUT`` it continues every seed.
+    A Ctrl-C (SIGINT) or SIGTERM finishes the current update and saves a checkpoint that
+    ``resume`` continues. Then, with ``on_signal="raise"``, the signal goes on to the handler that
+    was in place before the run, so it acts as it would have without ascent: Python's own raises
+    KeyboardInterrupt, and SIGTERM's default ends the process. A script that trains runs one
+    after another stops there. With ``on_signal="return"``, the result comes back with
+    ``stop_reason`` "stopped by SIGINT" (or SIGTERM) instead.
     """
+    if on_signal not in ("raise", "return"):
+        raise AscentError(f"on_signal={on_signal!r}: give 'raise' or 'return'")
+    try:
+        return _train(algo, env_id, seed, steps, episodes, target, out, overrides, config, preset, device, force,
+                      resume, progress, log_every, stop_at_steps, seeds, env, env_kwargs, on_update, curves)
+    except _SignalStop as stop:
+        if on_signal == "raise":
+            signal.raise_signal(stop.signum)  # (a handler that returns, or SIG_IGN, lets the result come back)
+        return stop.result
+
+
+def _train(algo: str, env_id: str | None, seed: int | None, steps: int | None, episodes: int | None,
+           target: float | str | None, out: str | Path | None, overrides: dict[str, Any] | None,
+           config: str | Path | None, preset: str | Path | None, device: str | None, force: bool,
+           resume: str | Path | None, progress: bool, log_every: int, stop_at_steps: int | None,
+           seeds: int | list[int] | None, env: Any, env_kwargs: dict[str, Any] | None,
+           on_update: Callable[[UpdateEvent], bool | None] | None, curves: bool) -> Any:
     env_id, factory, note = _env_source(env_id if env is None else env, env_kwargs)
     if env_kwargs:
         overrides = {**(overrides or {}), "env_kwargs": dict(env_kwargs)}
@@ -459,10 +492,12 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
         # last: the checkpoint that says "finished" is written only once every other file is, so a
         # kill before it resumes from the previous checkpoint and writes them all again
         save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters, gradient.record())
+    result = RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates,
+                       counters.train_seconds, stop_reason.startswith("reached"), stop_reason, recorder.returns)
     if stop_reason.startswith("stopped by SIG"):
         print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
-    return RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates,
-                     counters.train_seconds, stop_reason.startswith("reached"), stop_reason, recorder.returns)
+        raise _SignalStop(result, signal.Signals[stop_reason.split()[-1]])
+    return result
 
 
 _cores_per_run: int | None = None

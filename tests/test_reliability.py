@@ -155,6 +155,56 @@ def test_sigterm_saves_and_resumes(tmp_path, cli_env):
     assert 0 < meta["counters"]["steps"] < 400_000
 
 
+TWO_RUNS = """
+import sys, ascent
+out, mode = sys.argv[1], sys.argv[2]
+for k, steps in ((0, 50_000_000), (1, 2048)):
+    run = ascent.train("ppo", "CartPole-v1", seed=k, steps=steps, target=None, out=f"{out}/run{k}", progress=False,
+                       curves=False, on_signal=mode)
+    print("returned", k, run.stop_reason, flush=True)
+"""
+
+
+@pytest.mark.parametrize("sig, mode", [(signal.SIGINT, "raise"), (signal.SIGTERM, "raise"), (signal.SIGINT, "return")])
+def test_a_signal_saves_the_run_then_acts_as_it_would_on_the_script(sig, mode, tmp_path, cli_env):
+    """A script training runs one after another: a Ctrl-C saves the run in training, then raises
+    KeyboardInterrupt (a SIGTERM ends the process), so the next run never starts; with
+    on_signal="return" the run comes back stopped and the script goes on."""
+    proc = subprocess.Popen([sys.executable, "-c", TWO_RUNS, str(tmp_path), mode], env=cli_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    def updates_done() -> int:  # updates.csv is made before the loop (and its handlers) starts: wait for a row
+        path = tmp_path / "run0" / "updates.csv"
+        return len(path.read_text().splitlines()) - 1 if path.exists() else 0
+
+    deadline = time.time() + 120
+    while updates_done() < 1 and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=120)
+    name = signal.Signals(sig).name
+    assert f"stopped by {name}: checkpoint saved" in stderr, stderr
+    assert (tmp_path / "run0" / "checkpoint.safetensors").exists()
+    steps = json.loads((tmp_path / "run0" / "checkpoint.json").read_text())["counters"]["steps"]
+    assert 0 < steps < 50_000_000
+    if mode == "return":
+        assert proc.returncode == 0, stderr
+        assert stdout.splitlines() == [f"returned 0 stopped by {name}", "returned 1 step budget 2,048 reached"]
+        return
+    assert not (tmp_path / "run1").exists() and "returned" not in stdout
+    if sig == signal.SIGINT:
+        assert proc.returncode in (-signal.SIGINT, 130) and stderr.rstrip().endswith("KeyboardInterrupt"), stderr
+    else:
+        assert proc.returncode == -signal.SIGTERM, stderr
+    resumed = ascent.train("ppo", resume=tmp_path / "run0", steps=steps + 2048, progress=False, curves=False)
+    assert resumed.steps >= steps + 2048
+
+
+def test_on_signal_takes_raise_or_return(tmp_path):
+    with pytest.raises(AscentError, match="on_signal='stop'"):
+        ascent.train("ppo", "CartPole-v1", steps=64, out=tmp_path / "r", progress=False, on_signal="stop")
+    assert not (tmp_path / "r").exists()
+
+
 def test_async_envs_leave_the_trainers_own_sigterm_handling_alone(tmp_path):
     """Gymnasium builds one env in the trainer to read the spaces: the workers' SIGTERM setting
     must not stick to the trainer (a Pool that later terminates its forks would hang)."""
