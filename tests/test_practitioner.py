@@ -117,7 +117,7 @@ def test_config_for_an_env_is_the_file_that_reruns_what_train_would_use(tmp_path
 
     for algo, env_id, preset in (("ppo", "LunarLander-v3", "ppo-LunarLander-v3.toml"),
                                  ("ppo", "ALE/Breakout-v5", "ppo-atari.toml"),
-                                 ("trpo", "Hopper-v5", "trpo-Hopper-v5.toml"), ("a2c", "Acrobot-v1", None)):
+                                 ("trpo", "Hopper-v5", "trpo-Hopper-v5.toml"), ("reinforce", "Acrobot-v1", None)):
         p = _cli("config", algo, env_id)
         assert p.returncode == 0, p.stderr
         path = tmp_path / f"{algo}-{env_id.replace('/', '-')}.toml"
