@@ -10,7 +10,6 @@ import os
 import random
 import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +35,7 @@ from ascent.plots import CurvesDrawer
 from ascent.policy import ActorCritic
 from ascent.recording import Recorder
 from ascent.rollout import Collector, add_values
+from ascent.stopping import SignalStop, StopFlag, hand_on, stopped_message
 
 __all__ = ["train", "RunResult", "UpdateEvent"]
 
@@ -108,38 +108,6 @@ class RunResult:
         return f"<table>{body}</table>"
 
 
-class _SignalStop(BaseException):
-    """A run stopped by SIGINT or SIGTERM, its checkpoint saved: raised past the run's own cleanup
-    (its lock, its envs, its Ray workers) to ``train``, which hands the signal on."""
-
-    def __init__(self, result: RunResult, signum: int) -> None:
-        super().__init__(result.stop_reason)
-        self.result, self.signum = result, signum
-
-
-class _StopFlag:
-    """SIGINT/SIGTERM set a flag; the loop finishes the current update, saves, and exits."""
-
-    def __init__(self) -> None:
-        self.signal: int | None = None
-        self._old: dict[int, Any] = {}
-
-    def __enter__(self) -> _StopFlag:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.signal is not None:  # a second Ctrl-C: stop at once
-            raise KeyboardInterrupt
-        self.signal = signum
-
-    def __exit__(self, *exc: Any) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
 def train(
     algo: str,
     env_id: str | None = None,
@@ -194,10 +162,9 @@ def train(
     try:
         return _train(algo, env_id, seed, steps, episodes, target, out, overrides, config, preset, device, force,
                       resume, progress, log_every, stop_at_steps, seeds, env, env_kwargs, on_update, curves)
-    except _SignalStop as stop:
-        if on_signal == "raise":
-            signal.raise_signal(stop.signum)  # (a handler that returns, or SIG_IGN, lets the result come back)
-        return stop.result
+    except SignalStop as stop:
+        stopped = stop  # handed on below, outside this except: its traceback is the signal's alone
+    return hand_on(stopped) if on_signal == "raise" else stopped.result
 
 
 def _train(algo: str, env_id: str | None, seed: int | None, steps: int | None, episodes: int | None,
@@ -449,7 +416,7 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
     else:
         counters.finished = ""
         threads = update_threads(cfg)  # the run's share of the cores does not change while it runs
-        with _StopFlag() as stop:
+        with StopFlag() as stop:
             while True:
                 steps_before = counters.steps
                 metrics = _iteration(cfg, module, policy, optimizers, collector, gradient, counters, recorder, start,
@@ -495,8 +462,9 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
     result = RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates,
                        counters.train_seconds, stop_reason.startswith("reached"), stop_reason, recorder.returns)
     if stop_reason.startswith("stopped by SIG"):
-        print(f"{stop_reason}: checkpoint saved; continue with: ascent train --resume {run_dir}", file=sys.stderr)
-        raise _SignalStop(result, signal.Signals[stop_reason.split()[-1]])
+        signum = signal.Signals[stop_reason.split()[-1]]
+        print(stopped_message(signum, run_dir), file=sys.stderr)
+        raise SignalStop(signum, result)
     return result
 
 

@@ -334,6 +334,45 @@ def test_a_text_run_killed_mid_update_resumes_to_the_same_files(tmp_path, monkey
     assert (tmp_path / "cut" / "curves.png").stat().st_size > 10_000
 
 
+def test_a_ctrl_c_saves_the_text_run_at_its_update_then_raises(tmp_path, monkeypatch, capsys) -> None:
+    """A real SIGINT during update 3 (checkpoints fall every 2 updates): the run finishes that
+    update, checkpoints it, and only then raises KeyboardInterrupt, unlocked; the resume ends with
+    every file as the uninterrupted run has it."""
+    import signal
+
+    from safetensors.torch import load_file
+
+    import ascent.text.train as text_train
+    from ascent.rundir import RunLock
+    from ascent.text import resume_text
+
+    cfg = TextConfig.for_estimator("grpo", **SHORT)
+    whole = train_text(cfg, tmp_path / "whole")
+    real, calls = text_train.accuracy, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:  # the starting accuracy, then update 1, 2 and 3's
+            signal.raise_signal(signal.SIGINT)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(text_train, "accuracy", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train_text(cfg, tmp_path / "cut")
+    monkeypatch.setattr(text_train, "accuracy", real)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert f"stopped by SIGINT: checkpoint saved; continue with: ascent train --resume {tmp_path / 'cut'}" in (
+        capsys.readouterr().err)
+    assert len(_rows(tmp_path / "cut" / "updates.csv")) == 1 + 3  # update 3 done and saved, not lost
+    RunLock(tmp_path / "cut").release()  # not left locked
+    resumed = resume_text(tmp_path / "cut")
+    assert resumed["updates"] == 6 and resumed["accuracy"] == whole["accuracy"]
+    assert _rows(whole["run_dir"] / "episodes.csv") == _rows(tmp_path / "cut" / "episodes.csv")
+    assert _rows(whole["run_dir"] / "updates.csv", "time") == _rows(tmp_path / "cut" / "updates.csv", "time")
+    a, b = load_file(str(whole["run_dir"] / "model.safetensors")), load_file(str(tmp_path / "cut" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_a_finished_text_run_resumed_changes_nothing_and_a_new_budget_extends_it(tmp_path, capsys) -> None:
     from ascent.text import resume_text
 

@@ -43,6 +43,7 @@ from ascent.logging import truncate_csv
 from ascent.optim import adam
 from ascent.returns import group_normalized_advantages, leave_one_out_advantages
 from ascent.rundir import read_seeds_file, write_seeds_file
+from ascent.stopping import SignalStop, StopFlag, hand_on, stopped_message
 from ascent.text.model import CharTokenizer, TinyCausalLM, Tokenizer, sample_texts, token_log_probs
 from ascent.text.tasks import TASKS, Task, accuracy, supervised_warmup
 
@@ -177,12 +178,15 @@ def train_text(cfg: TextConfig, out: str | Path, *, task: Task | None = None, in
         _use_threads(cfg)  # before the warm-up, which is part of the run
         run = _TextRun.start(cfg, task, init)
         return run.train(out, progress, started)
+    except SignalStop as stop:
+        stopped = stop
     except BaseException:
         if not started:  # failed or stopped before its first update (in the warm-up): no run directory left
             remove_failed_start(out, created)
         raise
     finally:
         lock.release()
+    return hand_on(stopped)  # once the run is saved and unlocked: a Ctrl-C's KeyboardInterrupt
 
 
 def resume_text(run_dir: str | Path, *, updates: int | None = None, task: Task | None = None,
@@ -213,7 +217,11 @@ def resume_text(run_dir: str | Path, *, updates: int | None = None, task: Task |
         _use_threads(cfg)
         run = _TextRun.restore(cfg, task, tensors, meta, run_dir)
         print(f"resumed {run_dir} at update {run.update}", file=sys.stderr)
-        return run.train(run_dir, progress, [True])
+        try:
+            return run.train(run_dir, progress, [True])
+        except SignalStop as stop:
+            stopped = stop
+    return hand_on(stopped)  # outside the lock: a Ctrl-C's KeyboardInterrupt, once the run is saved
 
 
 def train_text_seeds(cfg: TextConfig, seeds: list[int], out: str | Path, *, task: Task | None = None,
@@ -426,70 +434,83 @@ class _TextRun:
         if not resuming:
             episodes.writerow(["update", "prompt", "completion", "reward"])
         up_writer: csv.DictWriter | None = None
+        stopped_by: int | None = None
         try:
             started.append(True)
-            while self.update < cfg.updates:
-                self.update += 1
-                update = self.update
-                pairs = task.batch(cfg.prompts, self.rng)
-                prompts = [p for p, _ in pairs]
-                model.eval()
-                s, texts = sample_texts(model, tok, prompts, cfg.group, task.max_new, cfg.temperature, self.gen)
-                rewards = torch.tensor([task.reward(prompts[i // cfg.group], t) for i, t in enumerate(texts)])
-                for i, (t, r) in enumerate(zip(texts, rewards.tolist())):
-                    episodes.writerow([update, prompts[i // cfg.group], t, r])
-                with torch.no_grad():
-                    ref_lp = token_log_probs(self.reference, s.tokens, s.prompt_len, tok.EOS)
-                    values = _values(model, s.tokens, s.prompt_len) if cfg.estimator == "reinforce_value" else None
-                adv = advantages(rewards.reshape(cfg.prompts, cfg.group), cfg, self.baseline, values)
-                batch = sequence.SequenceBatch(s.mask, s.log_probs, ref_lp, adv)
-                model.train()
-                lr = _lr_at(cfg, update)
-                for group in self.opt.param_groups:  # set every update: a resumed run's lr is its update's
-                    group["lr"] = lr
-                for _ in range(cfg.epochs):
-                    lp = token_log_probs(model, s.tokens, s.prompt_len, tok.EOS)
-                    loss, metrics = sequence.loss(lp, batch, cfg.clip, cfg.kl_coef, cfg.norm)
-                    if cfg.estimator == "reinforce_value":
-                        value_loss = (_values(model, s.tokens, s.prompt_len) - rewards).square().mean()
-                        loss = loss + cfg.vf_coef * value_loss
-                        metrics["loss/value"] = value_loss.detach()
-                    self.opt.zero_grad()
-                    loss.backward()
-                    grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm or math.inf))
-                    self.opt.step()
-                if update % cfg.eval_every == 0 or update == cfg.updates:
-                    self.accuracy = accuracy(model, tok, task, held_out)
-                    if cfg.stop_at_accuracy and self.accuracy >= cfg.stop_at_accuracy:
-                        cfg = self.cfg = TextConfig(**{**asdict(cfg), "updates": update})  # done: the budget ends here
-                self.seconds = time.perf_counter() - start
-                row = {"update": update, "samples": update * cfg.prompts * cfg.group, "time": round(self.seconds, 3),
-                       "reward/mean": float(rewards.mean()), **{k: float(v) for k, v in metrics.items()},
-                       "policy/entropy": float(sequence.reduce_tokens(s.entropy, s.mask, "token")),
-                       "grad/norm": grad_norm, "train/lr": lr, "eval/accuracy": self.accuracy}
-                if up_writer is None:
-                    up_writer = csv.DictWriter(up_file, fieldnames=list(row))
-                    if not resuming:
-                        up_writer.writeheader()
-                up_writer.writerow(row)
-                if progress:
-                    print(f"update {update}: reward {float(rewards.mean()):.3f}, held-out accuracy "
-                          f"{self.accuracy:.3f}", flush=True)
-                if cfg.checkpoint_every and update % cfg.checkpoint_every == 0 and update < cfg.updates:
-                    ep_file.flush()
-                    up_file.flush()
-                    self.checkpoint(out, finished=False)
+            with StopFlag() as stop:
+                while self.update < cfg.updates:
+                    self.update += 1
+                    update = self.update
+                    pairs = task.batch(cfg.prompts, self.rng)
+                    prompts = [p for p, _ in pairs]
+                    model.eval()
+                    s, texts = sample_texts(model, tok, prompts, cfg.group, task.max_new, cfg.temperature, self.gen)
+                    rewards = torch.tensor([task.reward(prompts[i // cfg.group], t) for i, t in enumerate(texts)])
+                    for i, (t, r) in enumerate(zip(texts, rewards.tolist())):
+                        episodes.writerow([update, prompts[i // cfg.group], t, r])
+                    with torch.no_grad():
+                        ref_lp = token_log_probs(self.reference, s.tokens, s.prompt_len, tok.EOS)
+                        values = _values(model, s.tokens, s.prompt_len) if cfg.estimator == "reinforce_value" else None
+                    adv = advantages(rewards.reshape(cfg.prompts, cfg.group), cfg, self.baseline, values)
+                    batch = sequence.SequenceBatch(s.mask, s.log_probs, ref_lp, adv)
+                    model.train()
+                    lr = _lr_at(cfg, update)
+                    for group in self.opt.param_groups:  # set every update: a resumed run's lr is its update's
+                        group["lr"] = lr
+                    for _ in range(cfg.epochs):
+                        lp = token_log_probs(model, s.tokens, s.prompt_len, tok.EOS)
+                        loss, metrics = sequence.loss(lp, batch, cfg.clip, cfg.kl_coef, cfg.norm)
+                        if cfg.estimator == "reinforce_value":
+                            value_loss = (_values(model, s.tokens, s.prompt_len) - rewards).square().mean()
+                            loss = loss + cfg.vf_coef * value_loss
+                            metrics["loss/value"] = value_loss.detach()
+                        self.opt.zero_grad()
+                        loss.backward()
+                        grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm or math.inf))
+                        self.opt.step()
+                    if update % cfg.eval_every == 0 or update == cfg.updates:
+                        self.accuracy = accuracy(model, tok, task, held_out)
+                        if cfg.stop_at_accuracy and self.accuracy >= cfg.stop_at_accuracy:
+                            cfg = self.cfg = TextConfig(**{**asdict(cfg), "updates": update})  # done: the budget ends here
+                    self.seconds = time.perf_counter() - start
+                    row = {"update": update, "samples": update * cfg.prompts * cfg.group, "time": round(self.seconds, 3),
+                           "reward/mean": float(rewards.mean()), **{k: float(v) for k, v in metrics.items()},
+                           "policy/entropy": float(sequence.reduce_tokens(s.entropy, s.mask, "token")),
+                           "grad/norm": grad_norm, "train/lr": lr, "eval/accuracy": self.accuracy}
+                    if up_writer is None:
+                        up_writer = csv.DictWriter(up_file, fieldnames=list(row))
+                        if not resuming:
+                            up_writer.writeheader()
+                    up_writer.writerow(row)
+                    if progress:
+                        print(f"update {update}: reward {float(rewards.mean()):.3f}, held-out accuracy "
+                              f"{self.accuracy:.3f}", flush=True)
+                    due = cfg.checkpoint_every and update % cfg.checkpoint_every == 0
+                    if (due or stop.signal is not None) and update < cfg.updates:
+                        ep_file.flush()
+                        up_file.flush()
+                        self.checkpoint(out, finished=False)
+                    if stop.signal is not None and update < cfg.updates:  # (at the last update: finish)
+                        stopped_by = stop.signal
+                        break
         finally:
             ep_file.close()
             up_file.close()
+        if stopped_by is not None:
+            print(stopped_message(stopped_by, out), file=sys.stderr)
+            raise SignalStop(stopped_by, self.summary(out))
         # the files first, the checkpoint that says "finished" last: a kill before it resumes and
         # writes them all again
         save_tensors(out / "model", model.state_dict(), {"alphabet": task.alphabet, "task": task.name,
                                                          "config": asdict(cfg)}, "text-model")
         _draw_curves(out)
         self.checkpoint(out, finished=True)
+        return self.summary(out)
+
+    def summary(self, out: Path) -> dict[str, Any]:
+        """What ``train_text`` returns."""
         return {"run_dir": out, "accuracy_before": self.before, "accuracy": self.accuracy, "seconds": self.seconds,
-                "updates": self.update, "samples": self.update * cfg.prompts * cfg.group}
+                "updates": self.update, "samples": self.update * self.cfg.prompts * self.cfg.group}
 
     def checkpoint(self, out: Path, finished: bool) -> None:
         tensors: dict[str, torch.Tensor] = {f"model.{k}": v for k, v in self.model.state_dict().items()}
