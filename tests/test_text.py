@@ -314,23 +314,30 @@ def _train_killed_in_update(cfg: TextConfig, out, update: int, monkeypatch) -> N
     monkeypatch.setattr(text_train, "accuracy", real)
 
 
-def test_a_text_run_killed_mid_update_resumes_to_the_same_files(tmp_path, monkeypatch) -> None:
-    """Killed in the middle of update 5 (its samples already in episodes.csv), the run resumes from
-    its update-4 checkpoint and ends with every file as the uninterrupted run has it."""
+def _resumes_to_the_same_files(whole: dict, cut) -> None:
+    """``cut``, resumed, ends with every file as the uninterrupted run ``whole`` has it."""
     from safetensors.torch import load_file
 
     from ascent.text import resume_text
+
+    resumed = resume_text(cut)
+    assert resumed["updates"] == whole["updates"] and resumed["accuracy"] == whole["accuracy"]
+    assert _rows(whole["run_dir"] / "episodes.csv") == _rows(cut / "episodes.csv")
+    assert _rows(whole["run_dir"] / "updates.csv", "time") == _rows(cut / "updates.csv", "time")
+    a, b = load_file(str(whole["run_dir"] / "model.safetensors")), load_file(str(cut / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_text_run_killed_mid_update_resumes_to_the_same_files(tmp_path, monkeypatch) -> None:
+    """Killed in the middle of update 5 (its samples already in episodes.csv), the run resumes from
+    its update-4 checkpoint and ends with every file as the uninterrupted run has it."""
+
 
     cfg = TextConfig.for_estimator("grpo", **SHORT)
     whole = train_text(cfg, tmp_path / "whole")
     _train_killed_in_update(cfg, tmp_path / "cut", 5, monkeypatch)
     assert len(_rows(tmp_path / "cut" / "episodes.csv")) == 1 + 5 * 16  # update 5's samples were written
-    resumed = resume_text(tmp_path / "cut")
-    assert resumed["updates"] == 6 and resumed["accuracy"] == whole["accuracy"]
-    assert _rows(whole["run_dir"] / "episodes.csv") == _rows(tmp_path / "cut" / "episodes.csv")
-    assert _rows(whole["run_dir"] / "updates.csv", "time") == _rows(tmp_path / "cut" / "updates.csv", "time")
-    a, b = load_file(str(whole["run_dir"] / "model.safetensors")), load_file(str(tmp_path / "cut" / "model.safetensors"))
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    _resumes_to_the_same_files(whole, tmp_path / "cut")
     assert (tmp_path / "cut" / "curves.png").stat().st_size > 10_000
 
 
@@ -340,11 +347,8 @@ def test_a_ctrl_c_saves_the_text_run_at_its_update_then_raises(tmp_path, monkeyp
     every file as the uninterrupted run has it."""
     import signal
 
-    from safetensors.torch import load_file
-
     import ascent.text.train as text_train
     from ascent.rundir import RunLock
-    from ascent.text import resume_text
 
     cfg = TextConfig.for_estimator("grpo", **SHORT)
     whole = train_text(cfg, tmp_path / "whole")
@@ -365,12 +369,7 @@ def test_a_ctrl_c_saves_the_text_run_at_its_update_then_raises(tmp_path, monkeyp
         capsys.readouterr().err)
     assert len(_rows(tmp_path / "cut" / "updates.csv")) == 1 + 3  # update 3 done and saved, not lost
     RunLock(tmp_path / "cut").release()  # not left locked
-    resumed = resume_text(tmp_path / "cut")
-    assert resumed["updates"] == 6 and resumed["accuracy"] == whole["accuracy"]
-    assert _rows(whole["run_dir"] / "episodes.csv") == _rows(tmp_path / "cut" / "episodes.csv")
-    assert _rows(whole["run_dir"] / "updates.csv", "time") == _rows(tmp_path / "cut" / "updates.csv", "time")
-    a, b = load_file(str(whole["run_dir"] / "model.safetensors")), load_file(str(tmp_path / "cut" / "model.safetensors"))
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    _resumes_to_the_same_files(whole, tmp_path / "cut")
 
 
 def test_a_finished_text_run_resumed_changes_nothing_and_a_new_budget_extends_it(tmp_path, capsys) -> None:
