@@ -37,6 +37,9 @@ __all__ = [
     "fresh_config",
     "load_preset",
     "to_toml",
+    "describe",
+    "describe_for_env",
+    "shipped_presets",
 ]
 
 
