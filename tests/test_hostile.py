@@ -414,7 +414,9 @@ def test_sigkill_at_twenty_moments_then_resume_gives_the_uninterrupted_files(tmp
         moment = moments[k]
         cut = tmp_path / f"cut{k}"
         k += 1
-        run(_train, cut, kill_at=moment)
+        _, ended = run(_train, cut, kill_at=moment)
+        if ended < moment:  # it finished before its kill: runs go quicker now than the timed one did
+            end = min(end, ended)  # so the moments added below fall within a run as they go now
         if not (cut / "checkpoint.safetensors").exists():
             continue  # killed before its first checkpoint (timing): nothing to resume
         # the checkpoint's own metadata, not checkpoint.json: that readable copy is written just after
