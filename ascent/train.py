@@ -155,8 +155,9 @@ def train(
     was in place before the run, so it acts as it would have without ascent: Python's own raises
     KeyboardInterrupt, and SIGTERM's default ends the process. A script that trains runs one
     after another stops there. With ``on_signal="return"``, the result comes back with
-    ``stop_reason`` "stopped by SIGINT" (or SIGTERM) instead. ``seeds=K`` always stops on a
-    signal as a script does: each seed saves its run, and ``resume=OUT`` continues them all.
+    ``stop_reason`` "stopped by SIGINT" (or SIGTERM) instead. With ``seeds=K``, a signal stops
+    every seed, each saved (``resume=OUT`` continues them all): seeds trained one after another
+    in this process then hand it on as one run does, and seeds in worker processes return.
     """
     if on_signal not in ("raise", "return"):
         raise AscentError(f"on_signal={on_signal!r}: give 'raise' or 'return'")
