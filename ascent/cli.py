@@ -511,12 +511,12 @@ def main(argv: list[str] | None = None) -> int:
             from ascent.config import CONFIGS, describe
 
             text_task = args.env_id is not None and args.env_id.startswith("text:")
-            if args.algo in CONFIGS and not args.text and args.env_id is not None and not text_task:
-                from ascent.config import describe_for_env
-
-                print(describe_for_env(args.algo, args.env_id), end="")
-                return 0
             if args.algo in CONFIGS and not args.text and not text_task:
+                if args.env_id is not None:
+                    from ascent.config import describe_for_env
+
+                    print(describe_for_env(args.algo, args.env_id), end="")
+                    return 0
                 print(describe(args.algo))
                 if args.algo == "reinforce":
                     print("(its text:TASK estimator's fields: ascent config reinforce --text)")

@@ -3,8 +3,8 @@
 The exported graph maps raw observations ``[B, obs_dim]`` (float32) to the deterministic action
 (argmax of the logits, per component for MultiDiscrete, plus the space's ``start``; the bits
 whose logit is positive for MultiBinary; or the Gaussian mean, unclipped: exactly what
-``Agent.act(obs, deterministic=True)`` returns), or with ``distribution=True`` to the distribution's parameters (logits, or mean and
-log-std). Image policies take the flat pixel vector, as the rollout stores it.
+``Agent.act(obs, deterministic=True)`` returns), or with ``distribution=True`` to the
+distribution's parameters (logits, or mean and log-std). Image policies take the flat pixel vector, as the rollout stores it.
 """
 
 from __future__ import annotations
@@ -57,11 +57,9 @@ class DeployedPolicy(nn.Module):
         out = self.actor(x if self.encoder is None else self.encoder(x))
         if self.discrete and self.distribution:
             return out
-        if self.kind == "discrete":
-            choice = torch.argmax(out, -1)
-            return choice + self.offset if self.shifted else choice
-        if self.kind == "multi_discrete":
-            choices = torch.stack([torch.argmax(x, -1) for x in torch.split(out, self.nvec, -1)], -1)
+        if self.kind in ("discrete", "multi_discrete"):
+            choices = (torch.argmax(out, -1) if self.kind == "discrete"
+                       else torch.stack([torch.argmax(x, -1) for x in torch.split(out, self.nvec, -1)], -1))
             return choices + self.offset if self.shifted else choices
         if self.kind == "multi_binary":
             return (out > 0).to(out.dtype)

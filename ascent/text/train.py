@@ -428,74 +428,70 @@ class _TextRun:
         held_out = self.held_out()
         resuming = self.update > 0
         start = time.perf_counter() - self.seconds
-        ep_file = open(out / "episodes.csv", "a" if resuming else "w", newline="")
-        up_file = open(out / "updates.csv", "a" if resuming else "w", newline="")
-        episodes = csv.writer(ep_file)
-        if not resuming:
-            episodes.writerow(["update", "prompt", "completion", "reward"])
         up_writer: csv.DictWriter | None = None
         stopped_by: int | None = None
-        try:
+        mode = "a" if resuming else "w"
+        with open(out / "episodes.csv", mode, newline="") as ep_file, \
+                open(out / "updates.csv", mode, newline="") as up_file, StopFlag() as stop:
+            episodes = csv.writer(ep_file)
+            if not resuming:
+                episodes.writerow(["update", "prompt", "completion", "reward"])
             started.append(True)
-            with StopFlag() as stop:
-                while self.update < cfg.updates:
-                    self.update += 1
-                    update = self.update
-                    pairs = task.batch(cfg.prompts, self.rng)
-                    prompts = [p for p, _ in pairs]
-                    model.eval()
-                    s, texts = sample_texts(model, tok, prompts, cfg.group, task.max_new, cfg.temperature, self.gen)
-                    rewards = torch.tensor([task.reward(prompts[i // cfg.group], t) for i, t in enumerate(texts)])
-                    for i, (t, r) in enumerate(zip(texts, rewards.tolist())):
-                        episodes.writerow([update, prompts[i // cfg.group], t, r])
-                    with torch.no_grad():
-                        ref_lp = token_log_probs(self.reference, s.tokens, s.prompt_len, tok.EOS)
-                        values = _values(model, s.tokens, s.prompt_len) if cfg.estimator == "reinforce_value" else None
-                    adv = advantages(rewards.reshape(cfg.prompts, cfg.group), cfg, self.baseline, values)
-                    batch = sequence.SequenceBatch(s.mask, s.log_probs, ref_lp, adv)
-                    model.train()
-                    lr = _lr_at(cfg, update)
-                    for group in self.opt.param_groups:  # set every update: a resumed run's lr is its update's
-                        group["lr"] = lr
-                    for _ in range(cfg.epochs):
-                        lp = token_log_probs(model, s.tokens, s.prompt_len, tok.EOS)
-                        loss, metrics = sequence.loss(lp, batch, cfg.clip, cfg.kl_coef, cfg.norm)
-                        if cfg.estimator == "reinforce_value":
-                            value_loss = (_values(model, s.tokens, s.prompt_len) - rewards).square().mean()
-                            loss = loss + cfg.vf_coef * value_loss
-                            metrics["loss/value"] = value_loss.detach()
-                        self.opt.zero_grad()
-                        loss.backward()
-                        grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm or math.inf))
-                        self.opt.step()
-                    if update % cfg.eval_every == 0 or update == cfg.updates:
-                        self.accuracy = accuracy(model, tok, task, held_out)
-                        if cfg.stop_at_accuracy and self.accuracy >= cfg.stop_at_accuracy:
-                            cfg = self.cfg = TextConfig(**{**asdict(cfg), "updates": update})  # done: the budget ends here
-                    self.seconds = time.perf_counter() - start
-                    row = {"update": update, "samples": update * cfg.prompts * cfg.group, "time": round(self.seconds, 3),
-                           "reward/mean": float(rewards.mean()), **{k: float(v) for k, v in metrics.items()},
-                           "policy/entropy": float(sequence.reduce_tokens(s.entropy, s.mask, "token")),
-                           "grad/norm": grad_norm, "train/lr": lr, "eval/accuracy": self.accuracy}
-                    if up_writer is None:
-                        up_writer = csv.DictWriter(up_file, fieldnames=list(row))
-                        if not resuming:
-                            up_writer.writeheader()
-                    up_writer.writerow(row)
-                    if progress:
-                        print(f"update {update}: reward {float(rewards.mean()):.3f}, held-out accuracy "
-                              f"{self.accuracy:.3f}", flush=True)
-                    due = cfg.checkpoint_every and update % cfg.checkpoint_every == 0
-                    if (due or stop.signal is not None) and update < cfg.updates:
-                        ep_file.flush()
-                        up_file.flush()
-                        self.checkpoint(out, finished=False)
-                    if stop.signal is not None and update < cfg.updates:  # (at the last update: finish)
-                        stopped_by = stop.signal
-                        break
-        finally:
-            ep_file.close()
-            up_file.close()
+            while self.update < cfg.updates:
+                self.update += 1
+                update = self.update
+                pairs = task.batch(cfg.prompts, self.rng)
+                prompts = [p for p, _ in pairs]
+                model.eval()
+                s, texts = sample_texts(model, tok, prompts, cfg.group, task.max_new, cfg.temperature, self.gen)
+                rewards = torch.tensor([task.reward(prompts[i // cfg.group], t) for i, t in enumerate(texts)])
+                for i, (t, r) in enumerate(zip(texts, rewards.tolist())):
+                    episodes.writerow([update, prompts[i // cfg.group], t, r])
+                with torch.no_grad():
+                    ref_lp = token_log_probs(self.reference, s.tokens, s.prompt_len, tok.EOS)
+                    values = _values(model, s.tokens, s.prompt_len) if cfg.estimator == "reinforce_value" else None
+                adv = advantages(rewards.reshape(cfg.prompts, cfg.group), cfg, self.baseline, values)
+                batch = sequence.SequenceBatch(s.mask, s.log_probs, ref_lp, adv)
+                model.train()
+                lr = _lr_at(cfg, update)
+                for group in self.opt.param_groups:  # set every update: a resumed run's lr is its update's
+                    group["lr"] = lr
+                for _ in range(cfg.epochs):
+                    lp = token_log_probs(model, s.tokens, s.prompt_len, tok.EOS)
+                    loss, metrics = sequence.loss(lp, batch, cfg.clip, cfg.kl_coef, cfg.norm)
+                    if cfg.estimator == "reinforce_value":
+                        value_loss = (_values(model, s.tokens, s.prompt_len) - rewards).square().mean()
+                        loss = loss + cfg.vf_coef * value_loss
+                        metrics["loss/value"] = value_loss.detach()
+                    self.opt.zero_grad()
+                    loss.backward()
+                    grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm or math.inf))
+                    self.opt.step()
+                if update % cfg.eval_every == 0 or update == cfg.updates:
+                    self.accuracy = accuracy(model, tok, task, held_out)
+                    if cfg.stop_at_accuracy and self.accuracy >= cfg.stop_at_accuracy:
+                        cfg = self.cfg = TextConfig(**{**asdict(cfg), "updates": update})  # done: the budget ends here
+                self.seconds = time.perf_counter() - start
+                row = {"update": update, "samples": update * cfg.prompts * cfg.group, "time": round(self.seconds, 3),
+                       "reward/mean": float(rewards.mean()), **{k: float(v) for k, v in metrics.items()},
+                       "policy/entropy": float(sequence.reduce_tokens(s.entropy, s.mask, "token")),
+                       "grad/norm": grad_norm, "train/lr": lr, "eval/accuracy": self.accuracy}
+                if up_writer is None:
+                    up_writer = csv.DictWriter(up_file, fieldnames=list(row))
+                    if not resuming:
+                        up_writer.writeheader()
+                up_writer.writerow(row)
+                if progress:
+                    print(f"update {update}: reward {float(rewards.mean()):.3f}, held-out accuracy "
+                          f"{self.accuracy:.3f}", flush=True)
+                stopping = stop.signal is not None and update < cfg.updates  # (at the last update: finish)
+                if stopping or (cfg.checkpoint_every and update % cfg.checkpoint_every == 0 and update < cfg.updates):
+                    ep_file.flush()
+                    up_file.flush()
+                    self.checkpoint(out, finished=False)
+                if stopping:
+                    stopped_by = stop.signal
+                    break
         if stopped_by is not None:
             print(stopped_message(stopped_by, out), file=sys.stderr)
             raise SignalStop(stopped_by, self.summary(out))
