@@ -309,6 +309,8 @@ def restore(run_dir: Path, cfg: Any, policy: Any, optimizers: dict[str, Any], co
     if env_state is not None:
         env.reset(seed=cfg.seed)
         env.set_state(env_state)
+    # a Ray collector keeps its workers' env states in its own part, under "workers"
+    if env_state is not None or meta["collector"].get("workers") is not None:
         collector.load(meta["collector"], tensors)
         return counters, f"resumed {run_dir} at {done_at} with the exact environment state", meta.get("gradient")
     fresh = {k: v for k, v in tensors.items() if k != "collector.obs"}

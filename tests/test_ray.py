@@ -105,6 +105,30 @@ def test_normalised_ppo_on_ray_learns_and_resumes(tmp_path):
     assert ascent.evaluate(run.run_dir, episodes=10)["mean_return"] > 150
 
 
+def episode_rows(run_dir):
+    return [line.split(",")[:4] for line in (run_dir / "episodes.csv").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("sets", [{}, {"normalize_obs": True, "scale_rewards": True}])
+def test_resume_on_ray_goes_on_with_the_workers_episodes(sets, tmp_path, capsys):
+    # each worker's envs, observation, episode statistics, running returns and sampling RNG are
+    # saved: a run stopped and resumed ends with the uninterrupted run's episodes and weights
+    from safetensors.torch import load_file
+
+    sets = {"backend": "ray", "workers": 2, "num_envs": 4, "num_steps": 128, "minibatch_size": 256, **sets}
+    kw = {"seed": 5, "steps": 4096, "target": float("inf"), "progress": False, "overrides": sets}
+    ascent.train("ppo", "CartPole-v1", out=tmp_path / "full", **kw)
+    ascent.train("ppo", "CartPole-v1", out=tmp_path / "cut", stop_at_steps=2048, **kw)
+    ascent.train("ppo", resume=tmp_path / "cut", progress=False)
+    assert "with the exact environment state" in capsys.readouterr().err
+    assert len(episode_rows(tmp_path / "full")) > 20
+    assert episode_rows(tmp_path / "full") == episode_rows(tmp_path / "cut")
+    full, cut = load_file(tmp_path / "full" / "model.safetensors"), load_file(tmp_path / "cut" / "model.safetensors")
+    assert full.keys() == cut.keys()
+    for k in full:
+        assert torch.equal(full[k], cut[k]), k
+
+
 @pytest.fixture
 def busy_cpus():
     """Both cores kept busy by other processes, as on a loaded CI machine."""

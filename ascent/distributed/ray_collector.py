@@ -14,6 +14,10 @@ worker order, so after each iteration its moments are those of every observation
 collected, as on one machine. Each env's running discounted return stays with its worker, like
 the env itself.
 
+Resume: a checkpoint holds every worker's envs, observation, episodes in progress and sampling
+RNG (``state``), and ``load`` writes them back into the new run's workers, so a resumed run goes
+on as the uninterrupted one did, wherever the envs can be copied.
+
 Faults: workers are created with unlimited restarts. When one dies mid-collection, Ray restarts
 its process (a fresh env, its episodes in progress lost); the collector logs the event and asks
 the restarted worker for its share again, so the batch keeps its shape and the run goes on.
@@ -88,6 +92,7 @@ class _Worker:
         cfg = make_config(algo, cfg_values["env_id"], {k: v for k, v in cfg_values.items()
                                                        if k not in ("algo", "env_id")}, preset=None)
         torch.manual_seed(seed)
+        self.seed = seed
         self.env = make_env(cfg.env_id, num_envs, backend=cfg.env_backend, vector_mode="sync",
                             env_kwargs=cfg.env_kwargs)
         self.policy = build_policy(cfg, self.env.obs_dim, self.env.action, self.env.image)
@@ -114,6 +119,22 @@ class _Worker:
         out["episodes"] = ro.episodes
         out["seconds"] = time.perf_counter() - t
         return out
+
+    def state(self) -> dict[str, Any] | None:
+        """What this worker needs to go on exactly where it stopped (its envs, its collector's
+        observation, episode statistics and running returns, its sampling RNG), or None where
+        its envs cannot be copied."""
+        env_state = self.env.get_state()
+        if env_state is None:
+            return None
+        meta, tensors = self.collector.state()
+        return {"env": env_state, "collector": meta, "tensors": {**tensors, "rng": torch.get_rng_state()}}
+
+    def load(self, env_state: dict[str, Any], meta: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
+        self.env.reset(seed=self.seed)  # the envs exist before their state is written into them
+        self.env.set_state(env_state)
+        self.collector.load(meta, tensors)
+        torch.set_rng_state(tensors["rng"])
 
 
 class RayCollector:
@@ -204,15 +225,32 @@ class RayCollector:
                 "ray/broadcast_seconds": self.broadcast_seconds}
 
     def state(self) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-        """The workers' envs cannot be copied: a resume starts fresh episodes from the seed, with
-        the learner's running statistics (the observation moments are saved with the policy)."""
+        """The learner's running statistics (the observation moments are saved with the policy)
+        and, under ``workers``, each worker's own state, so that a resume goes on with the
+        episodes in progress. Where a worker's envs cannot be copied, there is no ``workers``
+        and a resume starts fresh episodes."""
         tensors = {} if self.return_norm is None else return_moments_tensors(self.return_norm)
-        return {"tracker": {"returns": [], "lengths": []}, "seed": self._seed}, tensors
+        meta: dict[str, Any] = {"tracker": {"returns": [], "lengths": []}, "seed": self._seed}
+        states = self.ray.get([w.state.remote() for w in self.workers])
+        if all(s is not None for s in states):
+            meta["workers"] = [{"env": s["env"], "collector": s["collector"]} for s in states]
+            for i, s in enumerate(states):
+                tensors.update({f"ray.{i}.{k}": v for k, v in s["tensors"].items()})
+        return meta, tensors
 
     def load(self, meta: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
         self._seed = meta.get("seed")
         if self.return_norm is not None:
             load_return_moments(self.return_norm, tensors)
+        saved = meta.get("workers")
+        if saved is None:
+            return
+        if len(saved) != len(self.workers):  # the config fixes the count; only an edited file differs
+            raise AscentError(f"the checkpoint holds {len(saved)} Ray workers' state, this run has "
+                              f"{len(self.workers)}; resume with workers = {len(saved)}")
+        self.ray.get([w.load.remote(s["env"], s["collector"],
+                                    {k[len(f"ray.{i}."):]: v for k, v in tensors.items() if k.startswith(f"ray.{i}.")})
+                      for i, (w, s) in enumerate(zip(self.workers, saved))])
 
     def close(self) -> None:
         for w in self.workers:
