@@ -129,6 +129,39 @@ def test_resume_on_ray_goes_on_with_the_workers_episodes(sets, tmp_path, capsys)
         assert torch.equal(full[k], cut[k]), k
 
 
+def test_restarted_or_freshly_resumed_workers_do_not_replay_the_runs_first_episodes():
+    from ascent.build import build_policy
+    from ascent.config import make_config
+    from ascent.distributed.ray_collector import RayCollector
+    from ascent.envs import make_env
+
+    cfg = make_config("ppo", "CartPole-v1", {"backend": "ray", "workers": 1, "num_envs": 2, "minibatch_size": 64})
+    env = make_env("CartPole-v1", 1)
+    policy = build_policy(cfg, env.obs_dim, env.action)
+    env.close()
+
+    def first_observations(load=None, kill=False):
+        # one collector at a time: each worker takes one of the test cluster's two CPUs
+        collector = RayCollector(cfg, policy, workers=1)
+        try:
+            if load is not None:
+                collector.load(load, {})
+            if kill:
+                collector.collect(8)
+                os.kill(collector.pids()[0], signal.SIGKILL)
+                assert collector.restarts == 0
+            obs = collector.collect(8).obs[0]
+            assert collector.restarts == int(kill)
+            return obs
+        finally:
+            collector.close()
+
+    start = first_observations()
+    assert torch.equal(first_observations(), start)  # the same seed, the same first episodes
+    assert not torch.equal(first_observations(load={"seed": 12345}), start)  # envs that could not be copied
+    assert not torch.equal(first_observations(kill=True), start)  # the restarted worker's new envs
+
+
 @pytest.fixture
 def busy_cpus():
     """Both cores kept busy by other processes, as on a loaded CI machine."""

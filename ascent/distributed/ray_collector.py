@@ -103,7 +103,10 @@ class _Worker:
         return os.getpid()
 
     def collect(self, weights: dict[str, torch.Tensor], num_steps: int | None,
-                return_moments: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+                return_moments: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                fresh_seed: int | None = None) -> dict[str, Any]:
+        if fresh_seed is not None:
+            self._start_fresh(fresh_seed)
         self.policy.load_state_dict(weights)  # the observation moments with them
         obs_norm, scaler = self.policy.obs_norm, self.collector.scaler
         if scaler is not None and return_moments is not None:
@@ -119,6 +122,16 @@ class _Worker:
         out["episodes"] = ro.episodes
         out["seconds"] = time.perf_counter() - t
         return out
+
+    def _start_fresh(self, seed: int) -> None:
+        """Fresh episodes from ``seed``, and a sampling stream of their own: a worker Ray
+        restarted, or one resumed where its envs could not be copied, would otherwise replay the
+        episodes its run began with."""
+        torch.manual_seed(seed)
+        self.seed = seed
+        meta, tensors = self.collector.state()
+        tensors.pop("collector.obs", None)  # no observation: the next collection resets from the seed
+        self.collector.load({**meta, "seed": seed}, tensors)
 
     def state(self) -> dict[str, Any] | None:
         """What this worker needs to go on exactly where it stopped (its envs, its collector's
@@ -158,6 +171,9 @@ class RayCollector:
         self.last_seconds: list[float] = []
         self.broadcast_seconds = 0.0
         self._seed: int | None = cfg.seed
+        self._root_seed = cfg.seed
+        # worker index -> the seed its next collection starts fresh episodes from
+        self._fresh: dict[int, int] = {}
         # the learner's return moments for scale_rewards (the observation moments are the policy's)
         self.return_norm = RunningNorm(()) if cfg.scale_rewards else None
 
@@ -169,7 +185,8 @@ class RayCollector:
         weights = self.ray.put({k: v.detach().cpu() for k, v in self.policy.state_dict().items()})
         self.broadcast_seconds = time.perf_counter() - t
         return_moments = None if self.return_norm is None else self.return_norm.moments()
-        pending = {i: w.collect.remote(weights, num_steps, return_moments) for i, w in enumerate(self.workers)}
+        pending = {i: w.collect.remote(weights, num_steps, return_moments, self._fresh.get(i))
+                   for i, w in enumerate(self.workers)}
         results: dict[int, dict] = {}
         tries = dict.fromkeys(pending, 0)
         lost_since: dict[int, float] = {}  # when each failing worker first failed in this collection
@@ -185,6 +202,8 @@ class RayCollector:
                     self.restarts += 1
                     self.log(f"ray: worker {i} died during collection; Ray restarts it and its share is collected "
                              f"again ({self.restarts} restart(s) so far)")
+                    # the restarted worker's envs are new: episodes of their own, not the run's first ones again
+                    self._fresh[i] = derive_seed(self._root_seed, "ray worker", i, "restart", self.restarts)
                 elif now - lost_since[i] > self.restart_timeout:
                     cause = str(e).strip().splitlines()[-1][:300]
                     raise AscentError(f"ray worker {i} is lost: it did not come back within {self.restart_timeout:g} s "
@@ -193,7 +212,8 @@ class RayCollector:
                 # a restarting actor refuses calls for a while (longer on a busy machine): back off
                 time.sleep(min(0.05 * 2 ** tries[i], 2.0))
                 tries[i] += 1
-                pending[i] = self.workers[i].collect.remote(weights, num_steps, return_moments)
+                pending[i] = self.workers[i].collect.remote(weights, num_steps, return_moments, self._fresh.get(i))
+        self._fresh.clear()
         parts = [results[i] for i in range(len(self.workers))]
         for p in parts:  # in worker order, so that a run's moments do not depend on which finished first
             if p["obs_moments"] is not None:
@@ -243,7 +263,9 @@ class RayCollector:
         if self.return_norm is not None:
             load_return_moments(self.return_norm, tensors)
         saved = meta.get("workers")
-        if saved is None:
+        if saved is None:  # fresh episodes, from the resume's own seed
+            if self._seed is not None:
+                self._fresh = {i: derive_seed(self._seed, "ray worker", i) for i in range(len(self.workers))}
             return
         if len(saved) != len(self.workers):  # the config fixes the count; only an edited file differs
             raise AscentError(f"the checkpoint holds {len(saved)} Ray workers' state, this run has "
