@@ -26,7 +26,7 @@ from safetensors.torch import save as st_save
 from ascent.errors import AscentError
 from ascent.files import atomic_write
 
-__all__ = ["atomic_write", "save_tensors", "load_tensors", "FORMAT_VERSION", "Counters", "save_model",
+__all__ = ["atomic_write", "save_tensors", "load_tensors", "FORMAT_VERSION", "Counters", "save_model", "best_evaluation",
            "save_checkpoint", "restore", "tidy_after_kill"]
 
 FORMAT_VERSION = 1
@@ -52,13 +52,18 @@ def save_tensors(stem: Path, tensors: dict[str, torch.Tensor], meta: dict[str, A
 
 def tidy_after_kill(run_dir: Path, kind: str) -> None:
     """What a kill inside ``save_tensors`` or ``atomic_write`` leaves for a resume to mend, with the
-    run's lock held: the temporary ``.NAME.tmp`` files, and a ``checkpoint.json`` one version behind
-    ``checkpoint.safetensors`` (or absent), rewritten from it. Reads the checkpoint's header only:
-    the caller has loaded, and so checked, the checkpoint already."""
+    run's lock held: the temporary ``.NAME.tmp`` files, and a ``checkpoint.json`` (or a
+    ``best_model.json``) one version behind its ``.safetensors`` (or absent), rewritten from it.
+    Reads the headers only: the caller has loaded, and so checked, the checkpoint already."""
     from ascent.rundir import remove_temporary_files
 
     remove_temporary_files(run_dir)
-    path = run_dir / "checkpoint.safetensors"
+    _mend_json_copy(run_dir / "checkpoint.safetensors", kind)
+    if (run_dir / "best_model.safetensors").exists():
+        _mend_json_copy(run_dir / "best_model.safetensors", "model")
+
+
+def _mend_json_copy(path: Path, kind: str) -> None:
     with open(path, "rb") as f:
         head = f.read(8)
         blob = head + f.read(struct.unpack("<Q", head)[0] if len(head) == 8 else 0)
@@ -210,7 +215,10 @@ def _bad_checkpoint(tensors: dict[str, torch.Tensor], meta: dict[str, Any], coun
     return ""
 
 
-def save_model(run_dir: Path, policy: Any, cfg: Any, env: Any, dev: torch.device) -> None:
+def save_model(run_dir: Path, policy: Any, cfg: Any, env: Any, dev: torch.device, name: str = "model",
+               evaluation: dict[str, Any] | None = None) -> None:
+    """``run_dir/NAME.{safetensors,json}``, which ``ascent.load`` reads; ``evaluation`` records
+    the evaluation that chose it (the best model's)."""
     from ascent.build import versions
     from ascent.config import to_dict
 
@@ -224,7 +232,17 @@ def save_model(run_dir: Path, policy: Any, cfg: Any, env: Any, dev: torch.device
         "config": to_dict(cfg),
         "versions": versions(dev),
     }
-    save_tensors(run_dir / "model", policy.state_dict(), meta, "model")
+    if evaluation is not None:
+        meta["evaluation"] = evaluation
+    save_tensors(run_dir / name, policy.state_dict(), meta, "model")
+
+
+def best_evaluation(run_dir: Path) -> float:
+    """The mean return that chose ``run_dir/best_model`` (``eval_every``), or -inf before one has."""
+    if not (run_dir / "best_model.safetensors").exists():
+        return float("-inf")
+    _, meta = load_tensors(run_dir / "best_model", "model")
+    return float(meta["evaluation"]["mean_return"])
 
 
 def _rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

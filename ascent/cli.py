@@ -235,6 +235,11 @@ def _train(args: argparse.Namespace) -> int:
                           **settings)
     print(result)
     print(f"curves: {result.run_dir / 'curves.png'}")
+    best = result.run_dir / "best_model.json"
+    if best.exists():  # eval_every
+        chosen = json.loads(best.read_text())["evaluation"]
+        print(f"best evaluation: {chosen['mean_return']:.1f} at step {chosen['step']:,}; its policy is "
+              f"{best.with_suffix('')} (ascent eval {best.with_suffix('')})")
     return 0 if not result.stop_reason.startswith("stopped by SIG") else 130
 
 

@@ -73,7 +73,8 @@ def export(run_dir: str | Path, out: str | Path, fmt: str = "onnx", distribution
     if fmt not in ("onnx", "torchscript"):
         raise AscentError(f"unknown export format {fmt!r}; use onnx or torchscript")
     out = Path(out)
-    if out.resolve().parent == Path(run_dir).resolve() and is_run_file(out.name):
+    home = Path(run_dir) if Path(run_dir).is_dir() else Path(run_dir).parent  # RUN, or RUN/best_model's RUN
+    if out.resolve().parent == home.resolve() and is_run_file(out.name):
         raise AscentError(f"{out} is one of the run's own files; export to another name, e.g. {out.with_suffix('.' + fmt)}")
     if out.is_dir():
         raise AscentError(f"{out} is a directory; give a file name, e.g. {out / ('policy.' + fmt)}")

@@ -24,7 +24,15 @@ from ascent import rundir
 from ascent.accel import Gradient
 from ascent.algos import ALGORITHMS
 from ascent.build import build_policy, check_observations, resolve_device, versions
-from ascent.checkpoint import Counters, read_counters, restore, save_checkpoint, save_model, tidy_after_kill
+from ascent.checkpoint import (
+    Counters,
+    best_evaluation,
+    read_counters,
+    restore,
+    save_checkpoint,
+    save_model,
+    tidy_after_kill,
+)
 from ascent.config import Config, budget_cap, check_sizes, fresh_config, load_preset, make_config, to_toml
 from ascent.envs import make_env
 from ascent.envs.gym_adapter import cpu_cores
@@ -418,6 +426,7 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
     else:
         counters.finished = ""
         threads = update_threads(cfg)  # the run's share of the cores does not change while it runs
+        best = best_evaluation(run_dir)  # a resumed run keeps the best model it had
         with StopFlag() as stop:
             while True:
                 steps_before = counters.steps
@@ -434,8 +443,13 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
                     start += _diagnose(cfg, policy, run_dir, counters)  # diagnosis is not training time
                 evaluation = None
                 if cfg.eval_every and counters.steps // cfg.eval_every > steps_before // cfg.eval_every:
-                    evaluation, seconds = _evaluate_now(cfg, policy, dev, counters, recorder)
-                    start += seconds  # nor is evaluation
+                    began = time.perf_counter()
+                    evaluation = _evaluate_now(cfg, policy, dev, counters, recorder)
+                    if evaluation > best:  # as EvalCallback's best_model
+                        best = evaluation
+                        save_model(run_dir, policy, cfg, env, dev, name="best_model", evaluation={
+                            "step": counters.steps, "update": counters.updates, "mean_return": evaluation})
+                    start += time.perf_counter() - began  # nor is evaluation
                 stop_reason = _stop_reason(cfg, counters, recorder.avg100, target, stop_at_steps, stop.signal)
                 if on_update is not None and on_update(UpdateEvent(
                         counters.updates, counters.steps, counters.episodes, counters.train_seconds, recorder.avg100,
@@ -543,17 +557,16 @@ def _stop_reason(cfg: Config, counters: Counters, avg100: float | None, target: 
 
 
 def _evaluate_now(cfg: Config, policy: ActorCritic, dev: torch.device, counters: Counters, recorder: Recorder
-                  ) -> tuple[float, float]:
+                  ) -> float:
     """``eval_every``: ``eval_episodes`` episodes of the current policy on a fresh env (the seeds
-    ``ascent eval`` uses), recorded; returns (mean return, seconds it took). The training RNG is
-    set aside, so a run evaluates without changing what it trains."""
+    ``ascent eval`` uses), recorded; returns their mean return. The training RNG is set aside, so
+    a run evaluates without changing what it trains."""
     from ascent.evaluate import run_episodes
 
-    began = time.perf_counter()
     with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
         returns = run_episodes(policy, cfg.env_id, cfg.eval_episodes, deterministic=cfg.eval_deterministic,
                                env_kwargs=cfg.env_kwargs)
-    return recorder.record_evaluation(counters, returns), time.perf_counter() - began
+    return recorder.record_evaluation(counters, returns)
 
 
 def _diagnose(cfg: Config, policy: ActorCritic, run_dir: Path, counters: Counters) -> float:

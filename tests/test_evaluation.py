@@ -8,6 +8,8 @@ import csv
 
 import gymnasium as gym
 import pytest
+import torch
+from safetensors.torch import load_file
 
 import ascent
 from ascent.errors import AscentError
@@ -58,6 +60,29 @@ def test_a_resumed_run_drops_the_evaluations_after_its_checkpoint_and_makes_them
     assert [int(r["step"]) for r in _rows(tmp_path / "whole" / "evaluations.csv")] == [1024, 2048, 3072, 4096]
 
 
+def test_best_model_is_the_policy_of_the_best_evaluation_and_survives_a_resume(tmp_path, capsys) -> None:
+    from ascent.cli import main
+
+    values = {**SHORT, "eval_every": 1024, "eval_episodes": 3}
+    main(["train", "ppo", "CartPole-v1", "--seed", "4", "--steps", "8192", "--target", "none", "--quiet",
+          "--out", str(tmp_path / "whole"), *[a for k, v in values.items() for a in ("--set", f"{k}={v}")]])
+    rows = _rows(tmp_path / "whole" / "evaluations.csv")
+    means = [float(r["mean_return"]) for r in rows]
+    best = rows[means.index(max(means))]  # the first of equal bests: a later tie does not replace it
+    assert best is not rows[-1]  # this seed's best comes before the end, so best_model is not model
+    best_model = tmp_path / "whole" / "best_model"
+    assert f"best evaluation: {max(means):.1f} at step {int(best['step']):,}" in capsys.readouterr().out
+    chosen = ascent.evaluate(best_model, episodes=3, deterministic=True)  # the seeds evaluations use
+    assert chosen["mean_return"] == max(means)
+    assert ascent.load(best_model).algo == "ppo"
+
+    ascent.train("ppo", "CartPole-v1", seed=4, steps=8192, target=None, out=tmp_path / "cut", progress=False,
+                 overrides=values, stop_at_steps=4096)
+    ascent.train("ppo", resume=tmp_path / "cut", progress=False)
+    whole, cut = load_file(f"{best_model}.safetensors"), load_file(tmp_path / "cut" / "best_model.safetensors")
+    assert whole.keys() == cut.keys() and all(torch.equal(whole[k], cut[k]) for k in whole)
+
+
 def test_eval_every_with_an_env_factory_is_one_clear_error(tmp_path) -> None:
     with pytest.raises(AscentError, match="register the factory"):
         ascent.train("ppo", env=lambda: gym.make("CartPole-v1"), steps=1000, out=tmp_path / "f", progress=False,
@@ -77,6 +102,8 @@ def test_force_clears_an_evaluated_run_as_one_of_its_own(tmp_path) -> None:
     ascent.train("ppo", "CartPole-v1", seed=3, steps=1024, target=None, out=tmp_path / "r", progress=False,
                  overrides=values, force=True)
     assert [int(r["step"]) for r in _rows(tmp_path / "r" / "evaluations.csv")] == [1024]
+    best = ascent.load(tmp_path / "r" / "best_model")  # the new run's, not the old one's
+    assert best.policy is not None and '"step": 1024' in (tmp_path / "r" / "best_model.json").read_text()
 
 
 def test_preset_none_is_accepted_as_a_word_and_evaluating_no_episodes_is_one_line(tmp_path) -> None:
