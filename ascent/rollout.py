@@ -29,8 +29,13 @@ import torch
 from ascent import kernels
 from ascent.envs import BatchedEnv
 from ascent.envs.wrappers import EpisodeTracker, RewardScaler
+from ascent.errors import AscentError
 from ascent.networks import RunningNorm
 from ascent.policy import ActorCritic
+
+# an episode longer than this is taken for one that never ends (Atari's longest, 108,000 frames at
+# frame skip 4, is 27,000 steps)
+LONGEST_EPISODE = 100_000
 
 __all__ = ["Rollout", "Collector", "add_values", "value_observations", "return_moments_tensors",
            "load_return_moments"]
@@ -170,6 +175,11 @@ class Collector:
             t += 1
             if until_done and not bool(open_.any()):
                 break
+            if until_done and t >= LONGEST_EPISODE:
+                raise AscentError(
+                    f"an episode ran {t:,} steps without ending; training on complete episodes waits for each to "
+                    "end, so an env that never ends stalls it: give the env a time limit (--env-kwargs "
+                    "max_episode_steps=N for a registered id; gymnasium.wrappers.TimeLimit around a factory's env)")
             if not until_done and t >= num_steps:  # type: ignore[operator]
                 break
         self._obs = obs

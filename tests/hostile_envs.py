@@ -42,5 +42,10 @@ class StepRaises(_Base):
         raise RuntimeError("the simulator lost its connection")
 
 
+class Endless(_Base):
+    """Never terminates, and is registered without a time limit."""
+
+
 for cls in (WrongShape, WrongDtype, WrongResetShape, StringReward, StepRaises):
     gym.register(f"{cls.__name__}-v0", entry_point=cls, max_episode_steps=50)
+gym.register("Endless-v0", entry_point=Endless)

@@ -21,6 +21,7 @@ from safetensors.torch import load_file, save_file
 import ascent
 import ascent.kernels as kernels
 from ascent.checkpoint import load_tensors, save_tensors
+from ascent.errors import AscentError
 
 # a short PPO run on Gymnasium's CartPole: ~20 updates of 512 steps, a checkpoint after each
 SHORT = ["ppo", "CartPole-v1", "--steps", "10240", "--seed", "3", "--quiet", "--target", "1e9", "--preset", "none",
@@ -147,6 +148,20 @@ def test_a_run_that_fails_before_its_first_update_leaves_no_directory(tmp_path: 
     one_line_error(cli("train", "ppo", "hostile_envs:StepRaises-v0", "--out", str(tmp_path / "r"), env=env),
                    "StepRaises-v0", "RuntimeError", "step 1")
     assert not (tmp_path / "r").exists()
+
+
+def test_complete_episodes_of_an_env_that_never_ends_stop_naming_a_time_limit(tmp_path: Path,
+                                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    from ascent import rollout
+
+    monkeypatch.setattr(rollout, "LONGEST_EPISODE", 2_000)  # 100,000 steps in use: the same check, sooner
+    with pytest.raises(AscentError, match="ran 2,000 steps without ending.*max_episode_steps=N"):
+        ascent.train("reinforce", "hostile_envs:Endless-v0", out=tmp_path / "r", progress=False)
+    assert not (tmp_path / "r").exists()
+    # the fix the message names
+    run = ascent.train("reinforce", "hostile_envs:Endless-v0", env_kwargs={"max_episode_steps": 50}, episodes=4,
+                       out=tmp_path / "r", progress=False)
+    assert run.episode_returns == [50.0] * 4  # a reward of 1 a step, cut at 50 steps
 
 
 # 7, 8 -----------------------------------------------------------------------------------------
