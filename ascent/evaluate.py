@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ascent import rollout
 from ascent.envs import make_env
 from ascent.errors import AscentError
 from ascent.policy import ActorCritic
@@ -39,7 +40,11 @@ def run_episodes(
             acc = np.zeros(per_round)
             open_ = np.ones(per_round, dtype=bool)
             open_[: max(per_round - (episodes - len(returns)), 0)] = False  # last round may need fewer
+            t = 0
             while open_.any():
+                if t == rollout.LONGEST_EPISODE:
+                    raise rollout.endless_episode(t, "an evaluation")
+                t += 1
                 action = policy.act(obs, deterministic=deterministic)
                 step = env.step(action)
                 acc += step.reward.cpu().numpy()
@@ -100,10 +105,12 @@ def record_video(agent_or_run: Any, video_dir: str, episodes: int = 1, determini
         warnings.filterwarnings("ignore", message=".*No render fps was declared")
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + i)
-            done = False
+            done, t = False, 0
             while not done:
+                if t == rollout.LONGEST_EPISODE:
+                    raise rollout.endless_episode(t, "a recording")
                 obs, _, term, trunc, _ = env.step(agent.act(obs, deterministic=deterministic))
-                done = term or trunc
+                done, t = term or trunc, t + 1
         env.close()
     from pathlib import Path
 

@@ -38,7 +38,16 @@ from ascent.policy import ActorCritic
 LONGEST_EPISODE = 100_000
 
 __all__ = ["Rollout", "Collector", "add_values", "value_observations", "return_moments_tensors",
-           "load_return_moments"]
+           "load_return_moments", "LONGEST_EPISODE", "endless_episode"]
+
+
+def endless_episode(steps: int, waiting: str) -> AscentError:
+    """The error for an episode that has run ``steps`` (``LONGEST_EPISODE``) without ending, where
+    ``waiting`` (training on complete episodes, an evaluation) waits for it to end."""
+    return AscentError(
+        f"an episode ran {steps:,} steps without ending; {waiting} waits for each to end, so an env that never "
+        "ends stalls it: give the env a time limit (--env-kwargs max_episode_steps=N for a registered id; "
+        "gymnasium.wrappers.TimeLimit around a factory's env)")
 
 
 def return_moments_tensors(norm: RunningNorm) -> dict[str, torch.Tensor]:
@@ -176,10 +185,7 @@ class Collector:
             if until_done and not bool(open_.any()):
                 break
             if until_done and t >= LONGEST_EPISODE:
-                raise AscentError(
-                    f"an episode ran {t:,} steps without ending; training on complete episodes waits for each to "
-                    "end, so an env that never ends stalls it: give the env a time limit (--env-kwargs "
-                    "max_episode_steps=N for a registered id; gymnasium.wrappers.TimeLimit around a factory's env)")
+                raise endless_episode(t, "training on complete episodes")
             if not until_done and t >= num_steps:  # type: ignore[operator]
                 break
         self._obs = obs

@@ -164,6 +164,21 @@ def test_complete_episodes_of_an_env_that_never_ends_stop_naming_a_time_limit(tm
     assert run.episode_returns == [50.0] * 4  # a reward of 1 a step, cut at 50 steps
 
 
+def test_evaluating_on_an_env_that_never_ends_stops_naming_a_time_limit(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    # PPO trains on fixed-length rollouts, so it trains here; evaluation waits for episodes to end
+    from ascent import rollout
+
+    run = ascent.train("ppo", "hostile_envs:Endless-v0", steps=256, out=tmp_path / "r", progress=False,
+                       overrides={"num_envs": 2, "num_steps": 128, "minibatch_size": 64})
+    monkeypatch.setattr(rollout, "LONGEST_EPISODE", 2_000)
+    with pytest.raises(AscentError, match="ran 2,000 steps without ending; an evaluation waits.*max_episode_steps=N"):
+        ascent.evaluate(run.run_dir, episodes=2)
+    with pytest.raises(AscentError, match="an evaluation waits"):  # and eval_every, within a run
+        ascent.train("ppo", "hostile_envs:Endless-v0", steps=256, out=tmp_path / "e", progress=False,
+                     overrides={"num_envs": 2, "num_steps": 128, "minibatch_size": 64, "eval_every": 128})
+
+
 # 7, 8 -----------------------------------------------------------------------------------------
 
 @pytest.fixture
