@@ -160,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="'path': one group per argument; 'algo': by each run's algorithm; 'env': by algorithm "
                    "and env (the only grouping that accepts runs of different envs)")
     r.add_argument("-o", "--output", help="directory for report.md/.csv/.png (default: the first argument)")
+    r.add_argument("--metric", choices=["train", "eval"], default="train",
+                   help="'train': each run's last 100 training episodes; 'eval': its last evaluation, with curves "
+                   "over its evaluations (runs trained with --set eval_every=N)")
 
     c = sub.add_parser("config", help="list an algorithm's config fields and defaults, or the config a run on ENV uses")
     c.add_argument("algo", help="reinforce | a2c | ppo | trpo, or a text estimator: grpo | rloo | reinforce_ma | "
@@ -507,7 +510,7 @@ def main(argv: list[str] | None = None) -> int:
             from ascent.report import report
 
             out = args.output or (args.run_dirs[0] if len(args.run_dirs) == 1 else "report")
-            print(report(args.run_dirs, out=out, group_by=args.group_by))
+            print(report(args.run_dirs, out=out, group_by=args.group_by, metric=args.metric))
             print(f"report: {Path(out) / 'report.md'}, report.png")
             return 0
         if args.command == "diagnose":

@@ -5,7 +5,8 @@ one exists, ``--set key=value`` overrides, then explicit arguments (seed, steps,
 writes the resolved config as ``config.toml``; ``ascent train --config config.toml`` reruns it.
 
 ``ASCENT_MAX_STEPS=N`` in the environment caps every new run's step budget at N (and an episode
-budget at N / 50), and a resume's extension at N more steps: for smoke-testing scripts and docs.
+budget at N / 50, and ``eval_every`` at N, so a capped run still evaluates), and a resume's
+extension at N more steps: for smoke-testing scripts and docs.
 """
 
 from __future__ import annotations
@@ -542,7 +543,8 @@ def capped(cfg: Config) -> Config:
     if cap is None:
         return cfg
     episodes = min(cfg.total_episodes, max(1, cap // 50)) if cfg.total_episodes else 0
-    return dataclasses.replace(cfg, total_steps=min(cfg.total_steps, cap), total_episodes=episodes)
+    return dataclasses.replace(cfg, total_steps=min(cfg.total_steps, cap), total_episodes=episodes,
+                               eval_every=min(cfg.eval_every, cap))
 
 
 def _target_return(target: float | str | None) -> float | None:

@@ -54,11 +54,12 @@ class Run:
     env_id: str
     steps: np.ndarray  # env step at the end of each episode (a text run: samples drawn at each evaluation)
     returns: np.ndarray  # each episode's return (a text run: each evaluation's held-out exact match)
-    window: int = 100  # the trailing values "final" and the curves average (a text run: 1, its last evaluation)
+    window: int = 100  # the trailing values "final" and the curves average (evaluations: 1, the last one)
 
     @property
     def final(self) -> float:
-        """Mean return of the last 100 episodes (a text run: its last held-out accuracy)."""
+        """Mean return of the last 100 episodes (evaluations: the last one's mean return; a text
+        run: its last held-out accuracy)."""
         return float(self.returns[-self.window:].mean())
 
     @property
@@ -66,8 +67,15 @@ class Run:
         return self.env_id.startswith("text:")
 
 
-def find_runs(paths: Sequence[str | Path]) -> list[Run]:
-    """Every run directory (one holding episodes.csv and config.toml) under ``paths``."""
+METRICS = ("train", "eval")
+
+
+def find_runs(paths: Sequence[str | Path], metric: str = "train") -> list[Run]:
+    """Every run directory (one holding episodes.csv and config.toml) under ``paths``. ``metric``
+    "train": each run's training episodes; "eval": its evaluations (``eval_every``), each a
+    point, the last its final value (a text run is judged on its held-out evaluations either way)."""
+    if metric not in METRICS:
+        raise AscentError(f"metric {metric!r}: use 'train' (training episodes) or 'eval' (evaluations.csv)")
     runs = []
     for p in map(Path, paths):
         if not p.exists():
@@ -80,11 +88,19 @@ def find_runs(paths: Sequence[str | Path]) -> list[Run]:
                 if text is not None:
                     runs.append(text)
                 continue
+            algo, env_id = cfg.get("algo", "?"), cfg.get("env_id", "?")
+            if metric == "eval":
+                evaluated = read_csv(d / "evaluations.csv") if (d / "evaluations.csv").exists() else {}
+                if not evaluated.get("mean_return"):
+                    raise AscentError(f"{d} has no evaluations; train with --set eval_every=N to make them, or "
+                                      "report its training episodes (--metric train)")
+                runs.append(Run(d, algo, env_id, np.asarray(evaluated["step"]), np.asarray(evaluated["mean_return"]),
+                                window=1))
+                continue
             eps = read_csv(d / "episodes.csv")
             if not eps.get("return"):
                 continue
-            runs.append(Run(d, cfg.get("algo", "?"), cfg.get("env_id", "?"), np.asarray(eps["step"]),
-                            np.asarray(eps["return"])))
+            runs.append(Run(d, algo, env_id, np.asarray(eps["step"]), np.asarray(eps["return"])))
     if not runs:
         raise AscentError(f"no run directories with episodes under {', '.join(map(str, paths))}")
     return runs
@@ -114,9 +130,11 @@ def _group_key(run: Run, roots: Sequence[Path], by: str) -> str:
 
 
 def report(paths: Sequence[str | Path], out: str | Path | None = None, group_by: str = "path",
-           reps: int = 2000) -> str:
-    """Print-ready Markdown summary; writes report.md, report.csv and report.png to ``out``."""
-    runs = find_runs(paths)
+           reps: int = 2000, metric: str = "train") -> str:
+    """Print-ready Markdown summary; writes report.md, report.csv and report.png to ``out``.
+    ``metric``: judge each run on its last 100 training episodes ("train") or on its last
+    evaluation, with curves over its evaluations ("eval"; see ``find_runs``)."""
+    runs = find_runs(paths, metric)
     envs_seen = sorted({r.env_id for r in runs})
     if len(envs_seen) > 1 and group_by != "env":
         raise AscentError(f"these runs are of different envs ({', '.join(envs_seen)}), whose returns do not compare; "
@@ -126,7 +144,8 @@ def report(paths: Sequence[str | Path], out: str | Path | None = None, group_by:
     for r in runs:
         groups.setdefault(_group_key(r, roots, group_by), []).append(r)
     accuracies = all(r.text for r in runs)
-    lines = [f"| group | env | runs | IQM final {'held-out accuracy' if accuracies else 'return'} [95% CI] "
+    measure = "held-out accuracy" if accuracies else "evaluation return" if metric == "eval" else "return"
+    lines = [f"| group | env | runs | IQM final {measure} [95% CI] "
              "| median [95% CI] | mean |", "|---|---|---|---|---|---|"]
     fmt = ".3f" if accuracies else ".1f"
     rows = []

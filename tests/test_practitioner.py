@@ -359,3 +359,13 @@ def test_the_summary_counts_in_words_and_the_log_says_each_line_once(tmp_path: P
     assert run.updates == 1 and ", 1 update in " in str(run), str(run)
     lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("[")]
     assert lines and len(lines) == len(set(lines)), lines  # the forced final line is not a repeat
+
+
+def test_the_smoke_test_cap_cuts_budgets_and_the_evaluation_cadence(monkeypatch: pytest.MonkeyPatch) -> None:
+    from ascent.config import fresh_config
+
+    monkeypatch.setenv("ASCENT_MAX_STEPS", "1000")
+    cfg = fresh_config("ppo", "CartPole-v1", steps=50_000, overrides={"eval_every": 10_000})
+    assert (cfg.total_steps, cfg.eval_every) == (1000, 1000)  # so the capped run still evaluates once
+    assert fresh_config("ppo", "CartPole-v1", steps=50_000).eval_every == 0  # off stays off
+    assert fresh_config("ppo", "CartPole-v1", overrides={"eval_every": 500}).eval_every == 500

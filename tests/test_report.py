@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from ascent.report import iqm, probability_of_improvement, stratified_bootstrap_ci
+from ascent.report import iqm, probability_of_improvement, report, stratified_bootstrap_ci
 
 
 def test_iqm_is_the_25_percent_trimmed_mean():
@@ -31,3 +31,39 @@ def test_stratified_bootstrap_ci_covers_and_shrinks():
     # Resampling stays within each stratum: two strata at 0 and 100 always keep their sizes.
     p, lo, hi = stratified_bootstrap_ci([np.zeros(3), np.full(3, 100.0)], np.mean, reps=200)
     assert p == lo == hi == 50.0
+
+
+def test_report_on_evaluations_judges_each_run_by_its_last_evaluation(tmp_path):
+    import csv
+
+    import pytest
+
+    import ascent
+    from ascent.cli import main
+    from ascent.errors import AscentError
+
+    sets = {"env_backend": "gymnasium", "num_envs": 4, "num_steps": 128, "minibatch_size": 128, "epochs": 2,
+            "eval_every": 1024, "eval_episodes": 2}
+    last = {}
+    for group, lr in (("slow", 1e-4), ("fast", 1e-3)):
+        for seed in (0, 1):
+            run = tmp_path / group / f"s{seed}"
+            ascent.train("ppo", "CartPole-v1", seed=seed, steps=4096, target=None, out=run, progress=False,
+                         overrides={**sets, "lr": lr})
+            with open(run / "evaluations.csv") as f:
+                last[run] = float(list(csv.DictReader(f))[-1]["mean_return"])
+    assert main(["report", str(tmp_path / "slow"), str(tmp_path / "fast"), "--metric", "eval",
+                 "-o", str(tmp_path / "rep")]) == 0
+    text = (tmp_path / "rep" / "report.md").read_text()
+    assert "IQM final evaluation return" in text
+    with open(tmp_path / "rep" / "report.csv") as f:
+        rows = {r["group"]: r for r in csv.DictReader(f)}
+    for group in ("slow", "fast"):  # two runs: their IQM and mean are the mean of their last evaluations
+        want = np.mean([v for k, v in last.items() if k.parent.name == group])
+        assert float(rows[group]["mean"]) == pytest.approx(want) and float(rows[group]["iqm"]) == pytest.approx(want)
+    assert (tmp_path / "rep" / "report.png").exists()
+
+    ascent.train("ppo", "CartPole-v1", steps=512, out=tmp_path / "plain", progress=False,
+                 overrides={k: v for k, v in sets.items() if not k.startswith("eval")})
+    with pytest.raises(AscentError, match="has no evaluations; train with --set eval_every=N"):
+        report([tmp_path / "plain"], metric="eval")
