@@ -1,4 +1,5 @@
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -19,6 +20,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 # (the other core runs the other worker). Every `ascent` subprocess the tests start (the CLI and
 # docs tests) still draws through its helper process.
 ascent.plots.BACKGROUND = False
+# The Ctrl-C tests need SIGINT as an interactive shell leaves it: a suite started in the background
+# of a shell without job control (`make test &` in a script) inherits it ignored, and then neither
+# this process nor the scripts it starts would see a KeyboardInterrupt.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
