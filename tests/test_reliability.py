@@ -241,6 +241,31 @@ def test_sigterm_to_the_whole_process_group_with_env_processes_saves_and_resumes
     assert resumed.returncode == 0, resumed.stderr
 
 
+@pytest.mark.parametrize("env_id, env_workers", [("InvertedPendulum-v5", 2), ("Ant-v5", 1)])
+def test_a_mujoco_run_resumes_with_the_exact_physics(env_id, env_workers, tmp_path, capsys):
+    # Ant: contacts, and a reward read from body positions the last step derived (copying only
+    # the integration state, qpos, qvel, act, warm start and ctrl, fails here from update 3);
+    # InvertedPendulum: its second env in a worker process, as the MuJoCo presets step theirs
+    pytest.importorskip("mujoco")
+    sets = {"num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 2, "env_workers": env_workers,
+            "normalize_obs": True, "scale_rewards": True}
+    kw = {"seed": 3, "steps": 1024, "target": None, "progress": False, "overrides": sets}
+    ascent.train("ppo", env_id, out=tmp_path / "full", **kw)
+    ascent.train("ppo", env_id, out=tmp_path / "cut", stop_at_steps=512, **kw)
+    ascent.train("ppo", resume=tmp_path / "cut", progress=False)
+    assert "with the exact environment state" in capsys.readouterr().err
+    timing = ("time", "train/steps_per_second")
+
+    def updates(run):
+        rows = [line.split(",") for line in (run / "updates.csv").read_text().splitlines()]
+        keep = [i for i, name in enumerate(rows[0]) if name not in timing]
+        return [[row[i] for i in keep] for row in rows]
+
+    assert updates(tmp_path / "full") == updates(tmp_path / "cut")  # every loss, from the same rollouts
+    assert episode_rows(tmp_path / "full") == episode_rows(tmp_path / "cut")
+    assert_same_weights(tmp_path / "full", tmp_path / "cut")
+
+
 def test_resume_without_copyable_env_state_starts_fresh_episodes(tmp_path, capsys):
     sets = {"env_backend": "gymnasium", "vector_mode": "async", "num_envs": 2, "num_steps": 128, "minibatch_size": 128,
             "epochs": 1}

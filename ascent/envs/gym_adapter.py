@@ -841,8 +841,12 @@ def _decode(v: Any) -> Any:
 
 
 def _env_state(env: gym.Env) -> dict[str, Any] | None:
+    """The exact state of one of Gymnasium's classic-control or MuJoCo envs, with its wrappers'
+    counters, as JSON; None for any other env, whose state ascent cannot know it has all of."""
     base = env.unwrapped
-    if not base.__class__.__module__.startswith("gymnasium.envs.classic_control"):
+    module = base.__class__.__module__
+    mujoco = module.startswith("gymnasium.envs.mujoco")
+    if not (module.startswith("gymnasium.envs.classic_control") or mujoco):
         return None
     wrappers = []
     e = env
@@ -850,7 +854,28 @@ def _env_state(env: gym.Env) -> dict[str, Any] | None:
         wrappers.append({k: _encode(v) for k, v in vars(e).items() if k.startswith("_") and isinstance(v, (bool, int, float)) and not k.startswith("__")})
         e = e.env
     fields = {k: _encode(v) for k, v in vars(base).items() if isinstance(v, _STATE_TYPES) and not k.startswith("_")}
-    return {"wrappers": wrappers, "fields": fields, "rng": base.np_random.bit_generator.state}
+    state = {"wrappers": wrappers, "fields": fields, "rng": base.np_random.bit_generator.state}
+    if mujoco:
+        state["mujoco"] = _physics_state(base.model, base.data)
+    return state
+
+
+def _physics_state(model: Any, data: Any) -> dict[str, Any]:
+    """Every array of a MuJoCo ``MjData`` that the model sizes, and the time. Not the integration
+    state alone (``mj_getState``): an env reads quantities the last step derived (Ant's body
+    positions before it steps), and those must be the ones that step left. The arrays sized by
+    a step's contacts and constraints (``efc_*``, islands) are left out: the next step builds them
+    afresh."""
+    import mujoco
+
+    sized = mujoco.MjData(model)  # no contacts yet: a step-sized array is empty here
+    arrays = {}
+    for name in dir(data):
+        value = getattr(data, name, None) if not name.startswith("_") else None
+        if isinstance(value, np.ndarray) and value.dtype.names is None:
+            if value.shape == getattr(sized, name).shape and value.size:
+                arrays[name] = _encode(value)
+    return {"time": float(data.time), "arrays": arrays}
 
 
 def _set_env_state(env: gym.Env, state: dict[str, Any]) -> None:
@@ -863,3 +888,7 @@ def _set_env_state(env: gym.Env, state: dict[str, Any]) -> None:
     for k, v in state["fields"].items():
         setattr(base, k, _decode(v))
     base.np_random.bit_generator.state = state["rng"]
+    if "mujoco" in state:
+        for name, value in state["mujoco"]["arrays"].items():
+            getattr(base.data, name)[...] = _decode(value)
+        base.data.time = state["mujoco"]["time"]
