@@ -843,7 +843,7 @@ def _decode(v: Any) -> Any:
 def _env_state(env: gym.Env) -> dict[str, Any] | None:
     """The exact state of one of Gymnasium's classic-control or MuJoCo envs, with its wrappers'
     counters, as JSON; None for any other env, whose state ascent cannot know it has all of."""
-    base = env.unwrapped
+    base: Any = env.unwrapped
     module = base.__class__.__module__
     mujoco = module.startswith("gymnasium.envs.mujoco")
     if not (module.startswith("gymnasium.envs.classic_control") or mujoco):
@@ -884,7 +884,7 @@ def _set_env_state(env: gym.Env, state: dict[str, Any]) -> None:
         for k, v in w.items():
             setattr(e, k, _decode(v))
         e = e.env
-    base = env.unwrapped
+    base: Any = env.unwrapped
     for k, v in state["fields"].items():
         setattr(base, k, _decode(v))
     base.np_random.bit_generator.state = state["rng"]
