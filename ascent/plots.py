@@ -65,6 +65,7 @@ def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = Non
         raise AscentError(f"x={x!r}: plot against 'episodes' or 'steps'")
     fig, (ax_r, ax_a, ax_l) = plt.subplots(1, 3, figsize=(15, 4.2))
     ax_v = None
+    evaluated = False
     targets: set[float] = set()
     for i, run in enumerate(run_dirs):
         run = Path(run)
@@ -77,6 +78,13 @@ def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = Non
         xs = np.asarray(eps.get("step", [])) if x == "steps" else np.arange(1, len(returns) + 1)
         ax_r.plot(xs, returns, lw=0.6, alpha=0.5 if len(run_dirs) > 1 else 0.8, color=colour, label=label)
         ax_a.plot(xs, moving_average(returns), lw=1.5, color=colour, label=label)
+        if (run / "evaluations.csv").exists():  # eval_every: the evaluations' means, over the training average
+            evals = read_csv(run / "evaluations.csv")
+            at = np.asarray(evals.get("step", []))
+            if x == "episodes":  # the episodes finished by each evaluation's step
+                at = np.searchsorted(np.asarray(eps.get("step", [])), at, side="right")
+            ax_a.plot(at, evals.get("mean_return", []), marker="o", ms=3, lw=0.8, ls="--", color=colour)
+            evaluated = True
         target = _target(run)
         if target is not None:
             targets.add(target)
@@ -104,6 +112,9 @@ def plot_runs(run_dirs: Sequence[str | Path], labels: Sequence[str] | None = Non
         if targets:
             handles.append(Line2D([], [], color="0.4", ls=":"))
             names.append("target")
+        if evaluated:
+            handles.append(Line2D([], [], color="0.2", marker="o", ms=3, lw=0.8, ls="--"))
+            names.append("evaluation (eval_every)")
         ax_a.legend(handles, names, fontsize=7, loc="lower right")
     styles = [Line2D([], [], color="0.2", lw=0.8, label="policy loss (left)")]
     if ax_v is not None:

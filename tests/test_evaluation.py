@@ -112,3 +112,24 @@ def test_preset_none_is_accepted_as_a_word_and_evaluating_no_episodes_is_one_lin
     for episodes in (0, -1):
         with pytest.raises(ascent.AscentError, match="at least 1 episode"):
             ascent.evaluate(run.run_dir, episodes=episodes)
+
+
+def test_the_curves_show_the_evaluations_over_the_training_average(tmp_path) -> None:
+    import numpy as np
+
+    from ascent.plots import plot_runs
+
+    ascent.train("ppo", "CartPole-v1", seed=5, steps=4096, target=None, out=tmp_path / "r", progress=False,
+                 overrides={**SHORT, "eval_every": 1024, "eval_episodes": 2})
+    rows = _rows(tmp_path / "r" / "evaluations.csv")
+    episode_steps = [int(r["step"]) for r in _rows(tmp_path / "r" / "episodes.csv")]
+    for x in ("steps", "episodes"):
+        average_panel = plot_runs([tmp_path / "r"], x=x).axes[1]
+        marked = [line for line in average_panel.get_lines() if line.get_marker() == "o"]
+        assert len(marked) == 1
+        np.testing.assert_array_equal(marked[0].get_ydata(), [float(r["mean_return"]) for r in rows])
+        # against episodes: each evaluation sits at the count of episodes finished by its step
+        want = [int(r["step"]) if x == "steps" else sum(s <= int(r["step"]) for s in episode_steps) for r in rows]
+        np.testing.assert_array_equal(marked[0].get_xdata(), want)
+    plain = ascent.train("ppo", "CartPole-v1", steps=512, out=tmp_path / "p", progress=False, overrides=SHORT)
+    assert not [line for line in plot_runs([plain.run_dir]).axes[1].get_lines() if line.get_marker() == "o"]
