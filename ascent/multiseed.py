@@ -80,6 +80,12 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
     return {"steps": run.steps, "avg100": run.avg100, "stop": run.stop_reason, "seconds": run.train_seconds}
 
 
+def _stopping_signal(result: dict[str, Any]) -> int | None:
+    """The signal that stopped a seed's run (``_one``'s result), or None."""
+    stop = result.get("stop", "")
+    return signal.Signals[stop.split()[-1]] if stop.startswith("stopped by SIG") else None
+
+
 def prepare_seeds_directory(run_dir: Path, force: bool) -> None:
     """``run_dir`` made ready for a new multi-seed run (control or text): created, or found empty,
     or with ``force`` cleared of an earlier run."""
@@ -195,9 +201,13 @@ def train_seeds(
     try:
         if width == 1:
             drawer = CurvesDrawer(enabled=curves, nice=10)
-            # a Ctrl-C or SIGTERM, once the seed in training is saved, ends the seeds here as it
-            # would end any script (resume continues them all)
-            results = [_one({**job, "on_signal": "raise"}) for job in jobs]
+            for job in jobs:
+                results.append(_one({**job, "on_signal": "return"}))
+                if (signum := _stopping_signal(results[-1])) is not None:
+                    # the seed is saved and its line names its own directory; the seeds continue together.
+                    # Then the signal ends the seeds here as it would end any script
+                    print(f"every seed continues with: ascent train --resume {run_dir}", file=sys.stderr)
+                    signal.raise_signal(signum)
         else:
             # fork: the workers inherit the imported torch and ascent, so a run costs no second import.
             # They are daemonic: a preset's env_workers = 0 steps a seed's envs in its worker, as the
@@ -212,6 +222,8 @@ def train_seeds(
                     if progress and "error" not in result:
                         print(f"{Path(job.get('out') or job['resume']).name}: {result['stop']}; "
                               f"{result['steps']:,} steps", file=sys.stderr)
+            if any(_stopping_signal(r) is not None for r in results):
+                print(f"every seed continues with: ascent train --resume {run_dir}", file=sys.stderr)
         errors = [r["error"] for r in results if "error" in r]
         if errors:
             raise AscentError(f"{len(errors)} of {len(jobs)} seeds failed; the first: {errors[0]}")

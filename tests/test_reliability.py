@@ -199,6 +199,30 @@ def test_a_signal_saves_the_run_then_acts_as_it_would_on_the_script(sig, mode, t
     assert resumed.steps >= steps + 2048
 
 
+SEEDS_IN_TURN = """
+import sys
+from ascent.multiseed import train_seeds
+train_seeds("ppo", "CartPole-v1", 2, steps=20_000_000, target=None, out=sys.argv[1], workers=1, progress=False,
+            curves=False)
+print("returned", flush=True)
+"""
+
+
+def test_a_ctrl_c_to_seeds_trained_in_turn_saves_the_seed_names_the_whole_and_stops(tmp_path, cli_env):
+    proc = subprocess.Popen([sys.executable, "-c", SEEDS_IN_TURN, str(tmp_path / "m")], env=cli_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    updates = tmp_path / "m" / "seed_0" / "updates.csv"
+    deadline = time.time() + 120
+    while (not updates.exists() or len(updates.read_text().splitlines()) < 2) and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert f"every seed continues with: ascent train --resume {tmp_path / 'm'}" in stderr, stderr
+    assert stderr.rstrip().endswith("KeyboardInterrupt") and "returned" not in stdout, stderr
+    assert (tmp_path / "m" / "seed_0" / "checkpoint.safetensors").exists()
+    assert not (tmp_path / "m" / "seed_1" / "updates.csv").exists()  # the next seed never started
+
+
 def test_on_signal_takes_raise_or_return(tmp_path):
     with pytest.raises(AscentError, match="on_signal='stop'"):
         ascent.train("ppo", "CartPole-v1", steps=64, out=tmp_path / "r", progress=False, on_signal="stop")
