@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -265,14 +266,21 @@ def test_sigterm_to_the_whole_process_group_with_env_processes_saves_and_resumes
     assert resumed.returncode == 0, resumed.stderr
 
 
-@pytest.mark.parametrize("env_id, env_workers", [("InvertedPendulum-v5", 2), ("Ant-v5", 1)])
-def test_a_mujoco_run_resumes_with_the_exact_physics(env_id, env_workers, tmp_path, capsys):
-    # Ant: contacts, and a reward read from body positions the last step derived (copying only
-    # the integration state, qpos, qvel, act, warm start and ctrl, fails here from update 3);
-    # InvertedPendulum: its second env in a worker process, as the MuJoCo presets step theirs
-    pytest.importorskip("mujoco")
-    sets = {"num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 2, "env_workers": env_workers,
-            "normalize_obs": True, "scale_rewards": True}
+@pytest.mark.parametrize("env_id, sets", [
+    ("CartPole-v1", {"env_backend": "gymnasium", "vector_mode": "async"}),  # each env in its own process
+    ("InvertedPendulum-v5", {"env_workers": 2}),  # its second env in a worker, as the MuJoCo presets step theirs
+    # contacts, and a reward read from body positions the last step derived (copying only the
+    # integration state, qpos, qvel, act, warm start and ctrl, fails here from update 3)
+    ("Ant-v5", {"env_workers": 1}),
+    # the emulator, the no-op and max-pool wrapper's frames, the frame stack, lives; async, as the preset
+    ("ALE/Breakout-v5", {"num_steps": 64, "minibatch_size": 64, "epochs": 1}),
+])
+def test_a_run_resumes_with_the_exact_env_state(env_id, sets, tmp_path, capsys):
+    pytest.importorskip("mujoco" if env_id.endswith("-v5") and not env_id.startswith("ALE") else "gymnasium")
+    sets = {"num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 2, "normalize_obs": True,
+            "scale_rewards": True, **sets}
+    if env_id.startswith("ALE"):
+        sets = {k: v for k, v in sets.items() if k != "normalize_obs"}  # frames: the preset's own scaling
     kw = {"seed": 3, "steps": 1024, "target": None, "progress": False, "overrides": sets}
     ascent.train("ppo", env_id, out=tmp_path / "full", **kw)
     ascent.train("ppo", env_id, out=tmp_path / "cut", stop_at_steps=512, **kw)
@@ -290,11 +298,12 @@ def test_a_mujoco_run_resumes_with_the_exact_physics(env_id, env_workers, tmp_pa
     assert_same_weights(tmp_path / "full", tmp_path / "cut")
 
 
-def test_resume_without_copyable_env_state_starts_fresh_episodes(tmp_path, capsys):
-    sets = {"env_backend": "gymnasium", "vector_mode": "async", "num_envs": 2, "num_steps": 128, "minibatch_size": 128,
-            "epochs": 1}
-    ascent.train("ppo", "CartPole-v1", seed=0, steps=1024, out=tmp_path / "r", progress=False, overrides=sets,
-                 stop_at_steps=512)
+def test_resume_without_copyable_env_state_starts_fresh_episodes(tmp_path, capsys, monkeypatch):
+    # a user's env: its state is its own
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "docs" / "examples"))
+    sets = {"vector_mode": "async", "num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 1}
+    ascent.train("ppo", "corridor:Corridor-v0", seed=0, steps=1024, out=tmp_path / "r", progress=False,
+                 overrides=sets, stop_at_steps=512)
     run = ascent.train("ppo", resume=tmp_path / "r", progress=False)
     assert run.steps == 1024
     assert "cannot be copied, so collection starts fresh episodes" in capsys.readouterr().err

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import base64
+import collections
 import importlib
 import importlib.util
 import multiprocessing
@@ -281,7 +283,7 @@ class GymnasiumVecEnv:
             # also calls this once in the trainer itself (a probe of the spaces): not there.
             if os.getpid() != trainer:
                 signal.signal(signal.SIGTERM, signal.SIG_IGN)
-            return make_flat()
+            return _StateAccess(make_flat())
 
         if env_workers > 1 and vector_mode != "sync":
             raise AscentError(f"env_workers={env_workers} splits a sync vector env; with vector_mode={vector_mode!r} "
@@ -470,8 +472,9 @@ class GymnasiumVecEnv:
     # --- exact state, for resume -------------------------------------------------------------
     def get_state(self) -> dict[str, Any] | None:
         """JSON-able state of every sub-env, or None when it cannot be copied exactly."""
-        if self.vector_mode != "sync":
-            return None
+        if self.vector_mode != "sync":  # each env in its own process: asked through its _StateAccess
+            states = list(self.vec.call("ascent_state"))
+            return None if any(s is None for s in states) else {"envs": states, "steps": self._steps}
         for w in self._workers:
             w.send(("get_state",))
         states = [_env_state(env) for env in self.vec.envs]  # type: ignore[attr-defined]  # a SyncVectorEnv
@@ -482,6 +485,10 @@ class GymnasiumVecEnv:
         return {"envs": states, "steps": self._steps}
 
     def set_state(self, state: dict[str, Any]) -> None:
+        if self.vector_mode != "sync":
+            self.vec.set_attr("ascent_state", state["envs"])  # one state to each env's process
+            self._steps = state["steps"]
+            return
         for w in self._workers:
             w.send(("set_state", state["envs"][w.start:w.stop]))
         for env, s in zip(self.vec.envs, state["envs"][:self._own_count]):  # type: ignore[attr-defined]
@@ -823,41 +830,75 @@ class _ShardWorker:
 
 
 def _encode(v: Any) -> Any:
-    if isinstance(v, np.ndarray):
-        return {"ndarray": v.tolist(), "dtype": str(v.dtype)}
+    if isinstance(v, np.ndarray):  # its bytes: exact, and a frame stack's are a sixth of its digits
+        a = np.ascontiguousarray(v)
+        return {"bytes": base64.b64encode(a.tobytes()).decode(), "dtype": a.dtype.str, "shape": list(a.shape)}
     if isinstance(v, tuple):
         return {"tuple": [_encode(x) for x in v]}
+    if isinstance(v, collections.deque):
+        return {"deque": [_encode(x) for x in v], "maxlen": v.maxlen}
+    if isinstance(v, list):
+        return {"list": [_encode(x) for x in v]}
     if isinstance(v, (np.floating, np.integer)):
         return v.item()
     return v
 
 
 def _decode(v: Any) -> Any:
-    if isinstance(v, dict) and "ndarray" in v:
+    if isinstance(v, dict) and "bytes" in v:
+        return np.frombuffer(base64.b64decode(v["bytes"]), dtype=v["dtype"]).reshape(v["shape"]).copy()
+    if isinstance(v, dict) and "ndarray" in v:  # as checkpoints before 2026-12-22 wrote arrays
         return np.asarray(v["ndarray"], dtype=v["dtype"])
     if isinstance(v, dict) and "tuple" in v:
         return tuple(_decode(x) for x in v["tuple"])
+    if isinstance(v, dict) and "deque" in v:
+        return collections.deque((_decode(x) for x in v["deque"]), maxlen=v["maxlen"])
+    if isinstance(v, dict) and "list" in v:
+        return [_decode(x) for x in v["list"]]
     return v
 
 
+class _StateAccess(gym.Wrapper):
+    """The outermost wrapper of an async vector env's envs: ``call("ascent_state")`` reads each
+    env's exact state in its process, ``set_attr("ascent_state", states)`` writes one into each."""
+
+    @property
+    def ascent_state(self) -> dict[str, Any] | None:
+        return _env_state(self.env)
+
+    @ascent_state.setter
+    def ascent_state(self, state: dict[str, Any]) -> None:
+        _set_env_state(self.env, state)
+
+
 def _env_state(env: gym.Env) -> dict[str, Any] | None:
-    """The exact state of one of Gymnasium's classic-control or MuJoCo envs, with its wrappers'
-    counters, as JSON; None for any other env, whose state ascent cannot know it has all of."""
+    """The exact state of one of Gymnasium's classic-control or MuJoCo envs or an Atari game, with
+    its wrappers' counters and frames, as JSON; None for any other env, whose state ascent cannot
+    know it has all of."""
     base: Any = env.unwrapped
     module = base.__class__.__module__
-    mujoco = module.startswith("gymnasium.envs.mujoco")
-    if not (module.startswith("gymnasium.envs.classic_control") or mujoco):
+    mujoco, ale = module.startswith("gymnasium.envs.mujoco"), module.startswith("ale_py")
+    if not (module.startswith("gymnasium.envs.classic_control") or mujoco or ale):
         return None
     wrappers = []
     e = env
     while isinstance(e, gym.Wrapper):
-        wrappers.append({k: _encode(v) for k, v in vars(e).items() if k.startswith("_") and isinstance(v, (bool, int, float)) and not k.startswith("__")})
+        # counters (a time limit's steps, lives), and the frames a preprocessing keeps (a stack, a max-pool buffer)
+        wrappers.append({k: _encode(v) for k, v in vars(e).items() if not k.startswith("__") and _wrapper_state(v)})
         e = e.env
     fields = {k: _encode(v) for k, v in vars(base).items() if isinstance(v, _STATE_TYPES) and not k.startswith("_")}
     state = {"wrappers": wrappers, "fields": fields, "rng": base.np_random.bit_generator.state}
     if mujoco:
         state["mujoco"] = _physics_state(base.model, base.data)
+    if ale:  # the emulator with its own RNG (sticky actions)
+        state["ale"] = base64.b64encode(base.ale.cloneState(include_rng=True).serialize()).decode()
     return state
+
+
+def _wrapper_state(v: Any) -> bool:
+    if isinstance(v, (bool, int, float, np.ndarray)):
+        return True
+    return isinstance(v, (list, collections.deque)) and all(isinstance(x, np.ndarray) for x in v)
 
 
 def _physics_state(model: Any, data: Any) -> dict[str, Any]:
@@ -892,3 +933,7 @@ def _set_env_state(env: gym.Env, state: dict[str, Any]) -> None:
         for name, value in state["mujoco"]["arrays"].items():
             getattr(base.data, name)[...] = _decode(value)
         base.data.time = state["mujoco"]["time"]
+    if "ale" in state:
+        import ale_py
+
+        base.ale.restoreState(ale_py.ALEState(base64.b64decode(state["ale"])))
