@@ -274,12 +274,14 @@ def test_sigterm_to_the_whole_process_group_with_env_processes_saves_and_resumes
     ("Ant-v5", {"env_workers": 1}),
     # the emulator, the no-op and max-pool wrapper's frames, the frame stack, lives; async, as the preset
     ("ALE/Breakout-v5", {"num_steps": 64, "minibatch_size": 64, "epochs": 1}),
+    # the game's fields, lists of enemies among them, and its RandomState
+    ("MinAtar/Seaquest-v1", {"num_steps": 64, "minibatch_size": 64, "epochs": 1}),
 ])
 def test_a_run_resumes_with_the_exact_env_state(env_id, sets, tmp_path, capsys):
     pytest.importorskip("mujoco" if env_id.endswith("-v5") and not env_id.startswith("ALE") else "gymnasium")
     sets = {"num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 2, "normalize_obs": True,
             "scale_rewards": True, **sets}
-    if env_id.startswith("ALE"):
+    if env_id.startswith(("ALE", "MinAtar")):
         sets = {k: v for k, v in sets.items() if k != "normalize_obs"}  # frames: the preset's own scaling
     kw = {"seed": 3, "steps": 1024, "target": None, "progress": False, "overrides": sets}
     ascent.train("ppo", env_id, out=tmp_path / "full", **kw)

@@ -6,6 +6,7 @@ import base64
 import collections
 import importlib
 import importlib.util
+import json
 import multiprocessing
 import os
 import signal
@@ -839,6 +840,8 @@ def _encode(v: Any) -> Any:
         return {"deque": [_encode(x) for x in v], "maxlen": v.maxlen}
     if isinstance(v, list):
         return {"list": [_encode(x) for x in v]}
+    if isinstance(v, dict):
+        return {"dict": [[_encode(k), _encode(x)] for k, x in v.items()]}
     if isinstance(v, (np.floating, np.integer)):
         return v.item()
     return v
@@ -855,6 +858,8 @@ def _decode(v: Any) -> Any:
         return collections.deque((_decode(x) for x in v["deque"]), maxlen=v["maxlen"])
     if isinstance(v, dict) and "list" in v:
         return [_decode(x) for x in v["list"]]
+    if isinstance(v, dict) and "dict" in v:
+        return {_decode(k): _decode(x) for k, x in v["dict"]}
     return v
 
 
@@ -878,7 +883,8 @@ def _env_state(env: gym.Env) -> dict[str, Any] | None:
     base: Any = env.unwrapped
     module = base.__class__.__module__
     mujoco, ale = module.startswith("gymnasium.envs.mujoco"), module.startswith("ale_py")
-    if not (module.startswith("gymnasium.envs.classic_control") or mujoco or ale):
+    minatar = module.startswith("minatar")
+    if not (module.startswith("gymnasium.envs.classic_control") or mujoco or ale or minatar):
         return None
     wrappers = []
     e = env
@@ -892,6 +898,16 @@ def _env_state(env: gym.Env) -> dict[str, Any] | None:
         state["mujoco"] = _physics_state(base.model, base.data)
     if ale:  # the emulator with its own RNG (sticky actions)
         state["ale"] = base64.b64encode(base.ale.cloneState(include_rng=True).serialize()).decode()
+    if minatar:  # the game's fields (positions, timers, lists of enemies) and its RandomState (spawns, sticky actions)
+        game = base.game
+        state["minatar"] = {"game": {k: _encode(v) for k, v in vars(game).items() if k not in ("env", "random")},
+                            "env": {k: _encode(v) for k, v in vars(game.env).items() if k != "random"},
+                            "random": _encode(game.random.get_state()),
+                            "env_random": _encode(game.env.random.get_state())}
+        try:
+            json.dumps(state["minatar"])
+        except TypeError:  # a field of a kind ascent does not know: not an exact copy
+            return None
     return state
 
 
@@ -933,6 +949,14 @@ def _set_env_state(env: gym.Env, state: dict[str, Any]) -> None:
         for name, value in state["mujoco"]["arrays"].items():
             getattr(base.data, name)[...] = _decode(value)
         base.data.time = state["mujoco"]["time"]
+    if "minatar" in state:
+        game = base.game
+        for k, v in state["minatar"]["game"].items():
+            setattr(game, k, _decode(v))
+        for k, v in state["minatar"]["env"].items():
+            setattr(game.env, k, _decode(v))
+        game.random.set_state(_decode(state["minatar"]["random"]))
+        game.env.random.set_state(_decode(state["minatar"]["env_random"]))
     if "ale" in state:
         import ale_py
 
