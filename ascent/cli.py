@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "processes (with --resume OUT: continue them all)")
 
     e = sub.add_parser("eval", help="evaluate a trained run")
-    e.add_argument("run_dir")
+    e.add_argument("run_dir", help="a run directory (or RUN/best_model); a multi-seed run's evaluates every seed")
     e.add_argument("--episodes", type=int, default=None,
                    help="episodes to run (default 20); for a text run, held-out prompts (default 200)")
     e.add_argument("--deterministic", action="store_true", help="take the mode, not a sample")
@@ -325,6 +325,11 @@ def _eval(args: argparse.Namespace) -> int:
                           "files instead: give one or the other")
     if is_text_run(args.run_dir):
         return _eval_text(args)
+    from ascent.text.train import is_text_multi_seed
+
+    if is_text_multi_seed(args.run_dir):
+        raise AscentError(f"{args.run_dir} is a multi-seed text run; evaluate one seed's run: "
+                          f"ascent eval {Path(args.run_dir) / 'seed_0'}")
     args.episodes = 20 if args.episodes is None else args.episodes
     if args.episodes < 1:
         raise AscentError(f"--episodes {args.episodes} must be at least 1")
@@ -338,6 +343,9 @@ def _eval(args: argparse.Namespace) -> int:
         if args.frames:
             print(frame_strip(args.run_dir, args.frames, seed=args.seed))
         return 0
+    seeded = rundir.seed_dirs(Path(args.run_dir))
+    if seeded is not None and not (Path(args.run_dir) / "model.safetensors").exists():
+        return _eval_seeds(args, seeded)
     report = evaluate(args.run_dir, episodes=args.episodes, deterministic=args.deterministic, seed=args.seed)
     if args.json:
         print(json.dumps(report))
@@ -345,6 +353,38 @@ def _eval(args: argparse.Namespace) -> int:
         kind = "deterministic" if args.deterministic else "stochastic"
         print(f"{report['env_id']}: mean return {report['mean_return']:.2f} ± {report['std_return']:.2f} "
               f"over {counted(report['episodes'], kind + ' episode')}")
+    return 0
+
+
+def _eval_seeds(args: argparse.Namespace, seeded: list[Path]) -> int:
+    """``ascent eval OUT`` of a multi-seed run: each finished seed on the same episodes, then the
+    spread of their mean returns (the IQM as ``ascent report`` computes it)."""
+    import numpy as np
+
+    from ascent.evaluate import evaluate
+    from ascent.report import iqm
+
+    done = [d for d in seeded if (d / "model.safetensors").exists()]
+    if not done:
+        raise AscentError(f"{args.run_dir} is a multi-seed run none of whose seeds has finished; "
+                          f"continue it with: ascent train --resume {args.run_dir}")
+    reports = {d.name: evaluate(d, episodes=args.episodes, deterministic=args.deterministic, seed=args.seed)
+               for d in done}
+    means = np.array([r["mean_return"] for r in reports.values()])
+    unfinished = [d.name for d in seeded if d not in done]
+    summary = {"seeds": len(done), "mean_return": float(means.mean()), "iqm": iqm(means), "min": float(means.min()),
+               "max": float(means.max()), "unfinished": unfinished}
+    if args.json:
+        print(json.dumps({**summary, "runs": reports}))
+        return 0
+    kind = "deterministic" if args.deterministic else "stochastic"
+    for name, r in reports.items():
+        print(f"{name}: mean return {r['mean_return']:.2f} ± {r['std_return']:.2f}")
+    print(f"{next(iter(reports.values()))['env_id']}, {counted(len(done), 'seed')} x "
+          f"{counted(args.episodes, kind + ' episode')}: mean of the seeds' means {summary['mean_return']:.2f}, "
+          f"IQM {summary['iqm']:.2f}, from {summary['min']:.2f} to {summary['max']:.2f}")
+    if unfinished:
+        print(f"not evaluated, no model yet: {', '.join(unfinished)}")
     return 0
 
 

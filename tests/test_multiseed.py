@@ -1,6 +1,7 @@
 """Many seeds through the one training loop: each seed is the single run with that seed, every
 algorithm and option works, and a multi-seed run resumes like a single one."""
 
+import json
 import re
 import subprocess
 import sys
@@ -12,6 +13,7 @@ from safetensors.torch import load_file
 
 import ascent
 from ascent.multiseed import train_seeds
+from ascent.report import iqm
 
 FAST = {"num_envs": 2, "num_steps": 128, "minibatch_size": 128, "epochs": 2}
 
@@ -136,7 +138,21 @@ def test_cli_seeds_then_report(tmp_path, cli_env):
     p = subprocess.run([ascent_bin(), "plot", str(out), "-o", str(tmp_path / "all.png")], capture_output=True,
                        text=True, env=cli_env)
     assert p.returncode == 0 and (tmp_path / "all.png").stat().st_size > 10_000, p.stderr
-    p = subprocess.run([ascent_bin(), "eval", str(out)], capture_output=True, text=True, env=cli_env)
+    # eval: every seed on the same episodes, and the spread of their means
+    p = subprocess.run([ascent_bin(), "eval", str(out), "--episodes", "3", "--json", "--deterministic"],
+                       capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 0, p.stderr
+    evaluated = json.loads(p.stdout)
+    each = [ascent.evaluate(out / f"seed_{k}", episodes=3, deterministic=True)["mean_return"] for k in range(3)]
+    assert [evaluated["runs"][f"seed_{k}"]["mean_return"] for k in range(3)] == each
+    assert evaluated["seeds"] == 3 and evaluated["mean_return"] == pytest.approx(sum(each) / 3)
+    assert evaluated["iqm"] == pytest.approx(iqm(np.array(each))) and evaluated["unfinished"] == []
+    p = subprocess.run([ascent_bin(), "eval", str(out), "--episodes", "3"], capture_output=True, text=True,
+                       env=cli_env)
+    assert p.returncode == 0 and "3 seeds x 3 stochastic episodes: mean of the seeds' means" in p.stdout, p.stderr
+    assert [line.split(":")[0] for line in p.stdout.splitlines()[:3]] == ["seed_0", "seed_1", "seed_2"]
+    p = subprocess.run([ascent_bin(), "eval", str(out), "--video", str(tmp_path / "v")], capture_output=True,
+                       text=True, env=cli_env)  # a video is of one policy
     assert p.returncode == 2 and f"multi-seed run; give one seed's run directory, e.g. {out / 'seed_0'}" in p.stderr
     # the flags a single run takes reach every seed: --seed starts the seeds' range, and --force
     # replaces the run above, its report included
