@@ -29,8 +29,18 @@ def run_episodes(
     """Returns of exactly ``episodes`` episodes: each env's first episode, in rounds of envs.
 
     Counting only each env's first episode avoids the bias towards short episodes that taking
-    whichever episodes finish first would have."""
+    whichever episodes finish first would have. ``seed`` seeds the envs and, for sampled
+    actions, a random stream of the evaluation's own: the same policy and seed give the same
+    returns in any process, and the caller's random state is left as it was."""
     _check_episodes(episodes, "evaluate")
+    device = next(policy.parameters()).device
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(seed)
+        return _returns(policy, env_id, episodes, seed, deterministic, num_envs, backend, env_kwargs)
+
+
+def _returns(policy: ActorCritic, env_id: str, episodes: int, seed: int, deterministic: bool, num_envs: int | None,
+             backend: str, env_kwargs: dict | None) -> list[float]:
     per_round = min(num_envs or 32, episodes)
     env = make_env(env_id, per_round, backend=backend, env_kwargs=env_kwargs, training=False)
     returns: list[float] = []

@@ -444,7 +444,7 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
                 evaluation = None
                 if cfg.eval_every and counters.steps // cfg.eval_every > steps_before // cfg.eval_every:
                     began = time.perf_counter()
-                    evaluation = _evaluate_now(cfg, policy, dev, counters, recorder)
+                    evaluation = _evaluate_now(cfg, policy, counters, recorder)
                     if evaluation > best:  # as EvalCallback's best_model
                         best = evaluation
                         save_model(run_dir, policy, cfg, env, dev, name="best_model", evaluation={
@@ -556,16 +556,14 @@ def _stop_reason(cfg: Config, counters: Counters, avg100: float | None, target: 
     return ""
 
 
-def _evaluate_now(cfg: Config, policy: ActorCritic, dev: torch.device, counters: Counters, recorder: Recorder
-                  ) -> float:
+def _evaluate_now(cfg: Config, policy: ActorCritic, counters: Counters, recorder: Recorder) -> float:
     """``eval_every``: ``eval_episodes`` episodes of the current policy on a fresh env (the seeds
     ``ascent eval`` uses), recorded; returns their mean return. The training RNG is set aside, so
     a run evaluates without changing what it trains."""
     from ascent.evaluate import run_episodes
 
-    with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
-        returns = run_episodes(policy, cfg.env_id, cfg.eval_episodes, deterministic=cfg.eval_deterministic,
-                               env_kwargs=cfg.env_kwargs)
+    returns = run_episodes(policy, cfg.env_id, cfg.eval_episodes, deterministic=cfg.eval_deterministic,
+                           env_kwargs=cfg.env_kwargs)  # (on a random stream of its own)
     return recorder.record_evaluation(counters, returns)
 
 

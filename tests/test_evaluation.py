@@ -133,3 +133,17 @@ def test_the_curves_show_the_evaluations_over_the_training_average(tmp_path) -> 
         np.testing.assert_array_equal(marked[0].get_xdata(), want)
     plain = ascent.train("ppo", "CartPole-v1", steps=512, out=tmp_path / "p", progress=False, overrides=SHORT)
     assert not [line for line in plot_runs([plain.run_dir]).axes[1].get_lines() if line.get_marker() == "o"]
+
+
+def test_a_sampled_evaluation_is_the_same_in_any_random_state_and_leaves_it_alone(tmp_path) -> None:
+    run = ascent.train("ppo", "CartPole-v1", seed=6, steps=2048, target=None, out=tmp_path / "r", progress=False,
+                       overrides=SHORT)
+    first = ascent.evaluate(run.run_dir, episodes=6, deterministic=False)["returns"]
+    agent = ascent.load(run.run_dir)
+    torch.manual_seed(12345)
+    torch.rand(100)  # the process's random state moves on
+    state = torch.get_rng_state()
+    assert ascent.evaluate(agent, episodes=6, deterministic=False)["returns"] == first
+    assert torch.equal(torch.get_rng_state(), state)  # and is as the evaluation found it
+    other = ascent.evaluate(agent, episodes=6, deterministic=False, seed=1)["returns"]
+    assert other != first  # another seed, other episodes
