@@ -20,8 +20,10 @@ def test_reinforce_learns_continuous_target(tmp_path):
                        out=tmp_path / "r", progress=False,
                        overrides={"episodes_per_update": 32, "lr": 0.01, "hidden_sizes": [32]})
     assert run.solved, run
-    report = ascent.evaluate(run.run_dir, episodes=200)
-    assert report["mean_return"] > -0.2
+    # its mean action is on the target; its sampled ones (the policy's std still ~0.4: -0.15 to
+    # -0.20 over 200 episodes, by the evaluation's seed) are far above random's -1.33
+    assert ascent.evaluate(run.run_dir, episodes=200, deterministic=True)["mean_return"] > -0.05
+    assert ascent.evaluate(run.run_dir, episodes=200)["mean_return"] > -0.3
     agent = ascent.load(run.run_dir)
     means = agent.act(np.array([[-0.8], [0.0], [0.8]], np.float32), deterministic=True)[:, 0]
     np.testing.assert_allclose(means, [-0.8, 0.0, 0.8], atol=0.25)
