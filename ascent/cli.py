@@ -243,7 +243,9 @@ def _train(args: argparse.Namespace) -> int:
         chosen = json.loads(best.read_text())["evaluation"]
         print(f"best evaluation: {chosen['mean_return']:.1f} at step {chosen['step']:,}; its policy is "
               f"{best.with_suffix('')} (ascent eval {best.with_suffix('')})")
-    return 0 if not result.stop_reason.startswith("stopped by SIG") else 130
+    from ascent.stopping import stopping_signal
+
+    return 130 if stopping_signal(result.stop_reason) is not None else 0
 
 
 def _train_text(args: argparse.Namespace) -> int:

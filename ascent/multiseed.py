@@ -30,6 +30,7 @@ from ascent.config import fresh_config
 from ascent.envs.gym_adapter import cpu_cores
 from ascent.errors import AscentError
 from ascent.plots import CurvesDrawer
+from ascent.stopping import stopping_signal
 
 __all__ = ["train_seeds", "MultiSeedResult"]
 
@@ -80,10 +81,9 @@ def _one(job: dict[str, Any]) -> dict[str, Any]:
     return {"steps": run.steps, "avg100": run.avg100, "stop": run.stop_reason, "seconds": run.train_seconds}
 
 
-def _stopping_signal(result: dict[str, Any]) -> int | None:
-    """The signal that stopped a seed's run (``_one``'s result), or None."""
-    stop = result.get("stop", "")
-    return signal.Signals[stop.split()[-1]] if stop.startswith("stopped by SIG") else None
+def _continue_every_seed(run_dir: Path) -> None:
+    """After a signal stopped seeds, each saved (their own lines name their directories)."""
+    print(f"every seed continues with: ascent train --resume {run_dir}", file=sys.stderr)
 
 
 def prepare_seeds_directory(run_dir: Path, force: bool) -> None:
@@ -203,10 +203,9 @@ def train_seeds(
             drawer = CurvesDrawer(enabled=curves, nice=10)
             for job in jobs:
                 results.append(_one({**job, "on_signal": "return"}))
-                if (signum := _stopping_signal(results[-1])) is not None:
-                    # the seed is saved and its line names its own directory; the seeds continue together.
-                    # Then the signal ends the seeds here as it would end any script
-                    print(f"every seed continues with: ascent train --resume {run_dir}", file=sys.stderr)
+                if (signum := stopping_signal(results[-1].get("stop", ""))) is not None:
+                    # then the signal ends the seeds here as it would end any script
+                    _continue_every_seed(run_dir)
                     signal.raise_signal(signum)
         else:
             # fork: the workers inherit the imported torch and ascent, so a run costs no second import.
@@ -222,8 +221,8 @@ def train_seeds(
                     if progress and "error" not in result:
                         print(f"{Path(job.get('out') or job['resume']).name}: {result['stop']}; "
                               f"{result['steps']:,} steps", file=sys.stderr)
-            if any(_stopping_signal(r) is not None for r in results):
-                print(f"every seed continues with: ascent train --resume {run_dir}", file=sys.stderr)
+            if any(stopping_signal(r.get("stop", "")) is not None for r in results):
+                _continue_every_seed(run_dir)
         errors = [r["error"] for r in results if "error" in r]
         if errors:
             raise AscentError(f"{len(errors)} of {len(jobs)} seeds failed; the first: {errors[0]}")

@@ -18,8 +18,8 @@ __all__ = ["RUN_FILES", "RUN_DIRS", "prepare", "RunLock", "is_run_file", "remove
            "foreign_files", "seed_dirs", "read_seeds_file", "write_seeds_file"]
 
 RUN_FILES = ("config.toml", "episodes.csv", "updates.csv", "evaluations.csv", "model.safetensors", "model.json",
-             "best_model.safetensors", "best_model.json", "checkpoint.safetensors", "checkpoint.json", "run.json", "curves.png", "diagnostics.csv",
-             "diagnostics.png", ".lock")
+             "best_model.safetensors", "best_model.json", "checkpoint.safetensors", "checkpoint.json", "run.json",
+             "curves.png", "diagnostics.csv", "diagnostics.png", ".lock")
 """Every file a run writes into its directory (and its temporary files, ``.NAME.tmp``)."""
 RUN_DIRS = ("tb", "wandb")
 LOCK = ".lock"

@@ -8,7 +8,7 @@ import signal
 import threading
 from typing import Any
 
-__all__ = ["StopFlag", "SignalStop", "hand_on", "stopped_message"]
+__all__ = ["StopFlag", "SignalStop", "hand_on", "stopped_message", "signal_stop_reason", "stopping_signal"]
 
 
 class StopFlag:
@@ -49,6 +49,16 @@ def hand_on(stop: SignalStop) -> Any:
     signal is ignored), the run's result comes back."""
     signal.raise_signal(stop.signum)
     return stop.result
+
+
+def signal_stop_reason(signum: int) -> str:
+    """A run's ``stop_reason`` when ``signum`` stopped it: "stopped by SIGINT"."""
+    return f"stopped by {signal.Signals(signum).name}"
+
+
+def stopping_signal(stop_reason: str) -> signal.Signals | None:
+    """The signal ``signal_stop_reason`` names in ``stop_reason``, or None for any other stop."""
+    return signal.Signals[stop_reason.split()[-1]] if stop_reason.startswith("stopped by SIG") else None
 
 
 def stopped_message(signum: int, run_dir: Any) -> str:

@@ -8,7 +8,6 @@ import json
 import math
 import os
 import random
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -43,7 +42,7 @@ from ascent.plots import CurvesDrawer
 from ascent.policy import ActorCritic
 from ascent.recording import Recorder
 from ascent.rollout import Collector, add_values
-from ascent.stopping import SignalStop, StopFlag, hand_on, stopped_message
+from ascent.stopping import SignalStop, StopFlag, hand_on, signal_stop_reason, stopped_message, stopping_signal
 
 __all__ = ["train", "RunResult", "UpdateEvent"]
 
@@ -477,8 +476,7 @@ def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run
         save_checkpoint(run_dir, cfg, policy, optimizers, collector, env, counters, gradient.record())
     result = RunResult(run_dir, cfg, counters.steps, counters.episodes, counters.updates,
                        counters.train_seconds, stop_reason.startswith("reached"), stop_reason, recorder.returns)
-    if stop_reason.startswith("stopped by SIG"):
-        signum = signal.Signals[stop_reason.split()[-1]]
+    if (signum := stopping_signal(stop_reason)) is not None:
         print(stopped_message(signum, run_dir), file=sys.stderr)
         raise SignalStop(signum, result)
     return result
@@ -552,7 +550,7 @@ def _stop_reason(cfg: Config, counters: Counters, avg100: float | None, target: 
     if stop_at_steps is not None and counters.steps >= stop_at_steps:
         return f"paused at {counters.steps:,} steps"
     if signum is not None:
-        return f"stopped by {signal.Signals(signum).name}"
+        return signal_stop_reason(signum)
     return ""
 
 

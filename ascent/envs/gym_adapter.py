@@ -475,12 +475,12 @@ class GymnasiumVecEnv:
         """JSON-able state of every sub-env, or None when it cannot be copied exactly."""
         if self.vector_mode != "sync":  # each env in its own process: asked through its _StateAccess
             states = list(self.vec.call("ascent_state"))
-            return None if any(s is None for s in states) else {"envs": states, "steps": self._steps}
-        for w in self._workers:
-            w.send(("get_state",))
-        states = [_env_state(env) for env in self.vec.envs]  # type: ignore[attr-defined]  # a SyncVectorEnv
-        for w in self._workers:
-            states += w.receive()
+        else:
+            for w in self._workers:
+                w.send(("get_state",))
+            states = [_env_state(env) for env in self.vec.envs]  # type: ignore[attr-defined]  # a SyncVectorEnv
+            for w in self._workers:
+                states += w.receive()
         if any(s is None for s in states):
             return None
         return {"envs": states, "steps": self._steps}
@@ -488,14 +488,13 @@ class GymnasiumVecEnv:
     def set_state(self, state: dict[str, Any]) -> None:
         if self.vector_mode != "sync":
             self.vec.set_attr("ascent_state", state["envs"])  # one state to each env's process
-            self._steps = state["steps"]
-            return
-        for w in self._workers:
-            w.send(("set_state", state["envs"][w.start:w.stop]))
-        for env, s in zip(self.vec.envs, state["envs"][:self._own_count]):  # type: ignore[attr-defined]
-            _set_env_state(env, s)
-        for w in self._workers:
-            w.receive()
+        else:
+            for w in self._workers:
+                w.send(("set_state", state["envs"][w.start:w.stop]))
+            for env, s in zip(self.vec.envs, state["envs"][:self._own_count]):  # type: ignore[attr-defined]
+                _set_env_state(env, s)
+            for w in self._workers:
+                w.receive()
         self._steps = state["steps"]
 
     def close(self) -> None:
@@ -877,9 +876,9 @@ class _StateAccess(gym.Wrapper):
 
 
 def _env_state(env: gym.Env) -> dict[str, Any] | None:
-    """The exact state of one of Gymnasium's classic-control or MuJoCo envs or an Atari game, with
-    its wrappers' counters and frames, as JSON; None for any other env, whose state ascent cannot
-    know it has all of."""
+    """The exact state of one of Gymnasium's classic-control or MuJoCo envs or an Atari or MinAtar
+    game, with its wrappers' counters and frames, as JSON; None for any other env, whose state
+    ascent cannot know it has all of."""
     base: Any = env.unwrapped
     module = base.__class__.__module__
     mujoco, ale = module.startswith("gymnasium.envs.mujoco"), module.startswith("ale_py")
