@@ -21,7 +21,9 @@ __all__ = ["Agent", "load"]
 class Agent:
     """A loaded policy. Observations are raw env observations, one or a batch; Dict, Tuple and
     Discrete observations may be given as the env returns them (or a list of them) and are
-    flattened as in training."""
+    flattened as in training. An agent trained with action masks takes the env's mask with each
+    observation: ``action_mask=info["action_mask"]`` (or ``env.action_masks()``; one per row for a
+    batch), inside a Dict observation, or already appended as ascent's training env appends it."""
 
     def __init__(self, policy: ActorCritic, meta: dict[str, Any], run_dir: Path) -> None:
         self.policy = policy.eval()
@@ -32,7 +34,11 @@ class Agent:
         self.config = make_config(self.algo, self.env_id, {k: v for k, v in meta["config"].items()
                                                            if k not in ("algo", "env_id")}, preset=None)
 
-    def _obs(self, obs: Any) -> tuple[torch.Tensor, bool]:
+    def _obs(self, obs: Any, action_mask: Any = None) -> tuple[torch.Tensor, bool]:
+        if self.policy.action.masked:
+            obs = self._with_mask(obs, action_mask)
+        elif action_mask is not None:
+            raise AscentError(f"this {self.algo} agent was trained without action masks; call it without action_mask")
         if self.meta.get("flatten_obs"):
             obs = self._flatten(obs)
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
@@ -58,16 +64,64 @@ class Agent:
             return np.stack([np.asarray(gym.spaces.flatten(self._space, o)) for o in obs])
         return gym.spaces.flatten(self._space, obs)
 
-    def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
-        """The env's actions for raw observations (unclipped; envs clip Box actions to their bounds)."""
-        x, single = self._obs(obs)
+    def _with_mask(self, obs: Any, mask: Any) -> Any:
+        """The observation rows with the action mask appended, as the training env gave them."""
+        if mask is None and isinstance(obs, np.ndarray) and obs.dtype != object and obs.shape[-1:] == (
+                self.policy.obs_dim,):
+            return obs  # already appended
+        if isinstance(obs, list) or (isinstance(obs, np.ndarray) and obs.ndim == 2 and mask is not None
+                                     and np.ndim(mask) == 2):
+            rows = [None] * len(obs) if mask is None else list(mask)
+            if len(rows) != len(obs):
+                raise AscentError(f"{len(obs)} observations and {len(rows)} action masks; give one mask per row")
+            return np.stack([self._masked_row(o, m) for o, m in zip(obs, rows)])
+        return self._masked_row(obs, mask)
+
+    def _masked_row(self, obs: Any, mask: Any) -> np.ndarray:
+        import gymnasium as gym
+
+        from ascent.envs import masks
+
+        spec = self.policy.action
+        if mask is not None and not isinstance(obs, (dict, tuple)):
+            row = np.asarray(obs, dtype=np.float32).reshape(-1)
+            if row.size == self.policy.obs_dim - self.policy.mask_width:  # a vector, as the env flattened it
+                nvec = spec.nvec if spec.kind == "multi_discrete" else (spec.n,)
+                return np.concatenate([row, masks.check_mask(mask, nvec, "given to act()")])
+        wrapper = self._mask_wrapper()
+        if mask is None and isinstance(obs, dict) and masks.MASK_KEY in obs:
+            mask, obs = obs[masks.MASK_KEY], {k: obs[k] for k in wrapper.inner.spaces}  # type: ignore[attr-defined]
+        if mask is None:
+            raise AscentError(f"this {self.algo} agent was trained with action masks: pass the env's mask, "
+                              "act(obs, action_mask=info['action_mask']) (or env.action_masks())")
+        flat = np.asarray(gym.spaces.flatten(wrapper.inner, obs), dtype=np.float32)
+        return np.concatenate([flat, masks.check_mask(mask, wrapper.nvec, "given to act()")])
+
+    def _mask_wrapper(self) -> Any:
+        """The training env's mask wrapper, for the space of the observation without its mask."""
+        if not hasattr(self, "_masker"):
+            import gymnasium as gym
+
+            from ascent.envs import masks
+            from ascent.envs.gym_adapter import check_env_id
+
+            check_env_id(self.env_id)
+            env = gym.make(self.env_id, **self.config.env_kwargs)
+            self._masker = masks.as_trained(env, self.env_id)
+            env.close()
+        return self._masker
+
+    def act(self, obs: Any, deterministic: bool = False, action_mask: Any = None) -> np.ndarray:
+        """The env's actions for raw observations (unclipped; envs clip Box actions to their bounds),
+        among the actions ``action_mask`` allows where the agent was trained with masks."""
+        x, single = self._obs(obs, action_mask)
         a = self.policy.action.to_env(self.policy.act(x, deterministic=deterministic).numpy())
         return a[0] if single else a
 
-    def value(self, obs: Any) -> np.ndarray:
+    def value(self, obs: Any, action_mask: Any = None) -> np.ndarray:
         if not self.policy.has_critic:
             raise AscentError(f"this {self.algo} agent was trained without a critic (baseline='none')")
-        x, single = self._obs(obs)
+        x, single = self._obs(obs, action_mask)
         with torch.no_grad():
             v = self.policy.value(self.policy.obs_norm.normalize(x)).numpy()
         return v[0] if single else v

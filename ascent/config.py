@@ -89,6 +89,9 @@ class Config:
     image_encoder: str = field(default="cnn", metadata=_doc(
         "image observations: 'cnn' (convolutions sized to the frame), or 'flatten' (the scaled frame straight "
         "to the MLP, as gymnax-blines' MinAtar agents)"))
+    action_masks: bool = field(default=True, metadata=_doc(
+        "use the env's action mask where it gives one (info['action_mask'], an action_masks() method, or a Dict "
+        "observation's 'action_mask'): a masked action has probability 0 (Discrete and MultiDiscrete actions)"))
     scale_rewards: bool = field(default=False, metadata=_doc("divide rewards by running std of the return"))
     ent_coef: float = field(default=0.0, metadata=_doc("entropy bonus coefficient"))
     vf_coef: float = field(default=0.5, metadata=_doc("value-loss coefficient"))
@@ -384,6 +387,23 @@ SB3_NAMES = {
 }
 
 
+def _recordable(key: str, value: Any) -> Any:
+    """``value`` as config.toml records it and a resume reads it back (a tuple or NumPy array as a
+    list, a NumPy number as a Python one), so that a fresh and a resumed run see the same values;
+    AscentError for what TOML cannot hold."""
+    if type(value).__module__ == "numpy" and hasattr(value, "tolist"):
+        value = value.tolist()
+    if isinstance(value, dict):
+        return {str(k): _recordable(key, v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_recordable(key, v) for v in value]
+    if isinstance(value, (bool, int, float, str)):
+        return value
+    hint = "leave it out for its default" if value is None else "give numbers, strings, booleans, lists or tables"
+    raise AscentError(f"bad value in {key}: {value!r} ({type(value).__name__}) cannot be recorded in the run's "
+                      f"config.toml; {hint}")
+
+
 def _coerce(cls: type[Config], key: str, value: Any) -> Any:
     """Check ``value`` against the field's type; strings from the command line are parsed as TOML."""
     types = _field_types(cls)
@@ -430,7 +450,7 @@ def _coerce(cls: type[Config], key: str, value: Any) -> Any:
                 pass
         if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
             raise AscentError(f"bad value for {key}: {value!r} is not a table like {{ length = 10 }}")
-        return dict(value)
+        return _recordable(key, value)
     if typing.get_origin(kind) is list:
         if isinstance(value, int) and not isinstance(value, bool):
             raise AscentError(f"bad value for {key}: {value!r} is not a list; write {key}=[{value}]")
@@ -604,8 +624,12 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"cannot write {v!r} as TOML")
+        return "{" + ", ".join(f"{_toml_key(str(k))} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {v!r} as TOML")  # _recordable rules it out first
+
+
+def _toml_key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else _toml_value(k)
 
 
 def to_toml(cfg: Config, note: str = "") -> str:

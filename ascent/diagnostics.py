@@ -123,7 +123,7 @@ def diagnose(
     rng_state = torch.get_rng_state()
     norm_state = {k: v.clone() for k, v in policy.obs_norm.state_dict().items()}
     torch.manual_seed(seed)
-    env = make_env(env_id, episodes)
+    env = make_env(env_id, episodes, action_masks=policy.action.masked)
     try:
         collector = Collector(env, policy, seed=seed, gamma=gamma)
         per_batch: dict[str, list[torch.Tensor]] = {}

@@ -16,8 +16,8 @@ import torch
 from torch import nn
 from torch.distributions import Bernoulli, Categorical, Distribution, Independent, Normal
 
-__all__ = ["ActionSpec", "make_head", "CategoricalHead", "GaussianHead", "MultiCategoricalHead", "BernoulliHead",
-           "MultiCategorical", "categorical", "diagonal_gaussian", "multi_categorical", "independent_bernoulli",
+__all__ = ["ActionSpec", "make_head", "masked_logits", "MASKED_LOGIT", "CategoricalHead", "GaussianHead",
+           "MultiCategoricalHead", "BernoulliHead", "MultiCategorical", "categorical", "diagonal_gaussian", "multi_categorical", "independent_bernoulli",
            "sample_categorical", "sample_gaussian", "sample_multi_categorical", "sample_bernoulli",
            "categorical_log_prob_entropy", "gaussian_log_prob_entropy"]
 
@@ -31,6 +31,8 @@ class ActionSpec:
     ``start``: a Discrete's first value, or a MultiDiscrete's per component (Gymnasium's
     ``start``); empty when every one is 0. The policy samples choices from 0, as indices into its
     logits, and ``to_env`` adds ``start`` where an action leaves for the env.
+    ``masked``: the observation's last ``param_dim`` columns are the env's action mask, 1 where
+    an action is allowed (``ascent.envs.masks``); a masked action has probability 0.
     """
 
     kind: str
@@ -40,6 +42,7 @@ class ActionSpec:
     high: list[float] = field(default_factory=list)
     nvec: tuple[int, ...] = ()
     start: tuple[int, ...] = ()
+    masked: bool = False
 
     @property
     def offset(self) -> int | tuple[int, ...]:
@@ -61,12 +64,31 @@ class ActionSpec:
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "n": self.n, "shape": list(self.shape), "low": self.low, "high": self.high,
-                "nvec": list(self.nvec), "start": list(self.start)}
+                "nvec": list(self.nvec), "start": list(self.start), "masked": self.masked}
 
     @classmethod
     def from_dict(cls, d: dict) -> ActionSpec:
         return cls(d["kind"], int(d["n"]), tuple(d["shape"]), list(d["low"]), list(d["high"]),
-                   tuple(int(k) for k in d.get("nvec", ())), tuple(int(k) for k in d.get("start", ())))
+                   tuple(int(k) for k in d.get("nvec", ())), tuple(int(k) for k in d.get("start", ())),
+                   bool(d.get("masked", False)))
+
+    @property
+    def mask_width(self) -> int:
+        """Columns of the observation that are the action mask (0: unmasked)."""
+        return self.param_dim if self.masked else 0
+
+
+# A masked action's logit. Finite, not -inf: a masked action's share of the entropy, p log p, is
+# then 0 * (-1e8) = 0 where -inf would give 0 * -inf = nan, and its probability still rounds to
+# exactly 0 (exp(-1e8) underflows in float32 and float64 alike).
+MASKED_LOGIT = -1e8
+
+
+def masked_logits(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The logits where ``mask`` allows an action (> 0.5), ``MASKED_LOGIT`` where it does not: the
+    softmax is then the policy renormalised over the allowed actions, and no gradient reaches a
+    masked action's logit."""
+    return torch.where(mask > 0.5, logits, MASKED_LOGIT)
 
 
 def categorical(logits: torch.Tensor) -> Distribution:

@@ -42,7 +42,8 @@ def run_episodes(
 def _returns(policy: ActorCritic, env_id: str, episodes: int, seed: int, deterministic: bool, num_envs: int | None,
              backend: str, env_kwargs: dict | None) -> list[float]:
     per_round = min(num_envs or 32, episodes)
-    env = make_env(env_id, per_round, backend=backend, env_kwargs=env_kwargs, training=False)
+    env = make_env(env_id, per_round, backend=backend, env_kwargs=env_kwargs, training=False,
+                   action_masks=policy.action.masked)
     returns: list[float] = []
     try:
         obs = env.reset(seed=seed)
@@ -185,17 +186,19 @@ def _video_frames(env: Any) -> Any:
 
 def _rendering_env(agent: Any) -> Any:
     """One env of the agent's id rendering rgb_array frames, as evaluation sees it (an Atari game
-    preprocessed, without the training-only life-loss terminal and reward clipping)."""
+    preprocessed, without the training-only life-loss terminal and reward clipping; the action
+    mask appended to the observation where the agent was trained with one)."""
     import gymnasium as gym
 
-    from ascent.envs import atari
+    from ascent.envs import atari, masks
     from ascent.envs.gym_adapter import check_env_id
 
     check_env_id(agent.env_id)  # registers MinAtar and ALE ids from their packages
     name = agent.env_id.split(":", 1)[-1]
     if atari.is_atari(name):
         return atari.make(name, False, render_mode="rgb_array", **agent.config.env_kwargs)
-    return gym.make(agent.env_id, render_mode="rgb_array", **agent.config.env_kwargs)
+    env = gym.make(agent.env_id, render_mode="rgb_array", **agent.config.env_kwargs)
+    return masks.as_trained(env, agent.env_id) if agent.policy.action.masked else env
 
 
 def _file_safe(name: str) -> str:

@@ -5,6 +5,8 @@ The exported graph maps raw observations ``[B, obs_dim]`` (float32) to the deter
 whose logit is positive for MultiBinary; or the Gaussian mean, unclipped: exactly what
 ``Agent.act(obs, deterministic=True)`` returns), or with ``distribution=True`` to the
 distribution's parameters (logits, or mean and log-std). Image policies take the flat pixel vector, as the rollout stores it.
+A policy trained with action masks takes the observation with the mask appended, as its training
+env gave it, and its logits are the masked ones (``masked_logits``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from torch import nn
 
 from ascent.agent import load
 from ascent.checkpoint import atomic_write
+from ascent.distributions import masked_logits
 from ascent.errors import AscentError
 from ascent.policy import ActorCritic
 from ascent.rundir import is_run_file
@@ -44,6 +47,7 @@ class DeployedPolicy(nn.Module):
         self.nvec = list(policy.action.nvec)
         self.discrete = self.kind != "box"
         self.distribution = distribution
+        self.mask_width = policy.mask_width
         self.shifted = bool(policy.action.start)  # the env's first action value is not 0
         if self.shifted:
             self.register_buffer("offset", torch.tensor(policy.action.offset, dtype=torch.long))
@@ -55,6 +59,8 @@ class DeployedPolicy(nn.Module):
         if self.normalize:
             x = ((x - self.mean) / self.std).clamp(-self.clip, self.clip)
         out = self.actor(x if self.encoder is None else self.encoder(x))
+        if self.mask_width:
+            out = masked_logits(out, obs[..., -self.mask_width:])
         if self.discrete and self.distribution:
             return out
         if self.kind in ("discrete", "multi_discrete"):

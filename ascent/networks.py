@@ -175,17 +175,19 @@ class RunningNorm(nn.Module):
     """Running mean and variance (parallel Welford update), saved with the model as buffers.
 
     ``normalize`` is part of the policy's forward path so that an exported or reloaded model
-    applies exactly the statistics it was trained with.
+    applies exactly the statistics it was trained with. The last ``passthrough`` columns (an
+    action mask's) keep mean 0 and variance 1, so normalising leaves them as they are.
     """
 
     mean: torch.Tensor
     var: torch.Tensor
     count: torch.Tensor
 
-    def __init__(self, shape: Sequence[int], clip: float = 10.0, enabled: bool = True) -> None:
+    def __init__(self, shape: Sequence[int], clip: float = 10.0, enabled: bool = True, passthrough: int = 0) -> None:
         super().__init__()
         self.enabled = enabled
         self.clip = clip
+        self.passthrough = passthrough
         self.register_buffer("mean", torch.zeros(tuple(shape), dtype=torch.float64))
         self.register_buffer("var", torch.ones(tuple(shape), dtype=torch.float64))
         self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
@@ -212,6 +214,7 @@ class RunningNorm(nn.Module):
                 merged = _merged_moments(*arrays, rows64.mean(0), rows64.var(0), rows.shape[0])
             for array, value in zip(arrays, merged):
                 array[...] = value
+            self._pass_through()
             return
         x = x.reshape(-1, *self.mean.shape).to(torch.float64)
         self._merge_tensors(x.mean(0), x.var(0, unbiased=False), x.shape[0])
@@ -220,6 +223,12 @@ class RunningNorm(nn.Module):
         tensors = (self.mean, self.var, self.count)
         for tensor, value in zip(tensors, _merged_moments(*tensors, batch_mean, batch_var, n)):
             tensor[...] = value
+        self._pass_through()
+
+    def _pass_through(self) -> None:
+        if self.passthrough:
+            self.mean[..., -self.passthrough:] = 0.0
+            self.var[..., -self.passthrough:] = 1.0
 
     def moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A copy of (mean, var, count), as float64 NumPy arrays."""

@@ -11,7 +11,7 @@ from torch import nn
 from torch.distributions import Distribution
 
 from ascent.accel.layout import mlp_layers
-from ascent.distributions import ActionSpec, CategoricalHead, GaussianHead, make_head
+from ascent.distributions import ActionSpec, CategoricalHead, GaussianHead, make_head, masked_logits
 from ascent.kernels import CategoricalSampleKernel, GaussianSampleKernel, MLPForwardKernel, load
 from ascent.networks import ImageEncoder, RunningNorm, mlp
 
@@ -31,6 +31,11 @@ class ActorCritic(nn.Module):
     ``share_encoder=True`` gives them one CNN instead (``self.encoder``, run once per batch), as
     SB3's CnnPolicy and CleanRL's Atari PPO do: half the convolutions, and the value loss then
     shapes the features the policy reads (for the combined losses of PPO and A2C).
+
+    A masked ``action`` (``ActionSpec.masked``) reads the env's action mask from each
+    observation's last columns, which actor and critic also see as inputs and the normaliser leaves
+    as they are: every distribution, sample and log-probability here is the policy over the
+    allowed actions (``masked_logits``).
     """
 
     def __init__(
@@ -54,10 +59,15 @@ class ActorCritic(nn.Module):
             raise ValueError("normalize_obs is for vector observations; image pixels are scaled by 1/255")
         if share_encoder and image is None:
             raise ValueError("share_encoder is for image observations (one CNN for actor and critic)")
+        if action.masked and (action.kind not in ("discrete", "multi_discrete") or image is not None
+                              or not 0 < action.mask_width <= obs_dim):
+            raise ValueError("an action mask is for Discrete and MultiDiscrete actions on vector observations, "
+                             "as the observation's last columns")
         self.obs_dim = obs_dim
         self.action = action
         self.image = image
-        self.obs_norm = RunningNorm((obs_dim,), enabled=normalize_obs)
+        self.mask_width = action.mask_width
+        self.obs_norm = RunningNorm((obs_dim,), enabled=normalize_obs, passthrough=self.mask_width)
         # one CNN ahead of both MLPs, or None (each network then holds its own encoder, if any)
         self.encoder = self._encoder() if share_encoder else None
         self.actor = self._net(hidden, action.param_dim, activation, 0.01)
@@ -86,8 +96,12 @@ class ActorCritic(nn.Module):
         return obs if self.encoder is None else self.encoder(obs)
 
     def actor_output(self, obs: torch.Tensor) -> torch.Tensor:
-        """The actor network's output (logits, or the Gaussian's mean) for normalised observations."""
-        return _forward(self.actor, self.features(obs))
+        """The actor network's output (logits, or the Gaussian's mean) for normalised observations,
+        the masked actions' logits replaced where the action is masked."""
+        return self._masked(_forward(self.actor, self.features(obs)), obs)
+
+    def _masked(self, logits: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        return logits if not self.mask_width else masked_logits(logits, obs[..., -self.mask_width:])
 
     def __getstate__(self) -> dict:
         # the compiled forward passes hold raw pointers: a copy builds its own
@@ -102,7 +116,7 @@ class ActorCritic(nn.Module):
 
     def dist(self, obs: torch.Tensor) -> Distribution:
         """pi(.|s) for normalised observations ``[B, obs_dim]``."""
-        return self.head(self.actor(self.features(obs)))
+        return self.head(self.actor_output(obs))
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(action, log pi(action|s)) for normalised observations: the collector's fast path,
@@ -121,7 +135,7 @@ class ActorCritic(nn.Module):
         with the same random numbers; V(s) is ``value(obs)`` up to float rounding."""
         assert self.encoder is not None and self.critic is not None
         x = self.encoder(obs)
-        action, log_prob = self.head.sample(_forward(self.actor, x))
+        action, log_prob = self.head.sample(self._masked(_forward(self.actor, x), obs))
         return action, log_prob, _forward(self.critic, x).squeeze(-1)
 
     @property
@@ -144,7 +158,7 @@ class ActorCritic(nn.Module):
     def _sample_kernel(self) -> CategoricalSampleKernel | GaussianSampleKernel | None:
         """The compiled sampler (``ascent.kernels``) for a Categorical or Gaussian MLP actor, or None."""
         if self._sampler is None:
-            if self.encoder is not None:  # the kernels read the observations with the actor's MLP alone
+            if self.encoder is not None or self.mask_width:  # the kernels compute the actor's MLP alone
                 self._sampler = False
             elif isinstance(self.head, CategoricalHead):
                 self._sampler = _compiled(self.actor, CategoricalSampleKernel)
@@ -165,7 +179,7 @@ class ActorCritic(nn.Module):
         losses need, by the hook-free forward and closed-form heads (the update's fast path;
         equal to ``dist(obs).log_prob(actions)``, ``dist(obs).entropy()`` and ``value(obs)``)."""
         x = self.features(obs)  # once for both networks where they share an encoder
-        log_prob, entropy = self.head.log_prob_entropy(_forward(self.actor, x), actions)
+        log_prob, entropy = self.head.log_prob_entropy(self._masked(_forward(self.actor, x), obs), actions)
         value = None if self.critic is None else _forward(self.critic, x).squeeze(-1)
         return log_prob, entropy, value
 

@@ -116,10 +116,16 @@ class Recorder:
         if self.wandb is not None:
             self.wandb.finish()
         self.sync()
-        self.episodes.close()
-        self.updates.close()
-        if self.evaluations is not None:
-            self.evaluations.close()
+        self.release()
+
+    def release(self) -> None:
+        """Close the run's files; alone (no closing report) where the run ends in an error, so that
+        a failed run in a notebook leaves no file open (closing twice is harmless)."""
+        for log in (self.episodes, self.updates, self.evaluations):
+            if log is not None:
+                log.close()
+        if self.tb is not None:
+            self.tb.close()
 
 
 def _tensorboard(run_dir: Path) -> Any:

@@ -252,7 +252,7 @@ def _train(algo: str, env_id: str | None, seed: int | None, steps: int | None, e
                           "and pass its id to train on Ray")
     env = make_env(cfg.env_id, 1 if cfg.backend == "ray" else cfg.num_envs, backend=cfg.env_backend,
                    vector_mode=cfg.vector_mode, device=dev, env_kwargs=cfg.env_kwargs, factory=factory,
-                   env_workers=cfg.env_workers)
+                   env_workers=cfg.env_workers, action_masks=cfg.action_masks)
     try:
         check_observations(cfg, env.image)
         check_sizes(cfg, env.obs_dim, env.action.param_dim)
@@ -412,6 +412,7 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
                                  counters, recorder, gradient, meta, start, drawer, on_start, finished, on_update)
     finally:
         drawer.close()
+        recorder.release()
 
 
 def _train_until_stop(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: Path,

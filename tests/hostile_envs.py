@@ -46,6 +46,31 @@ class Endless(_Base):
     """Never terminates, and is registered without a time limit."""
 
 
-for cls in (WrongShape, WrongDtype, WrongResetShape, StringReward, StepRaises):
+class _Masked(_Base):
+    mask = np.array([1, 1], np.int8)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(3, np.float32), {"action_mask": np.array([1, 0], np.int8)}
+
+    def step(self, action):
+        return np.zeros(3, np.float32), 1.0, False, False, {"action_mask": self.mask}
+
+
+class MaskAllowsNothing(_Masked):
+    mask = np.array([0, 0], np.int8)
+
+
+class MaskWrongLength(_Masked):
+    mask = np.array([1, 1, 1], np.int8)
+
+
+class MaskOnlyAtReset(_Masked):
+    def step(self, action):
+        return np.zeros(3, np.float32), 1.0, False, False, {}
+
+
+for cls in (WrongShape, WrongDtype, WrongResetShape, StringReward, StepRaises, MaskAllowsNothing, MaskWrongLength,
+            MaskOnlyAtReset):
     gym.register(f"{cls.__name__}-v0", entry_point=cls, max_episode_steps=50)
 gym.register("Endless-v0", entry_point=Endless)

@@ -210,6 +210,13 @@ def test_what_an_accelerator_does_not_declare_takes_autograd(monkeypatch: pytest
     elu = ActorCritic(4, ActionSpec("discrete", 2), activation="elu")
     adam(parameter_order(elu), lr=1e-3)
     assert select("ppo", elu, cfg)[0] is None
+    masked = ActorCritic(6, ActionSpec("discrete", 2, masked=True))  # the last 2 observation columns: the mask
+    adam(parameter_order(masked), lr=1e-3)
+    acc, reason = select("ppo", masked, cfg)
+    assert acc is None and "unmasked" in reason
+    plain = ActorCritic(6, ActionSpec("discrete", 2))
+    adam(parameter_order(plain), lr=1e-3)
+    assert select("ppo", plain, cfg)[0] is not None  # the same policy unmasked: the kernel's case
     wide = ActorCritic(4, ActionSpec("discrete", 2)).double()
     adam(parameter_order(wide), lr=1e-3)
     assert select("ppo", wide, cfg)[0] is None  # float64

@@ -7,6 +7,7 @@ import json
 import multiprocessing
 import os
 import random
+import re
 import signal
 import stat
 import subprocess
@@ -148,6 +149,34 @@ def test_a_run_that_fails_before_its_first_update_leaves_no_directory(tmp_path: 
     one_line_error(cli("train", "ppo", "hostile_envs:StepRaises-v0", "--out", str(tmp_path / "r"), env=env),
                    "StepRaises-v0", "RuntimeError", "step 1")
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(("env_id", "words"), [
+    ("MaskAllowsNothing-v0", "at step 1 allows no action in a state that is not terminal"),
+    ("MaskWrongLength-v0", "has 3 entries, and the action space needs 2"),
+    ("MaskOnlyAtReset-v0", "gave no info['action_mask'] at step 1"),
+])
+def test_an_env_whose_action_mask_breaks_its_contract_is_named(env_id: str, words: str, tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent)}
+    one_line_error(cli("train", "ppo", f"hostile_envs:{env_id}", "--out", str(tmp_path / "r"), env=env), env_id, words)
+    assert not (tmp_path / "r").exists()
+
+
+def test_env_kwargs_are_recorded_as_a_resume_reads_them_back(tmp_path: Path) -> None:
+    import numpy as np
+
+    # a tuple or a NumPy value became a TypeError at config.toml (a tuple) or at the model's JSON after
+    # the whole run (an array); now each is the list or number a resume reads back, from the start
+    run = ascent.train("ppo", "ascent/MaskedPick-v0", steps=256, out=tmp_path / "r", progress=False,
+                       env_kwargs={"nvec": np.array([3, 3]), "horizon": np.int64(4)},
+                       overrides={"num_envs": 1, "num_steps": 256})
+    assert "env_kwargs = {nvec = [3, 3], horizon = 4}" in (tmp_path / "r" / "config.toml").read_text()
+    assert run.config.env_kwargs == {"nvec": [3, 3], "horizon": 4}
+    for bad, words in [({1, 2}, "(set) cannot be recorded"), (None, "leave it out for its default")]:
+        with pytest.raises(AscentError, match=re.escape(words)):
+            ascent.train("ppo", "CartPole-v1", steps=256, out=tmp_path / "bad", progress=False,
+                         env_kwargs={"x": bad})
+        assert not (tmp_path / "bad").exists()
 
 
 def test_complete_episodes_of_an_env_that_never_ends_stop_naming_a_time_limit(tmp_path: Path,

@@ -34,6 +34,14 @@ def test_ppo_on_ray_learns_like_local(tmp_path):
     assert ascent.evaluate(run.run_dir, episodes=10)["mean_return"] > 150
 
 
+def test_masked_ppo_on_ray_takes_only_allowed_actions(tmp_path):
+    # the workers' envs append the mask as the learner's do; an action the mask forbids is the env's error
+    run = ascent.train("ppo", "ascent/MaskedPick-v0", seed=0, steps=8192, out=tmp_path / "r", progress=False,
+                       overrides={"backend": "ray", "workers": 2, "num_envs": 4, "num_steps": 128})
+    assert run.steps >= 8192
+    assert ascent.evaluate(run.run_dir, episodes=20, deterministic=True)["mean_return"] == 8.0
+
+
 def test_workers_run_at_the_drivers_priority():
     # Ray's default nices its workers to 15: beside ordinary processes they starved, and a worker
     # restart on a busy machine took minutes

@@ -29,7 +29,7 @@ _OUTSIDE_THE_GRADIENT = frozenset({
     "env_backend", "gamma", "lr", "hidden_sizes", "activation", "normalize_obs", "scale_rewards", "max_grad_norm",
     "log_std_init", "checkpoint_every", "backend", "workers", "ray_address", "ray_restart_timeout", "tensorboard", "wandb", "wandb_project", "diagnose_every",
     "diagnose_batches", "diagnose_episodes", "torch_threads", "update_threads", "device", "gae_lambda", "share_encoder",
-    "weight_init", "image_encoder", "eval_every", "eval_episodes", "eval_deterministic",
+    "weight_init", "image_encoder", "eval_every", "eval_episodes", "eval_deterministic", "action_masks",
 })
 _PPO_FIELDS = _OUTSIDE_THE_GRADIENT | {
     # implemented by the kernel
@@ -55,6 +55,8 @@ class CompiledActorCriticStep:
     def supports(self, policy: Any, cfg: Any) -> str | None:
         if type(policy.head) not in (CategoricalHead, GaussianHead):
             return f"covers Categorical and Gaussian heads, not {type(policy.head).__name__}"
+        if policy.action.masked:
+            return "covers unmasked policies, and the env gives action masks"
         if load() is None:
             return "no compiled library (no C compiler, or ASCENT_KERNELS=0)"
         if self._kernel(policy) is None:

@@ -68,12 +68,14 @@ def make_env(
     factory: Callable[[], Any] | None = None,
     training: bool = True,
     env_workers: int = 1,
+    action_masks: bool = True,
 ) -> BatchedEnv:
     """A batched env of ``num_envs`` copies of ``env_id`` (``gym.make(env_id, **env_kwargs)``), or of
     what ``factory()`` returns; raises AscentError for bad ids or spaces. ``training=False`` (for
     evaluation) leaves out what only training wants: an Atari game's life-loss terminal and reward
     clipping. ``env_workers`` > 1 steps a sync vector env's envs in that many processes, the
-    trainer's among them."""
+    trainer's among them. ``action_masks`` appends the env's action mask to each observation
+    where it gives one (``ascent.envs.masks``; ``action.masked`` then says so)."""
     if backend == "torch":
         from ascent.envs.native import make_native
         from ascent.errors import AscentError
@@ -88,4 +90,5 @@ def make_env(
     from ascent.envs.gym_adapter import GymnasiumVecEnv
 
     return GymnasiumVecEnv(env_id, num_envs, vector_mode=vector_mode, device=device, render_mode=render_mode,
-                           env_kwargs=env_kwargs, factory=factory, training=training, env_workers=env_workers)
+                           env_kwargs=env_kwargs, factory=factory, training=training, env_workers=env_workers,
+                           action_masks=action_masks)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import collections
+import dataclasses
 import importlib
 import importlib.util
 import json
@@ -22,7 +23,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import CloudpickleWrapper
 
 from ascent.distributions import ActionSpec
-from ascent.envs import Step, atari
+from ascent.envs import Step, atari, masks
 from ascent.errors import AscentError, suggest
 from ascent.networks import image_layout
 
@@ -235,6 +236,7 @@ class GymnasiumVecEnv:
         factory: Callable[[], gym.Env] | None = None,
         training: bool = True,
         env_workers: int = 1,
+        action_masks: bool = True,
     ) -> None:
         kwargs: dict[str, Any] = {**(env_kwargs or {}), **({"render_mode": render_mode} if render_mode else {})}
         # an env wrapped in atari.GameScore (Atari in training): the learner's episodes are lives,
@@ -262,16 +264,30 @@ class GymnasiumVecEnv:
         probe = _make(make_one, env_id)
         try:
             spec = spec or probe.spec
-            self.obs_dim, self.image, flatten = observation_layout(probe.observation_space)
             self.action = action_spec(probe.action_space)
+            mask = None  # where the env gives its action mask (ascent.envs.masks), if it does and masks are on
+            if action_masks and masks.mask_width(probe.action_space):
+                mask = masks.mask_source(probe, may_reset=factory is not None or not atari.is_atari(name))
+            space = probe.observation_space
+            if mask is not None:
+                inner = masks.ActionMaskObservation(probe, mask, env_id)
+                if is_image(inner.inner):
+                    raise AscentError(f"{env_id} gives action masks with image observations, which ascent's masked "
+                                      "policies do not read; set action_masks=false")
+                space = inner.observation_space
+                self.action = dataclasses.replace(self.action, masked=True)
+            self.obs_dim, self.image, flatten = observation_layout(space)
             self.reports_games = atari.reports_games(probe)
         finally:
             probe.close()
+        self.action_mask = mask
         self.reward_threshold = None if spec is None else spec.reward_threshold
         self.max_episode_steps = None if spec is None else spec.max_episode_steps
 
         def make_flat() -> gym.Env:
             env = make_one()
+            if mask is not None:  # flattens the rest of the observation itself
+                return masks.ActionMaskObservation(env, mask, env_id)
             return gym.wrappers.FlattenObservation(env) if flatten else env
 
         trainer = os.getpid()

@@ -15,6 +15,13 @@ One-step tasks for the richer spaces, each solved at return 1 and a coin flip's 
   cue and a distracting Box; Discrete(3) actions, reward 1 for naming the cue.
 - ``ascent/PixelCue-v0``: a 10x10 uint8 image with one bright 2x2 square; Discrete(2) actions,
   reward 1 for naming the half it is in.
+
+With an action mask (``ascent.envs.masks``):
+- ``ascent/MaskedPick-v0``: 8 steps, each allowing a random half of 6 actions (at least one);
+  reward 1 for the lowest allowed action, 0 for another allowed one, and an action the mask
+  forbids is an error, as an illegal move is in a game engine. Optimal return 8. ``mask_in``
+  gives the mask in ``info`` (the default), by an ``action_masks()`` method, or in a Dict
+  observation; ``nvec=(3, 3)`` makes the actions MultiDiscrete, scored per component.
 """
 
 from __future__ import annotations
@@ -27,7 +34,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["TabularMDP", "Target1D", "Endless", "BitCopy", "DigitMatch", "CueObs", "PixelCue", "exact_objective"]
+__all__ = ["TabularMDP", "Target1D", "Endless", "BitCopy", "DigitMatch", "CueObs", "PixelCue", "MaskedPick",
+           "exact_objective"]
 
 
 class TabularMDP(gym.Env):
@@ -182,6 +190,60 @@ class CueObs(_OneStep):
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         return float(int(action) - self.start == self._cue)
+
+
+class MaskedPick(gym.Env):
+    """Pick the lowest allowed action, ``horizon`` times; see the module's docstring."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, mask_in: str = "info", nvec: tuple[int, ...] = (6,), horizon: int = 8) -> None:
+        if mask_in not in ("info", "method", "observation"):
+            raise ValueError(f"mask_in={mask_in!r}: use 'info', 'method' or 'observation'")
+        self.mask_in, self.nvec, self.horizon = mask_in, tuple(int(k) for k in nvec), horizon
+        self.action_space = (gym.spaces.Discrete(self.nvec[0]) if len(self.nvec) == 1
+                             else gym.spaces.MultiDiscrete(list(self.nvec)))
+        noise = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)  # nothing to read but the mask
+        self.observation_space = (gym.spaces.Dict({"noise": noise, "action_mask": gym.spaces.MultiBinary(sum(self.nvec))})
+                                  if mask_in == "observation" else noise)
+        self._t = 0
+        if mask_in == "method":  # the method exists only where the mask is to be read through it
+            self.action_masks = self._action_masks
+
+    def _draw(self) -> None:
+        parts = []
+        for k in self.nvec:
+            allowed = self.np_random.random(k) < 0.5
+            allowed[self.np_random.integers(k)] = True
+            parts.append(allowed.astype(np.int8))
+        self._mask = parts
+
+    def _action_masks(self) -> Any:
+        return self._mask[0] if len(self.nvec) == 1 else tuple(self._mask)
+
+    def _out(self) -> tuple[Any, dict]:
+        noise = self.np_random.uniform(-1, 1, 2).astype(np.float32)
+        flat = np.concatenate(self._mask)
+        obs = {"noise": noise, "action_mask": flat} if self.mask_in == "observation" else noise
+        return obs, ({"action_mask": flat} if self.mask_in == "info" else {})
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
+        super().reset(seed=seed)
+        self._t = 0
+        self._draw()
+        return self._out()
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        choices = np.asarray(action, dtype=np.int64).reshape(-1)
+        score = 0.0
+        for k, (a, allowed) in enumerate(zip(choices, self._mask)):
+            if not allowed[a]:
+                raise ValueError(f"action {a} (component {k}) is not allowed here: its mask is {allowed.tolist()}")
+            score += float(a == int(np.flatnonzero(allowed)[0]))
+        self._t += 1
+        self._draw()
+        obs, info = self._out()
+        return obs, score / len(self.nvec), self._t >= self.horizon, False, info
 
 
 class PixelCue(_OneStep):

@@ -1,0 +1,148 @@
+"""Action masks: the actions an env allows in a state, carried as the last columns of the flat
+observation.
+
+An env offers a mask in one of the three ways its users know:
+
+- ``info["action_mask"]`` from ``reset`` and from every ``step`` (Gymnasium's Taxi),
+- an ``action_masks()`` method (sb3-contrib's MaskablePPO convention),
+- an ``"action_mask"`` entry of a Dict observation (PettingZoo's and RLlib's convention).
+
+``ActionMaskObservation`` flattens the rest of the observation and appends the mask, 1 for an
+allowed action and 0 for a masked one. The vector envs, the rollout buffers, the checkpoints and
+the Ray workers then carry the mask as they carry any observation, and the policy reads it back
+from each row's last ``ActionSpec.param_dim`` columns (``ActionSpec.masked``). For a MultiDiscrete
+action the mask is the components' masks one after another (sb3-contrib's layout), or a tuple of
+them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from ascent.errors import AscentError
+
+__all__ = ["MASK_KEY", "mask_source", "ActionMaskObservation", "mask_width", "check_mask", "as_trained"]
+
+MASK_KEY = "action_mask"
+
+
+def mask_width(action_space: gym.Space) -> int:
+    """Mask entries an action space takes: one per choice (a MultiDiscrete's summed), or 0 where
+    masks do not apply (Box and MultiBinary actions)."""
+    if isinstance(action_space, gym.spaces.Discrete):
+        return int(action_space.n)
+    if isinstance(action_space, gym.spaces.MultiDiscrete):
+        return int(np.sum(action_space.nvec))
+    return 0
+
+
+def mask_source(env: gym.Env, may_reset: bool = True) -> str | None:
+    """Where ``env`` offers its action mask: ``"observation"``, ``"method"`` or ``"info"``, or None.
+    Only the last needs a ``reset`` to find out, which ``may_reset=False`` rules out."""
+    space = env.observation_space
+    if isinstance(space, gym.spaces.Dict) and MASK_KEY in space.spaces:
+        return "observation"
+    if callable(_method(env)):
+        return "method"
+    if may_reset:
+        _, info = env.reset(seed=0)
+        if isinstance(info, dict) and MASK_KEY in info:
+            return "info"
+    return None
+
+
+def _method(env: gym.Env) -> Any:
+    try:
+        return env.get_wrapper_attr("action_masks")
+    except AttributeError:
+        return None
+
+
+def check_mask(mask: Any, nvec: tuple[int, ...], where: str, terminal: bool = False) -> np.ndarray:
+    """``mask`` as float32 0/1 of length ``sum(nvec)`` (a flat array, or one per component);
+    raises AscentError for a wrong shape, or for a state that is not terminal and allows no action
+    (in some component). ``where`` names the mask: "of env X at step 3", "given to act()"."""
+    width = sum(nvec)
+    parts = mask if isinstance(mask, (tuple, list)) and len(nvec) > 1 and len(mask) == len(nvec) else (mask,)
+    try:
+        flat = np.concatenate([np.asarray(p).reshape(-1) for p in parts]).astype(np.float32)
+    except (TypeError, ValueError):
+        raise AscentError(f"the action mask {where} is not an array of 0/1 values ({mask!r})") from None
+    if flat.shape != (width,):
+        raise AscentError(f"the action mask {where} has {flat.size} entries, and the action space needs {width}, "
+                          "one per action (a MultiDiscrete's components one after another)")
+    if not terminal:
+        offsets = np.cumsum((0, *nvec))
+        for k in range(len(nvec)):
+            if not (flat[offsets[k]:offsets[k + 1]] > 0.5).any():
+                part = f" in action component {k}" if len(nvec) > 1 else ""
+                raise AscentError(f"the action mask {where} allows no action{part} in a state that is not terminal; "
+                                  "allow at least one action in every state an episode goes on from")
+    return flat
+
+
+class ActionMaskObservation(gym.Wrapper):
+    """The env with its observation flattened and its action mask appended (float32, one row).
+
+    ``source`` is ``mask_source``'s answer. A mask at an episode's last step is not checked for
+    an allowed action: nothing acts on it (a finished board game allows no move)."""
+
+    def __init__(self, env: gym.Env, source: str, env_id: str) -> None:
+        super().__init__(env)
+        self.source, self.env_id = source, env_id
+        action = env.action_space
+        if isinstance(action, gym.spaces.Discrete):
+            self.nvec: tuple[int, ...] = (int(action.n),)
+        else:
+            assert isinstance(action, gym.spaces.MultiDiscrete), "mask_width() rules out other action spaces"
+            self.nvec = tuple(int(k) for k in action.nvec.reshape(-1))
+        space = env.observation_space
+        if source == "observation":
+            assert isinstance(space, gym.spaces.Dict)
+            space = gym.spaces.Dict({k: v for k, v in space.spaces.items() if k != MASK_KEY})
+        self.inner = space  # the observation without its mask
+        flat = gym.spaces.flatten_space(space)
+        if not isinstance(flat, gym.spaces.Box):
+            raise AscentError(f"{env_id}'s observation space {space} does not flatten to a vector")
+        width = sum(self.nvec)
+        self.observation_space = gym.spaces.Box(
+            np.concatenate([flat.low, np.zeros(width)]).astype(np.float32),
+            np.concatenate([flat.high, np.ones(width)]).astype(np.float32), dtype=np.float32)
+        self._steps = 0
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
+        obs, info = self.env.reset(**kwargs)
+        self._steps = 0
+        return self._with_mask(obs, info, False), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._steps += 1
+        return self._with_mask(obs, info, bool(terminated or truncated)), reward, terminated, truncated, info
+
+    def _with_mask(self, obs: Any, info: dict, ended: bool) -> np.ndarray:
+        where = f"of env {self.env_id} at step {self._steps}" if self._steps else f"of env {self.env_id} at reset"
+        if self.source == "observation":
+            mask, rest = obs[MASK_KEY], {k: obs[k] for k in self.inner.spaces}  # type: ignore[attr-defined]
+        elif self.source == "method":
+            mask, rest = _method(self.env)(), obs
+        else:
+            if MASK_KEY not in info:
+                raise AscentError(f"env {self.env_id} gave no info['{MASK_KEY}'] at step {self._steps}, where its reset "
+                                  "gave one; give the mask in every reset's and step's info")
+            mask, rest = info[MASK_KEY], obs
+        flat = check_mask(mask, self.nvec, where, terminal=ended)
+        return np.concatenate([np.asarray(gym.spaces.flatten(self.inner, rest), dtype=np.float32), flat])
+
+
+def as_trained(env: gym.Env, env_id: str) -> ActionMaskObservation:
+    """``env`` as a policy trained with its action mask saw it (an evaluation's or a recording's
+    single env); AscentError where the env no longer gives a mask."""
+    source = mask_source(env)
+    if source is None:
+        raise AscentError(f"{env_id} no longer gives the action mask this agent was trained with (info['{MASK_KEY}'], "
+                          "an action_masks() method or a Dict observation's entry)")
+    return ActionMaskObservation(env, source, env_id)
