@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -158,10 +158,10 @@ class ActorCritic(nn.Module):
     def _sample_kernel(self) -> CategoricalSampleKernel | GaussianSampleKernel | None:
         """The compiled sampler (``ascent.kernels``) for a Categorical or Gaussian MLP actor, or None."""
         if self._sampler is None:
-            if self.encoder is not None or self.mask_width:  # the kernels compute the actor's MLP alone
+            if self.encoder is not None:  # the kernels read the observations with the actor's MLP alone
                 self._sampler = False
             elif isinstance(self.head, CategoricalHead):
-                self._sampler = _compiled(self.actor, CategoricalSampleKernel)
+                self._sampler = _compiled(self.actor, CategoricalSampleKernel, bool(self.mask_width))
             elif isinstance(self.head, GaussianHead):
                 self._sampler = _compiled(self.actor, GaussianSampleKernel, self.head.log_std)
             else:
@@ -212,14 +212,15 @@ class ActorCritic(nn.Module):
 _K = TypeVar("_K", CategoricalSampleKernel, GaussianSampleKernel, MLPForwardKernel)
 
 
-def _compiled(net: nn.Sequential, kernel: type[_K], *extra: nn.Parameter) -> _K | bool:
-    """``kernel`` over ``net``'s Linear layers (and ``extra``), or False where it cannot be had: not
-    an ``mlp()``, no compiled library, or parameters that are not float32 on the CPU."""
+def _compiled(net: nn.Sequential, kernel: type[_K], *extra: Any) -> _K | bool:
+    """``kernel`` over ``net``'s Linear layers (and ``extra``: a log-std, a masked flag), or False
+    where it cannot be had: not an ``mlp()``, no compiled library, or parameters that are not
+    float32 on the CPU."""
     split = mlp_layers(net)
     if split is None or load() is None:
         return False
     try:
-        return kernel(*split, *extra)  # type: ignore[call-arg]
+        return kernel(*split, *extra)
     except ValueError:
         return False
 

@@ -34,12 +34,15 @@ METRIC_RTOL = 1e-4
 def _spec(kind: str, n_actions: int) -> ActionSpec:
     if kind == "box":
         return ActionSpec("box", shape=(n_actions,), low=[-1.0] * n_actions, high=[1.0] * n_actions)
-    return ActionSpec("discrete", n_actions)
+    return ActionSpec("discrete", n_actions, masked=kind == "masked")
 
 
 def _randomised_policy(rng: random.Random, obs_dim: int, n_actions: int, kind: str = "discrete") -> ActorCritic:
+    """``kind`` "masked": a Categorical whose observations carry an action mask after ``obs_dim``
+    columns of their own."""
     depth = rng.randint(1, 3)
     hidden = tuple(rng.choice([8, 16, 33, 64]) for _ in range(depth))
+    obs_dim += n_actions if kind == "masked" else 0
     policy = ActorCritic(obs_dim, _spec(kind, n_actions), hidden=hidden,
                          activation=rng.choice(["tanh", "relu"]), log_std_init=rng.uniform(-1.0, 0.5))
     # every weight and bias away from its initial value (zero biases, a tiny output layer), as after
@@ -61,15 +64,24 @@ def _randomised_config(rng: random.Random, algo: str) -> Any:
     return A2CConfig(**common)
 
 
-def _actions(policy: ActorCritic, n_actions: int, shape: tuple[int, ...], g: torch.Generator) -> torch.Tensor:
+def _actions(policy: ActorCritic, n_actions: int, obs: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """Random actions for ``obs`` [..., obs_dim]: each an allowed one where the policy is masked (a
+    masked action is never sampled), whose masks this writes into ``obs``'s last columns."""
+    shape = obs.shape[:-1]
     if policy.action.kind == "box":  # beyond the bounds too: the policy's own samples are not clipped
         return 1.5 * torch.randn(*shape, n_actions, generator=g)
-    return torch.randint(0, n_actions, shape, generator=g)
+    if not policy.action.masked:
+        return torch.randint(0, n_actions, shape, generator=g)
+    mask = (torch.rand(*shape, n_actions, generator=g) < 0.5).float()
+    actions = torch.randint(0, n_actions, shape, generator=g)
+    mask.scatter_(-1, actions.unsqueeze(-1), 1.0)  # at least the action taken is allowed
+    obs[..., -n_actions:] = mask
+    return actions
 
 
 def _batch(policy: ActorCritic, n_actions: int, g: torch.Generator) -> Batch:
     obs = torch.randn(B, policy.obs_dim, generator=g)
-    actions = _actions(policy, n_actions, (B,), g)
+    actions = _actions(policy, n_actions, obs, g)
     with torch.no_grad():
         log_probs, _, values = policy.evaluate_actions(obs, actions)
     assert values is not None
@@ -112,10 +124,10 @@ def test_the_compiled_steps_are_registered() -> None:
 
 def _differential_case(case: int, algo: str) -> tuple[random.Random, ActorCritic, Any, int]:
     """Case ``case`` of the differential test: (its RNG, a randomised policy, a randomised config,
-    the number of actions), every other case a diagonal Gaussian."""
+    the number of actions), every other case a diagonal Gaussian, every fourth a masked Categorical."""
     rng = random.Random(1000 * case + 7)
     torch.manual_seed(case)
-    kind = "box" if case % 2 else "discrete"
+    kind = "box" if case % 2 else "masked" if case % 4 == 2 else "discrete"
     n_actions = rng.randint(1 if kind == "box" else 2, 5)
     policy = _randomised_policy(rng, obs_dim=rng.randint(1, 9), n_actions=n_actions, kind=kind)
     return rng, policy, _randomised_config(rng, algo), n_actions
@@ -124,7 +136,7 @@ def _differential_case(case: int, algo: str) -> tuple[random.Random, ActorCritic
 @pytest.mark.parametrize("acc", ACCELERATED, ids=lambda a: a.name)
 @pytest.mark.parametrize("case", range(16))
 def test_every_accelerator_equals_autograd_of_its_loss(acc: Any, case: int) -> None:
-    """The differential test: randomised heads (Categorical, diagonal Gaussian) and their sizes,
+    """The differential test: randomised heads (Categorical, masked Categorical, diagonal Gaussian) and their sizes,
     activations, depths, clip, value-clip, entropy and value coefficients, advantage normalisation
     and clip annealing."""
     rng, policy, cfg, n_actions = _differential_case(case, acc.algo)
@@ -143,13 +155,13 @@ def test_every_accelerator_equals_autograd_of_its_loss(acc: Any, case: int) -> N
         assert float(metrics[key]) == pytest.approx(w, rel=METRIC_RTOL, abs=1e-6), key
 
 
-def _rollout(T: int, N: int, obs_dim: int, n_actions: int, g: torch.Generator, box: bool = False) -> Rollout:
-    obs = torch.randn(T, N, obs_dim, generator=g)
-    next_obs = torch.randn(T, N, obs_dim, generator=g)
+def _rollout(T: int, N: int, policy: ActorCritic, n_actions: int, g: torch.Generator) -> Rollout:
+    obs = torch.randn(T, N, policy.obs_dim, generator=g)
+    next_obs = torch.randn(T, N, policy.obs_dim, generator=g)
+    actions = _actions(policy, n_actions, obs, g)
     next_obs[:-1] = obs[1:]
     terminated = torch.rand(T, N, generator=g) < 0.15
     truncated = (torch.rand(T, N, generator=g) < 0.1) & ~terminated
-    actions = torch.randn(T, N, n_actions, generator=g) if box else torch.randint(0, n_actions, (T, N), generator=g)
     return Rollout(obs=obs, actions=actions,
                    log_probs=torch.zeros(T, N), rewards=torch.randn(T, N, generator=g), terminated=terminated,
                    truncated=truncated, next_obs=next_obs, valid=torch.ones(T, N, dtype=torch.bool), complete=True)
@@ -161,13 +173,13 @@ def _rollout(T: int, N: int, obs_dim: int, n_actions: int, g: torch.Generator, b
 def test_fused_estimate_and_gradient_equals_the_algorithm_estimate_and_autograd(acc: Any, case: int) -> None:
     rng = random.Random(case)
     torch.manual_seed(case)
-    box = case % 2 == 1
+    kind = "box" if case % 2 else "masked" if case % 4 == 2 else "discrete"
     n_actions, obs_dim = rng.randint(2, 4), rng.randint(1, 6)
-    policy = _randomised_policy(rng, obs_dim, n_actions, "box" if box else "discrete")
+    policy = _randomised_policy(rng, obs_dim, n_actions, kind)
     cfg = dataclasses.replace(_randomised_config(rng, acc.algo), gamma=rng.choice([0.9, 0.99]),
                               gae_lambda=rng.choice([0.0, 0.9, 1.0]))
     T, N = rng.randint(1, 7), rng.randint(1, 5)
-    rollout = _rollout(T, N, obs_dim, n_actions, torch.Generator().manual_seed(case), box)
+    rollout = _rollout(T, N, policy, n_actions, torch.Generator().manual_seed(case))
     module = ALGORITHMS[acc.algo]
     ref = copy.deepcopy(policy)
     batch = module.estimate(add_values(ref, copy.copy(rollout)), cfg)
@@ -193,7 +205,7 @@ def test_fused_estimate_and_gradient_equals_the_algorithm_estimate_and_autograd(
 
 def test_reference_gae_is_what_the_estimate_uses() -> None:
     g = torch.Generator().manual_seed(3)
-    r = _rollout(6, 3, 2, 2, g)
+    r = _rollout(6, 3, ActorCritic(2, ActionSpec("discrete", 2)), 2, g)
     args = (r.rewards, torch.randn(6, 3, generator=g), torch.randn(6, 3, generator=g), r.terminated, r.dones)
     assert torch.equal(accel.gae(*args, 0.99, 0.95), reference_gae(*args, 0.99, 0.95))
 
@@ -210,13 +222,9 @@ def test_what_an_accelerator_does_not_declare_takes_autograd(monkeypatch: pytest
     elu = ActorCritic(4, ActionSpec("discrete", 2), activation="elu")
     adam(parameter_order(elu), lr=1e-3)
     assert select("ppo", elu, cfg)[0] is None
-    masked = ActorCritic(6, ActionSpec("discrete", 2, masked=True))  # the last 2 observation columns: the mask
+    masked = ActorCritic(6, ActionSpec("multi_discrete", nvec=(2, 3), masked=True))  # the last 5 columns: masks
     adam(parameter_order(masked), lr=1e-3)
-    acc, reason = select("ppo", masked, cfg)
-    assert acc is None and "unmasked" in reason
-    plain = ActorCritic(6, ActionSpec("discrete", 2))
-    adam(parameter_order(plain), lr=1e-3)
-    assert select("ppo", plain, cfg)[0] is not None  # the same policy unmasked: the kernel's case
+    assert select("ppo", masked, cfg)[0] is None
     wide = ActorCritic(4, ActionSpec("discrete", 2)).double()
     adam(parameter_order(wide), lr=1e-3)
     assert select("ppo", wide, cfg)[0] is None  # float64
@@ -373,7 +381,7 @@ def test_without_a_compiler_training_runs_on_autograd(monkeypatch: pytest.Monkey
     a2c_policy = ActorCritic(4, ActionSpec("discrete", 2))
     a2c_cfg = A2CConfig()
     out = a2c.update_from_rollout(a2c_policy, a2c.make_optimizers(a2c_policy, a2c_cfg),
-                                  _rollout(5, 2, 4, 2, torch.Generator().manual_seed(0)), a2c_cfg, 0.0)
+                                  _rollout(5, 2, a2c_policy, 2, torch.Generator().manual_seed(0)), a2c_cfg, 0.0)
     assert set(out) >= {"loss/policy", "loss/value", "policy/entropy", "grad/norm"}
 
 

@@ -276,6 +276,9 @@ def test_sigterm_to_the_whole_process_group_with_env_processes_saves_and_resumes
     ("ALE/Breakout-v5", {"num_steps": 64, "minibatch_size": 64, "epochs": 1}),
     # the game's fields, lists of enemies among them, and its RandomState
     ("MinAtar/Seaquest-v1", {"num_steps": 64, "minibatch_size": 64, "epochs": 1}),
+    # a toy-text grid's state and RNG, its action mask appended to the observation (and passed
+    # through the normaliser), on the compiled sampler and step
+    ("Taxi-v4", {}),
 ])
 def test_a_run_resumes_with_the_exact_env_state(env_id, sets, tmp_path, capsys):
     pytest.importorskip("mujoco" if env_id.endswith("-v5") and not env_id.startswith("ALE") else "gymnasium")

@@ -892,14 +892,17 @@ class _StateAccess(gym.Wrapper):
 
 
 def _env_state(env: gym.Env) -> dict[str, Any] | None:
-    """The exact state of one of Gymnasium's classic-control or MuJoCo envs or an Atari or MinAtar
-    game, with its wrappers' counters and frames, as JSON; None for any other env, whose state
-    ascent cannot know it has all of."""
+    """The exact state of one of Gymnasium's classic-control, MuJoCo or toy-text grid envs (Taxi,
+    FrozenLake, CliffWalking) or an Atari or MinAtar game, with its wrappers' counters and frames,
+    as JSON; None for any other env, whose state ascent cannot know it has all of."""
     base: Any = env.unwrapped
     module = base.__class__.__module__
     mujoco, ale = module.startswith("gymnasium.envs.mujoco"), module.startswith("ale_py")
     minatar = module.startswith("minatar")
-    if not (module.startswith("gymnasium.envs.classic_control") or mujoco or ale or minatar):
+    # the toy-text grids whose whole state is their fields (Blackjack's hands are lists: not these)
+    grid = module in ("gymnasium.envs.toy_text.taxi", "gymnasium.envs.toy_text.frozen_lake",
+                      "gymnasium.envs.toy_text.cliffwalking")
+    if not (module.startswith("gymnasium.envs.classic_control") or mujoco or ale or minatar or grid):
         return None
     wrappers = []
     e = env

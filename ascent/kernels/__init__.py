@@ -62,6 +62,7 @@ class _StepArgs(ctypes.Structure):
         ("rewards", _P), ("terminated", _P), ("dones", _P), ("gamma", ctypes.c_double), ("lam", ctypes.c_double),
         ("out_values", _P), ("out_advantages", _P), ("out_returns", _P),
         ("head", ctypes.c_int32), ("box_actions", _P), ("log_std", _P), ("grad_log_std", _P),
+        ("masked", ctypes.c_int32),
     ]
 
 
@@ -70,7 +71,7 @@ class _SampleArgs(ctypes.Structure):
     _fields_ = [
         ("sgemm", _P), ("batch", ctypes.c_int32), ("num_linear", ctypes.c_int32), ("activation", ctypes.c_int32),
         ("sizes", _P), ("weights", _P), ("biases", _P), ("obs", _P), ("uniforms", _P),
-        ("actions", _P), ("log_probs", _P), ("log_std", _P), ("box_actions", _P),
+        ("actions", _P), ("log_probs", _P), ("log_std", _P), ("box_actions", _P), ("masked", ctypes.c_int32),
     ]
 
 
@@ -320,7 +321,8 @@ class ActorCriticStepKernel:
     pg + vf_coef * value loss - ent_coef * mean entropy for a Categorical policy (or, given
     ``log_std`` = (the head's log-std, its gradient), a diagonal Gaussian whose mean is the actor's
     output), and returns [policy loss, value loss, mean entropy, approx KL, clip fraction] (a
-    float32 tensor).
+    float32 tensor). ``masked``: the Categorical's logits are ``masked_logits`` of the actor's output,
+    the mask the observations' last ``num_actions`` columns.
 
     ``weights``/``biases``/``grad_*`` are ``ascent.accel.layout.stacked_views``: float32, CPU, each
     layer's two networks contiguous; the output layers are the actor's and the critic's Linear.
@@ -329,7 +331,8 @@ class ActorCriticStepKernel:
     def __init__(self, weights: list[torch.Tensor], biases: list[torch.Tensor], grad_weights: list[torch.Tensor],
                  grad_biases: list[torch.Tensor], actor_out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
                  critic_out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
-                 activation: type[nn.Module], log_std: tuple[torch.Tensor, torch.Tensor] | None = None) -> None:
+                 activation: type[nn.Module], log_std: tuple[torch.Tensor, torch.Tensor] | None = None,
+                 masked: bool = False) -> None:
         loaded = load()
         if loaded is None:
             raise RuntimeError("the compiled kernel is not available (see ascent.kernels.load)")
@@ -351,6 +354,9 @@ class ActorCriticStepKernel:
         (args.actor_w, args.actor_b, args.grad_actor_w, args.grad_actor_b) = (t.data_ptr() for t in actor_out)
         (args.critic_w, args.critic_b, args.grad_critic_w, args.grad_critic_b) = (t.data_ptr() for t in critic_out)
         self.gaussian = log_std is not None
+        if masked and (self.gaussian or args.num_actions > args.obs_dim):
+            raise ValueError("an action mask is a Categorical's, in the observations' last num_actions columns")
+        args.masked = masked
         if log_std is not None:
             if log_std[0].shape != (args.num_actions,) or not all(t.is_contiguous() for t in log_std):
                 raise ValueError(f"log_std of shape {tuple(log_std[0].shape)} for {args.num_actions} action dimensions")
@@ -520,11 +526,15 @@ class CategoricalSampleKernel(_MLPKernel):
     """``__call__(obs)`` -> (action, log pi(action|s)) of an MLP actor with a Categorical head, one
     call instead of a dozen tensor ops, or None when ``bind()`` finds the parameters moved off
     float32 CPU storage; the uniforms come from ``torch.rand``, so torch's generator draws the
-    randomness exactly as ``ascent.distributions.sample_categorical`` does."""
+    randomness exactly as ``ascent.distributions.sample_categorical`` does. ``masked``: the logits
+    are ``masked_logits`` of the MLP's output, the mask the observations' last columns."""
 
-    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module]) -> None:
+    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module], masked: bool = False) -> None:
         super().__init__(linears, activation, "ascent_categorical_sample")
         self.num_actions = self.out_features
+        if masked and self.num_actions > self.obs_dim:
+            raise ValueError(f"an action mask of {self.num_actions} columns in {self.obs_dim}-wide observations")
+        self._args.masked = masked
 
     def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
         if not self.bind():

@@ -139,7 +139,21 @@ typedef struct {
     int32_t head;
     const float *box_actions, *log_std;
     float *grad_log_std;
+    /* masked = 1 (Categorical): the last num_actions columns of each observation are the action
+     * mask; a logit whose entry is not above 0.5 is MASKED_LOGIT, as ascent.distributions.masked_logits */
+    int32_t masked;
 } step_args;
+
+#define MASKED_LOGIT -1e8f
+
+/* masked_logits on rows of logits [B][A], the mask the last A columns of obs [B][D] */
+static void mask_logits(int B, int D, int A, const float *obs, float *logits) {
+    for (int i = 0; i < B; i++) {
+        const float *m = obs + (size_t)i * D + (D - A);
+        for (int j = 0; j < A; j++)
+            if (!(m[j] > 0.5f)) logits[(size_t)i * A + j] = MASKED_LOGIT;
+    }
+}
 
 static void gae_from_values(int T, int N, const float *rewards, const float *values, const float *next_values,
                             const uint8_t *terminated, const uint8_t *dones, double gamma, double lam, float *out);
@@ -188,6 +202,7 @@ int ascent_actor_critic_step(const step_args *a) {
     }
     const float *top_actor = hidden[L - 1], *top_critic = hidden[L - 1] + (size_t)R * HL;
     linear(a->sgemm, B, HL, A, top_actor, a->actor_w, a->actor_b, ACT_NONE, logits);
+    if (a->masked) mask_logits(B, D, A, a->obs, logits);
     for (int i = 0; i < R; i++) {
         double v = a->critic_b[0];
         for (int j = 0; j < HL; j++) v += (double)top_critic[(size_t)i * HL + j] * a->critic_w[j];
@@ -303,7 +318,8 @@ int ascent_actor_critic_step(const step_args *a) {
                 const float p_j = g_i[j];
                 float g = g_log_prob * ((j == act) - p_j);
                 if (g_ent != 0.0f) g += g_ent * -p_j * ((l_i[j] - lse) + entropy);
-                g_i[j] = g;
+                /* a masked logit is a constant: no gradient reaches the network's output there */
+                g_i[j] = a->masked && !(a->obs[(size_t)i * D + (D - A) + j] > 0.5f) ? 0.0f : g;
             }
         }
         /* value loss: squared error, or PPO's pessimistic clipped variant */
@@ -389,6 +405,7 @@ typedef struct {
      * receives mean + exp(log_std) noise */
     const float *log_std;             /* [actions] */
     float *box_actions;               /* out [B][actions] */
+    int32_t masked;                   /* ascent_categorical_sample: obs's last columns are the action mask */
 } sample_args;
 
 /* The MLP's forward pass: returns its last layer's output [B][sizes[L]] inside mem, which holds
@@ -482,8 +499,9 @@ int ascent_value_step(const sample_args *a, const float *targets, float *const *
 int ascent_categorical_sample(const sample_args *a) {
     const int B = a->batch, A = a->sizes[a->num_linear];
     float *mem = malloc(sizeof(float) * mlp_scratch(a));
-    const float *in = mlp_forward(a, mem);
+    float *in = (float *)mlp_forward(a, mem);
     if (!in) return 1;
+    if (a->masked) mask_logits(B, a->sizes[0], A, a->obs, in);
     const float tiny = 1.17549435e-38f; /* torch.finfo(float32).tiny, the uniforms' floor */
     for (int i = 0; i < B; i++) {
         const float *l_i = in + (size_t)i * A, *u_i = a->uniforms + (size_t)i * A;
