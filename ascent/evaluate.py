@@ -90,14 +90,23 @@ def evaluate(agent_or_run: Any, episodes: int = 20, deterministic: bool = False,
 @torch.no_grad()
 def record_video(agent_or_run: Any, video_dir: str, episodes: int = 1, deterministic: bool = True,
                  seed: int = 10_000) -> list[str]:
-    """MP4s of ``episodes`` episodes with Gymnasium's RecordVideo (the env must render rgb_array)."""
-    import gymnasium as gym
-    from gymnasium.wrappers import RecordVideo
-
+    """MP4s of ``episodes`` episodes with Gymnasium's RecordVideo (the env must render rgb_array).
+    ``seed`` seeds the envs and, for sampled actions, a random stream of the recording's own (the
+    caller's random state is left as it was), as ``run_episodes`` does."""
     from ascent.agent import Agent, load
 
     _check_episodes(episodes, "record")
     agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
+    device = next(agent.policy.parameters()).device
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(seed)
+        return _record(agent, video_dir, episodes, deterministic, seed)
+
+
+def _record(agent: Any, video_dir: str, episodes: int, deterministic: bool, seed: int) -> list[str]:
+    import gymnasium as gym
+    from gymnasium.wrappers import RecordVideo
+
     try:
         env = _rendering_env(agent)
     except AscentError:

@@ -9,8 +9,9 @@ costs -10 when taken). All three use MaskablePPO's defaults, which are also asce
 one env, 2,048 steps an update, 10 epochs of 64-sample minibatches, lr 3e-4, gamma 0.99, GAE 0.95,
 clip 0.2, two tanh layers of 64, orthogonal init; Taxi's Discrete(500) state one-hot on both sides;
 one torch thread. MaskablePPO reads the mask through ``ActionMasker`` (Taxi's own
-``action_mask(state)``, what its info carries). Reported per run: the deterministic evaluation of
-the final policy (20 episodes, with masks where the policy was trained with them), the last 100
+``action_mask(state)``, what its info carries). Reported per run: the deterministic and the sampled
+evaluation of the final policy (20 episodes each, with masks where the policy was trained with
+them; a deterministic policy can circle forever from a start it has not learned), the last 100
 training episodes' mean return, the training seconds and steps/s; then the medians over seeds and
 ascent's steps/s against MaskablePPO's. Appended to benchmarks/results/masks.md.
 """
@@ -40,7 +41,8 @@ def run_ascent(seed: int, steps: int, masks: bool, out: Path) -> dict[str, float
     run = ascent.train("ppo", ENV, seed=seed, steps=steps, target=float("inf"), out=out, progress=False, curves=False,
                        overrides={"action_masks": masks})
     final = ascent.evaluate(run.run_dir, episodes=20, deterministic=True, seed=10_000 + seed)["mean_return"]
-    return {"final": final, "last100": float(np.mean(run.episode_returns[-100:])), "seconds": run.train_seconds,
+    sampled = ascent.evaluate(run.run_dir, episodes=20, deterministic=False, seed=10_000 + seed)["mean_return"]
+    return {"final": final, "sampled": sampled, "last100": float(np.mean(run.episode_returns[-100:])), "seconds": run.train_seconds,
             "steps_per_s": run.steps / run.train_seconds}
 
 
@@ -60,17 +62,21 @@ def run_maskable(seed: int, steps: int) -> dict[str, float]:
     seconds = time.perf_counter() - began
     returns = env.env.get_episode_rewards()  # type: ignore[attr-defined]
     test = ActionMasker(gym.make(ENV), mask_of)
-    scores = []
-    for i in range(20):
-        obs, _ = test.reset(seed=10_000 + seed + i)
-        done, score = False, 0.0
-        while not done:
-            action, _ = model.predict(obs, deterministic=True, action_masks=mask_of(test))
-            obs, reward, terminated, truncated, _ = test.step(int(action))
-            score += float(reward)
-            done = terminated or truncated
-        scores.append(score)
-    return {"final": float(np.mean(scores)), "last100": float(np.mean(returns[-100:])), "seconds": seconds,
+
+    def evaluate(deterministic: bool) -> float:
+        scores = []
+        for i in range(20):
+            obs, _ = test.reset(seed=10_000 + seed + i)
+            done, score = False, 0.0
+            while not done:
+                action, _ = model.predict(obs, deterministic=deterministic, action_masks=mask_of(test))
+                obs, reward, terminated, truncated, _ = test.step(int(action))
+                score += float(reward)
+                done = terminated or truncated
+            scores.append(score)
+        return float(np.mean(scores))
+
+    return {"final": evaluate(True), "sampled": evaluate(False), "last100": float(np.mean(returns[-100:])), "seconds": seconds,
             "steps_per_s": model.num_timesteps / seconds}
 
 
@@ -91,15 +97,17 @@ def main() -> None:
                 else:
                     r = run_ascent(seed, args.steps, v == "ascent, masked", Path(tmp) / f"{v[-8:]}-{seed}")
                 results[v].append(r)
-                print(f"seed {seed} {v}: final {r['final']:.2f}, last-100 {r['last100']:.2f}, "
+                print(f"seed {seed} {v}: final {r['final']:.2f}, sampled {r['sampled']:.2f}, last-100 {r['last100']:.2f}, "
                       f"{r['seconds']:.1f} s, {r['steps_per_s']:,.0f} steps/s", flush=True)
     lines = [f"\n## PPO {ENV}, {args.steps:,} steps, {args.seeds} seeds ({time.strftime('%Y-%m-%d %H:%M')}, "
              f"{describe_host()})\n",
-             "| variant | final deterministic (median; per seed) | last-100 training (median) | training s (median) "
-             "| steps/s (median) |", "|---|---|---|---|---|"]
+             "| variant | final deterministic (median; per seed) | final sampled (median; per seed) "
+             "| last-100 training (median) | training s (median) | steps/s (median) |", "|---|---|---|---|---|---|"]
     for v, rs in results.items():
         per_seed = ", ".join(f"{r['final']:.2f}" for r in rs)
+        sampled = ", ".join(f"{r['sampled']:.2f}" for r in rs)
         lines.append(f"| {v} | {statistics.median(r['final'] for r in rs):.2f} ({per_seed}) | "
+                     f"{statistics.median(r['sampled'] for r in rs):.2f} ({sampled}) | "
                      f"{statistics.median(r['last100'] for r in rs):.2f} | "
                      f"{statistics.median(r['seconds'] for r in rs):.1f} | "
                      f"{statistics.median(r['steps_per_s'] for r in rs):,.0f} |")

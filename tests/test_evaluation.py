@@ -5,6 +5,7 @@ resumed run makes the evaluations after its checkpoint again."""
 from __future__ import annotations
 
 import csv
+from pathlib import Path
 
 import gymnasium as gym
 import pytest
@@ -147,3 +148,13 @@ def test_a_sampled_evaluation_is_the_same_in_any_random_state_and_leaves_it_alon
     assert torch.equal(torch.get_rng_state(), state)  # and is as the evaluation found it
     other = ascent.evaluate(agent, episodes=6, deterministic=False, seed=1)["returns"]
     assert other != first  # another seed, other episodes
+    pytest.importorskip("moviepy")
+    from ascent.evaluate import record_video
+
+    # a sampled recording too: the same video from any random state, which it leaves alone
+    (video,) = record_video(agent, str(tmp_path / "a"), deterministic=False)
+    torch.rand(100)
+    state = torch.get_rng_state()
+    (again,) = record_video(agent, str(tmp_path / "b"), deterministic=False)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert Path(video).read_bytes() == Path(again).read_bytes()
