@@ -97,7 +97,7 @@ class ActorCritic(nn.Module):
 
     def actor_output(self, obs: torch.Tensor) -> torch.Tensor:
         """The actor network's output (logits, or the Gaussian's mean) for normalised observations,
-        the masked actions' logits replaced where the action is masked."""
+        a masked action's logit replaced (``masked_logits``)."""
         return self._masked(_forward(self.actor, self.features(obs)), obs)
 
     def _masked(self, logits: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:

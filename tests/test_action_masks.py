@@ -122,8 +122,10 @@ def test_gymnasiums_taxi_gives_its_mask_in_info() -> None:
 
 @pytest.mark.parametrize("algo", ["reinforce", "a2c", "ppo", "trpo"])
 def test_every_algorithm_learns_with_masks_where_an_illegal_action_is_an_error(algo: str, tmp_path: Path) -> None:
-    sets = {"reinforce": {}, "a2c": {"num_envs": 4}, "ppo": {"num_envs": 4, "num_steps": 128},
-            "trpo": {"num_envs": 2, "num_steps": 512}}[algo]
+    # the masks through each way the envs are stepped: in the trainer, in a process per env
+    # (async), and in a worker process for a shard of a sync vector env
+    sets = {"reinforce": {}, "a2c": {"num_envs": 4, "vector_mode": "async"}, "ppo": {"num_envs": 4, "num_steps": 128},
+            "trpo": {"num_envs": 2, "num_steps": 512, "env_workers": 2}}[algo]
     run = ascent.train(algo, "ascent/MaskedPick-v0", steps=8192, seed=0, out=tmp_path / "r", progress=False,
                        overrides=sets, env_kwargs={"nvec": (3, 3)} if algo == "ppo" else None)
     # the env raises on any action its mask forbids: the run finishing is the masks holding
