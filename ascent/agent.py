@@ -90,7 +90,8 @@ class Agent:
                 return np.concatenate([row, masks.check_mask(mask, nvec, "given to act()")])
         wrapper = self._mask_wrapper()
         if mask is None and isinstance(obs, dict) and masks.MASK_KEY in obs:
-            mask, obs = obs[masks.MASK_KEY], {k: obs[k] for k in wrapper.inner.spaces}  # type: ignore[attr-defined]
+            mask = obs[masks.MASK_KEY]
+            obs = obs[wrapper._key] if wrapper._key is not None else {k: obs[k] for k in wrapper.inner.spaces}
         if mask is None:
             raise AscentError(f"this {self.algo} agent was trained with action masks: pass the env's mask, "
                               "act(obs, action_mask=info['action_mask']) (or env.action_masks())")

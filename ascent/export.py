@@ -48,6 +48,7 @@ class DeployedPolicy(nn.Module):
         self.discrete = self.kind != "box"
         self.distribution = distribution
         self.mask_width = policy.mask_width
+        self.image = policy.image is not None
         self.shifted = bool(policy.action.start)  # the env's first action value is not 0
         if self.shifted:
             self.register_buffer("offset", torch.tensor(policy.action.offset, dtype=torch.long))
@@ -58,6 +59,8 @@ class DeployedPolicy(nn.Module):
         x = obs
         if self.normalize:
             x = ((x - self.mean) / self.std).clamp(-self.clip, self.clip)
+        if self.image and self.mask_width:  # the CNN reads the pixels before the mask
+            x = x[..., :-self.mask_width]
         out = self.actor(x if self.encoder is None else self.encoder(x))
         if self.mask_width:
             out = masked_logits(out, obs[..., -self.mask_width:])

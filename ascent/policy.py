@@ -33,9 +33,9 @@ class ActorCritic(nn.Module):
     shapes the features the policy reads (for the combined losses of PPO and A2C).
 
     A masked ``action`` (``ActionSpec.masked``) reads the env's action mask from each
-    observation's last columns, which actor and critic also see as inputs and the normaliser leaves
-    as they are: every distribution, sample and log-probability here is the policy over the
-    allowed actions (``masked_logits``).
+    observation's last columns, which the normaliser leaves as they are and actor and critic also
+    see as inputs (an image policy's CNN reads the pixels before them): every distribution, sample
+    and log-probability here is the policy over the allowed actions (``masked_logits``).
     """
 
     def __init__(
@@ -59,10 +59,10 @@ class ActorCritic(nn.Module):
             raise ValueError("normalize_obs is for vector observations; image pixels are scaled by 1/255")
         if share_encoder and image is None:
             raise ValueError("share_encoder is for image observations (one CNN for actor and critic)")
-        if action.masked and (action.kind not in ("discrete", "multi_discrete") or image is not None
+        if action.masked and (action.kind not in ("discrete", "multi_discrete")
                               or not 0 < action.mask_width <= obs_dim):
-            raise ValueError("an action mask is for Discrete and MultiDiscrete actions on vector observations, "
-                             "as the observation's last columns")
+            raise ValueError("an action mask is for Discrete and MultiDiscrete actions, as the observation's last "
+                             "columns")
         self.obs_dim = obs_dim
         self.action = action
         self.image = image
@@ -92,7 +92,10 @@ class ActorCritic(nn.Module):
         return nn.Sequential(encoder, *mlp(encoder.features, hidden, out_dim, activation, out_gain, self._weight_init))
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
-        """What actor and critic read: the shared encoder's features, or the observations."""
+        """What actor and critic read: the shared encoder's features, or the observations (an
+        image's pixels alone, where an action mask follows them)."""
+        if self.image is not None and self.mask_width:
+            obs = obs[..., :-self.mask_width]
         return obs if self.encoder is None else self.encoder(obs)
 
     def actor_output(self, obs: torch.Tensor) -> torch.Tensor:
@@ -134,7 +137,7 @@ class ActorCritic(nn.Module):
         rollout's frames a second time. The action and its log-probability are ``sample``'s, drawn
         with the same random numbers; V(s) is ``value(obs)`` up to float rounding."""
         assert self.encoder is not None and self.critic is not None
-        x = self.encoder(obs)
+        x = self.features(obs)
         action, log_prob = self.head.sample(self._masked(_forward(self.actor, x), obs))
         return action, log_prob, _forward(self.critic, x).squeeze(-1)
 

@@ -399,12 +399,18 @@ def _loop_body(cfg: Config, module: Any, env: Any, dev: torch.device, run_dir: P
     if saved_gradient is not None:
         gradient.resume(saved_gradient)  # a run that fell back to autograd stays there
     target = cfg.target_return if cfg.target_return is not None else env.reward_threshold
+    mask = getattr(env, "action_mask", None)  # where the env gives its action mask (ascent.envs.masks)
     meta = {"algo": cfg.algo, "env_id": cfg.env_id, "versions": versions(dev), "gradient": gradient.record(),
-            "target": target if target is not None and math.isfinite(target) else None}
+            "target": target if target is not None and math.isfinite(target) else None, "action_masks": mask}
     if not finished:
         atomic_write(run_dir / "run.json", json.dumps(meta, indent=1).encode())
         if show_progress:
             print(gradient.describe(), file=sys.stderr)
+            if mask is not None:
+                from ascent.envs.masks import SOURCES
+
+                print(f"action masks: {cfg.env_id} gives them through {SOURCES[mask]}; a masked action has probability 0 "
+                      "(--set action_masks=false ignores them)", file=sys.stderr)
     start = time.perf_counter() - counters.train_seconds
     drawer = CurvesDrawer(enabled=curves)
     try:

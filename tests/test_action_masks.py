@@ -4,6 +4,7 @@ whose illegal actions are errors takes only allowed ones and learns."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -142,9 +143,13 @@ def test_without_masks_the_same_run_meets_the_envs_illegal_action(tmp_path: Path
                      overrides={"action_masks": False})
 
 
-def test_normalising_observations_leaves_the_mask_as_the_env_gave_it(tmp_path: Path) -> None:
-    run = ascent.train("ppo", "ascent/MaskedPick-v0", steps=4096, out=tmp_path / "r", progress=False,
+def test_normalising_observations_leaves_the_mask_as_the_env_gave_it(tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    run = ascent.train("ppo", "ascent/MaskedPick-v0", steps=4096, out=tmp_path / "r", progress=True,
                        overrides={"num_envs": 4, "num_steps": 128, "normalize_obs": True})
+    # the run says where its masks come from, and records it
+    assert "action masks: ascent/MaskedPick-v0 gives them through info['action_mask']" in capsys.readouterr().err
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["action_masks"] == "info"
     norm = ascent.load(run.run_dir).policy.obs_norm
     assert (norm.mean[-6:] == 0).all() and (norm.var[-6:] == 1).all()
     assert (norm.mean[:2] != 0).all()  # the observation's own columns are normalised
@@ -200,3 +205,18 @@ def test_masked_values_written_as_the_masked_logit_are_finite_in_float32() -> No
     assert logits[0, 1].item() == MASKED_LOGIT
     dist = categorical(logits)
     assert dist.probs[0].tolist() == [1.0, 0.0, 0.0] and dist.entropy().item() == 0.0
+
+
+def test_an_image_policy_reads_the_pixels_and_the_mask_after_them(tmp_path: Path) -> None:
+    # PettingZoo's layout, {"observation"-like planes, "action_mask"}: the planes stay an image for the CNN
+    kw = {"pixels": True, "mask_in": "observation"}
+    run = ascent.train("ppo", "ascent/MaskedPick-v0", steps=8192, seed=0, out=tmp_path / "r", progress=False,
+                       env_kwargs=kw, overrides={"num_envs": 4, "num_steps": 128})
+    agent = ascent.load(run.run_dir)
+    assert agent.policy.image is not None and agent.policy.image["shape"] == [10, 10, 1]
+    assert agent.policy.obs_dim == 100 + 6
+    assert ascent.evaluate(run.run_dir, episodes=20, deterministic=True)["mean_return"] >= 7.5  # uniform: ~2.6
+    obs, _ = gym.make("ascent/MaskedPick-v0", **kw).reset(seed=0)
+    chosen = agent.act(obs, deterministic=True)  # the Dict as the env gives it
+    assert obs["action_mask"][chosen] == 1
+    assert agent.act(obs["noise"], deterministic=True, action_mask=obs["action_mask"]) == chosen

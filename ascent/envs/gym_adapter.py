@@ -268,19 +268,18 @@ class GymnasiumVecEnv:
             mask = None  # where the env gives its action mask (ascent.envs.masks), if it does and masks are on
             if action_masks and masks.mask_width(probe.action_space):
                 mask = masks.mask_source(probe, may_reset=factory is not None or not atari.is_atari(name))
-            space = probe.observation_space
+            self.obs_dim, self.image, flatten = observation_layout(probe.observation_space)
             if mask is not None:
                 inner = masks.ActionMaskObservation(probe, mask, env_id)
-                if is_image(inner.inner):
-                    raise AscentError(f"{env_id} gives action masks with image observations, which ascent's masked "
-                                      "policies do not read; set action_masks=false")
-                space = inner.observation_space
+                # the pixels as the CNN reads them, then the mask; or one flat vector ending in it
+                self.obs_dim, self.image, flatten = observation_layout(inner.inner if is_image(inner.inner)
+                                                                       else inner.observation_space)
+                self.obs_dim, flatten = self.obs_dim + (self.action.param_dim if self.image else 0), False
                 self.action = dataclasses.replace(self.action, masked=True)
-            self.obs_dim, self.image, flatten = observation_layout(space)
             self.reports_games = atari.reports_games(probe)
         finally:
             probe.close()
-        self.action_mask = mask
+        self.action_mask = mask  # where the env gives its action mask (a key of masks.SOURCES), or None
         self.reward_threshold = None if spec is None else spec.reward_threshold
         self.max_episode_steps = None if spec is None else spec.max_episode_steps
 

@@ -8,7 +8,8 @@ An env offers a mask in one of the three ways its users know:
 - an ``"action_mask"`` entry of a Dict observation (PettingZoo's and RLlib's convention).
 
 ``ActionMaskObservation`` flattens the rest of the observation and appends the mask, 1 for an
-allowed action and 0 for a masked one. The vector envs, the rollout buffers, the checkpoints and
+allowed action and 0 for a masked one. An image (a board's planes) stays the image the policy's
+CNN reads, the mask after its pixels. The vector envs, the rollout buffers, the checkpoints and
 the Ray workers then carry the mask as they carry any observation, and the policy reads it back
 from each row's last ``ActionSpec.param_dim`` columns (``ActionSpec.masked``). For a MultiDiscrete
 action the mask is the components' masks one after another (sb3-contrib's layout), or a tuple of
@@ -24,9 +25,12 @@ import numpy as np
 
 from ascent.errors import AscentError
 
-__all__ = ["MASK_KEY", "mask_source", "ActionMaskObservation", "mask_width", "check_mask", "as_trained"]
+__all__ = ["MASK_KEY", "SOURCES", "mask_source", "ActionMaskObservation", "mask_width", "check_mask", "as_trained"]
 
 MASK_KEY = "action_mask"
+# how each of ``mask_source``'s answers reads to a user
+SOURCES = {"info": f"info['{MASK_KEY}']", "method": "its action_masks() method",
+           "observation": f"its Dict observation's '{MASK_KEY}' entry"}
 
 
 def mask_width(action_space: gym.Space) -> int:
@@ -100,9 +104,14 @@ class ActionMaskObservation(gym.Wrapper):
             assert isinstance(action, gym.spaces.MultiDiscrete), "mask_width() rules out other action spaces"
             self.nvec = tuple(int(k) for k in action.nvec.reshape(-1))
         space = env.observation_space
+        self._key: str | None = None  # the one other entry of a Dict observation, taken as it is
         if source == "observation":
             assert isinstance(space, gym.spaces.Dict)
-            space = gym.spaces.Dict({k: v for k, v in space.spaces.items() if k != MASK_KEY})
+            rest = {k: v for k, v in space.spaces.items() if k != MASK_KEY}
+            # {"observation": planes, "action_mask": ...} (PettingZoo's layout): the planes themselves,
+            # so that an image stays an image
+            self._key = next(iter(rest)) if len(rest) == 1 else None
+            space = rest[self._key] if self._key is not None else gym.spaces.Dict(rest)
         self.inner = space  # the observation without its mask
         flat = gym.spaces.flatten_space(space)
         if not isinstance(flat, gym.spaces.Box):
@@ -126,7 +135,8 @@ class ActionMaskObservation(gym.Wrapper):
     def _with_mask(self, obs: Any, info: dict, ended: bool) -> np.ndarray:
         where = f"of env {self.env_id} at step {self._steps}" if self._steps else f"of env {self.env_id} at reset"
         if self.source == "observation":
-            mask, rest = obs[MASK_KEY], {k: obs[k] for k in self.inner.spaces}  # type: ignore[attr-defined]
+            mask = obs[MASK_KEY]
+            rest = obs[self._key] if self._key is not None else {k: obs[k] for k in self.inner.spaces}  # type: ignore[attr-defined]
         elif self.source == "method":
             mask, rest = _method(self.env)(), obs
         else:

@@ -21,7 +21,8 @@ With an action mask (``ascent.envs.masks``):
   reward 1 for the lowest allowed action, 0 for another allowed one, and an action the mask
   forbids is an error, as an illegal move is in a game engine. Optimal return 8. ``mask_in``
   gives the mask in ``info`` (the default), by an ``action_masks()`` method, or in a Dict
-  observation; ``nvec=(3, 3)`` makes the actions MultiDiscrete, scored per component.
+  observation; ``nvec=(3, 3)`` makes the actions MultiDiscrete, scored per component; and
+  ``pixels=True`` makes the observation a 10x10 uint8 image of noise (a board's planes, for the CNN).
 """
 
 from __future__ import annotations
@@ -197,13 +198,16 @@ class MaskedPick(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, mask_in: str = "info", nvec: tuple[int, ...] = (6,), horizon: int = 8) -> None:
+    def __init__(self, mask_in: str = "info", nvec: tuple[int, ...] = (6,), horizon: int = 8,
+                 pixels: bool = False) -> None:
         if mask_in not in ("info", "method", "observation"):
             raise ValueError(f"mask_in={mask_in!r}: use 'info', 'method' or 'observation'")
         self.mask_in, self.nvec, self.horizon = mask_in, tuple(int(k) for k in nvec), horizon
         self.action_space = (gym.spaces.Discrete(self.nvec[0]) if len(self.nvec) == 1
                              else gym.spaces.MultiDiscrete(list(self.nvec)))
-        noise = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)  # nothing to read but the mask
+        # nothing to read but the mask
+        self.pixels = pixels
+        noise = gym.spaces.Box(0, 255, (10, 10, 1), np.uint8) if pixels else gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = (gym.spaces.Dict({"noise": noise, "action_mask": gym.spaces.MultiBinary(sum(self.nvec))})
                                   if mask_in == "observation" else noise)
         self._t = 0
@@ -222,7 +226,8 @@ class MaskedPick(gym.Env):
         return self._mask[0] if len(self.nvec) == 1 else tuple(self._mask)
 
     def _out(self) -> tuple[Any, dict]:
-        noise = self.np_random.uniform(-1, 1, 2).astype(np.float32)
+        noise = (self.np_random.integers(0, 256, (10, 10, 1)).astype(np.uint8) if self.pixels
+                 else self.np_random.uniform(-1, 1, 2).astype(np.float32))
         flat = np.concatenate(self._mask)
         obs = {"noise": noise, "action_mask": flat} if self.mask_in == "observation" else noise
         return obs, ({"action_mask": flat} if self.mask_in == "info" else {})
