@@ -70,6 +70,12 @@ def check_mask(mask: Any, nvec: tuple[int, ...], where: str, terminal: bool = Fa
     raises AscentError for a wrong shape, or for a state that is not terminal and allows no action
     (in some component). ``where`` names the mask: "of env X at step 3", "given to act()"."""
     width = sum(nvec)
+    if len(nvec) == 1 and isinstance(mask, np.ndarray) and mask.shape == (width,) and mask.dtype.kind in "biuf":
+        # the common case, once per env step: a Discrete's flat array (no concatenating, no offsets)
+        flat = mask.astype(np.float32)
+        if not terminal and not (flat > 0.5).any():
+            raise _allows_nothing(where, "")
+        return flat
     parts = mask if isinstance(mask, (tuple, list)) and len(nvec) > 1 and len(mask) == len(nvec) else (mask,)
     try:
         flat = np.concatenate([np.asarray(p).reshape(-1) for p in parts]).astype(np.float32)
@@ -82,10 +88,13 @@ def check_mask(mask: Any, nvec: tuple[int, ...], where: str, terminal: bool = Fa
         offsets = np.cumsum((0, *nvec))
         for k in range(len(nvec)):
             if not (flat[offsets[k]:offsets[k + 1]] > 0.5).any():
-                part = f" in action component {k}" if len(nvec) > 1 else ""
-                raise AscentError(f"the action mask {where} allows no action{part} in a state that is not terminal; "
-                                  "allow at least one action in every state an episode goes on from")
+                raise _allows_nothing(where, f" in action component {k}" if len(nvec) > 1 else "")
     return flat
+
+
+def _allows_nothing(where: str, part: str) -> AscentError:
+    return AscentError(f"the action mask {where} allows no action{part} in a state that is not terminal; "
+                       "allow at least one action in every state an episode goes on from")
 
 
 class ActionMaskObservation(gym.Wrapper):
