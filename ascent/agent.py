@@ -23,7 +23,9 @@ class Agent:
     Discrete observations may be given as the env returns them (or a list of them) and are
     flattened as in training. An agent trained with action masks takes the env's mask with each
     observation: ``action_mask=info["action_mask"]`` (or ``env.action_masks()``; one per row for a
-    batch), inside a Dict observation, or already appended as ascent's training env appends it."""
+    batch), inside a Dict observation, or already appended as ascent's training env appends it.
+    ``make_env()`` gives an env whose observations ``act`` takes as they are (masks appended,
+    frames stacked)."""
 
     def __init__(self, policy: ActorCritic, meta: dict[str, Any], run_dir: Path) -> None:
         self.policy = policy.eval()
@@ -34,7 +36,36 @@ class Agent:
         self.config = make_config(self.algo, self.env_id, {k: v for k, v in meta["config"].items()
                                                            if k not in ("algo", "env_id")}, preset=None)
 
+    def make_env(self, render_mode: str | None = None) -> Any:
+        """One Gymnasium env of the agent's id and env_kwargs as evaluation sees it, whose
+        observations ``act`` takes as they come: an Atari game preprocessed (without the
+        training-only life-loss terminal and reward clipping), the action mask appended where the
+        agent was trained with one, and the frames stacked where it stacked them."""
+        import gymnasium as gym
+
+        from ascent.envs import atari, masks
+        from ascent.envs.gym_adapter import check_env_id
+
+        check_env_id(self.env_id)  # registers MinAtar and ALE ids from their packages
+        name = self.env_id.split(":", 1)[-1]
+        kwargs = {**self.config.env_kwargs, **({"render_mode": render_mode} if render_mode else {})}
+        if atari.is_atari(name):
+            return atari.make(name, False, **kwargs)
+        env = gym.make(self.env_id, **kwargs)
+        stack = self.config.frame_stack
+        if self.policy.action.masked:
+            env = masks.as_trained(env, self.env_id)
+        elif self.meta.get("flatten_obs") and stack > 1:
+            env = gym.wrappers.FlattenObservation(env)  # flattened before stacking, as in training
+        return gym.wrappers.FrameStackObservation(env, stack) if stack > 1 else env
+
     def _obs(self, obs: Any, action_mask: Any = None) -> tuple[torch.Tensor, bool]:
+        if self.config.frame_stack > 1:  # the stacked frames, as make_env() gives them
+            if action_mask is not None:
+                raise AscentError("a frame-stacking agent takes make_env()'s stacked observations, which hold their "
+                                  "masks; call it without action_mask")
+            x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+            return x.reshape(-1, self.policy.obs_dim), x.numel() == self.policy.obs_dim
         if self.policy.action.masked:
             obs = self._with_mask(obs, action_mask)
         elif action_mask is not None:

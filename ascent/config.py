@@ -89,6 +89,9 @@ class Config:
     image_encoder: str = field(default="cnn", metadata=_doc(
         "image observations: 'cnn' (convolutions sized to the frame), or 'flatten' (the scaled frame straight "
         "to the MLP, as gymnax-blines' MinAtar agents)"))
+    frame_stack: int = field(default=0, metadata=_doc(
+        "stack each vector observation with the N - 1 before it (Gymnasium's FrameStackObservation), for an env "
+        "whose one observation does not show the whole state; 0: off (Atari's preprocessing stacks 4 already)"))
     action_masks: bool = field(default=True, metadata=_doc(
         "use the env's action mask where it gives one (info['action_mask'], an action_masks() method, or a Dict "
         "observation's 'action_mask'): a masked action has probability 0 (Discrete and MultiDiscrete actions)"))
@@ -132,6 +135,7 @@ class Config:
             (self.lr > 0 and math.isfinite(self.lr), f"lr={self.lr} must be a positive number"),
             (self.num_envs >= 1, f"num_envs={self.num_envs} must be at least 1"),
             (self.num_steps >= 1, f"num_steps={self.num_steps} must be at least 1"),
+            (self.frame_stack >= 0, f"frame_stack={self.frame_stack} must be 0 (off) or the frames to stack"),
             (self.total_steps >= 1, f"total_steps={self.total_steps} must be at least 1"),
             (self.total_episodes >= 0, f"total_episodes={self.total_episodes} must be >= 0"),
             (self.vector_mode in ("sync", "async"), f"vector_mode={self.vector_mode!r}: use 'sync' or 'async'"),

@@ -118,12 +118,15 @@ def diagnose(
     gamma: float = 0.99,
     lams: Sequence[float] = (0.9, 0.95, 0.99),
     seed: int = 12345,
+    env_kwargs: dict | None = None,
+    frame_stack: int = 0,
 ) -> list[EstimatorStats]:
-    """Statistics of every estimator's gradient for ``policy`` on fresh episodes of ``env_id``."""
+    """Statistics of every estimator's gradient for ``policy`` on fresh episodes of ``env_id``
+    (made with ``env_kwargs`` and ``frame_stack`` as the policy was trained)."""
     rng_state = torch.get_rng_state()
     norm_state = {k: v.clone() for k, v in policy.obs_norm.state_dict().items()}
     torch.manual_seed(seed)
-    env = make_env(env_id, episodes, action_masks=policy.action.masked)
+    env = make_env(env_id, episodes, env_kwargs=env_kwargs, action_masks=policy.action.masked, frame_stack=frame_stack)
     try:
         collector = Collector(env, policy, seed=seed, gamma=gamma)
         per_batch: dict[str, list[torch.Tensor]] = {}
@@ -213,7 +216,8 @@ def run_diagnosis(run_dir: Path, *, step: int, batches: int, episodes: int, out_
     out_dir = Path(out_dir or run_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     stats = diagnose(agent.policy, agent.env_id, batches=batches, episodes=episodes, gamma=agent.config.gamma,
-                     lams=[lam for lam in (0.9, 0.95, 0.99)], seed=seed)
+                     lams=[lam for lam in (0.9, 0.95, 0.99)], seed=seed, env_kwargs=agent.config.env_kwargs,
+                     frame_stack=agent.config.frame_stack)
     write_csv(out_dir / "diagnostics.csv", step, stats)
     plot_diagnostics(out_dir / "diagnostics.csv", out_dir / "diagnostics.png")
     return stats

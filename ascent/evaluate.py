@@ -24,7 +24,7 @@ def _check_episodes(episodes: Any, verb: str) -> None:
 
 def run_episodes(
     policy: ActorCritic, env_id: str, episodes: int, *, seed: int = 10_000, deterministic: bool = False,
-    num_envs: int | None = None, backend: str = "gymnasium", env_kwargs: dict | None = None,
+    num_envs: int | None = None, backend: str = "gymnasium", env_kwargs: dict | None = None, frame_stack: int = 0,
 ) -> list[float]:
     """Returns of exactly ``episodes`` episodes: each env's first episode, in rounds of envs.
 
@@ -36,14 +36,14 @@ def run_episodes(
     device = next(policy.parameters()).device
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(seed)
-        return _returns(policy, env_id, episodes, seed, deterministic, num_envs, backend, env_kwargs)
+        return _returns(policy, env_id, episodes, seed, deterministic, num_envs, backend, env_kwargs, frame_stack)
 
 
 def _returns(policy: ActorCritic, env_id: str, episodes: int, seed: int, deterministic: bool, num_envs: int | None,
-             backend: str, env_kwargs: dict | None) -> list[float]:
+             backend: str, env_kwargs: dict | None, frame_stack: int) -> list[float]:
     per_round = min(num_envs or 32, episodes)
     env = make_env(env_id, per_round, backend=backend, env_kwargs=env_kwargs, training=False,
-                   action_masks=policy.action.masked)
+                   action_masks=policy.action.masked, frame_stack=frame_stack)
     returns: list[float] = []
     try:
         obs = env.reset(seed=seed)
@@ -76,7 +76,7 @@ def evaluate(agent_or_run: Any, episodes: int = 20, deterministic: bool = False,
 
     agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
     returns = run_episodes(agent.policy, agent.env_id, episodes, seed=seed, deterministic=deterministic,
-                           env_kwargs=agent.config.env_kwargs)
+                           env_kwargs=agent.config.env_kwargs, frame_stack=agent.config.frame_stack)
     return {
         "env_id": agent.env_id,
         "mean_return": float(np.mean(returns)),
@@ -194,20 +194,8 @@ def _video_frames(env: Any) -> Any:
 
 
 def _rendering_env(agent: Any) -> Any:
-    """One env of the agent's id rendering rgb_array frames, as evaluation sees it (an Atari game
-    preprocessed, without the training-only life-loss terminal and reward clipping; the action
-    mask appended to the observation where the agent was trained with one)."""
-    import gymnasium as gym
-
-    from ascent.envs import atari, masks
-    from ascent.envs.gym_adapter import check_env_id
-
-    check_env_id(agent.env_id)  # registers MinAtar and ALE ids from their packages
-    name = agent.env_id.split(":", 1)[-1]
-    if atari.is_atari(name):
-        return atari.make(name, False, render_mode="rgb_array", **agent.config.env_kwargs)
-    env = gym.make(agent.env_id, render_mode="rgb_array", **agent.config.env_kwargs)
-    return masks.as_trained(env, agent.env_id) if agent.policy.action.masked else env
+    """One env of the agent's id rendering rgb_array frames, as evaluation sees it."""
+    return agent.make_env(render_mode="rgb_array")
 
 
 def _file_safe(name: str) -> str:

@@ -252,7 +252,7 @@ def _train(algo: str, env_id: str | None, seed: int | None, steps: int | None, e
                           "and pass its id to train on Ray")
     env = make_env(cfg.env_id, 1 if cfg.backend == "ray" else cfg.num_envs, backend=cfg.env_backend,
                    vector_mode=cfg.vector_mode, device=dev, env_kwargs=cfg.env_kwargs, factory=factory,
-                   env_workers=cfg.env_workers, action_masks=cfg.action_masks)
+                   env_workers=cfg.env_workers, action_masks=cfg.action_masks, frame_stack=cfg.frame_stack)
     try:
         check_observations(cfg, env.image)
         check_sizes(cfg, env.obs_dim, env.action.param_dim)
@@ -568,7 +568,7 @@ def _evaluate_now(cfg: Config, policy: ActorCritic, counters: Counters, recorder
     from ascent.evaluate import run_episodes
 
     returns = run_episodes(policy, cfg.env_id, cfg.eval_episodes, deterministic=cfg.eval_deterministic,
-                           env_kwargs=cfg.env_kwargs)  # (on a random stream of its own)
+                           env_kwargs=cfg.env_kwargs, frame_stack=cfg.frame_stack)  # (on a random stream of its own)
     return recorder.record_evaluation(counters, returns)
 
 
@@ -577,7 +577,8 @@ def _diagnose(cfg: Config, policy: ActorCritic, run_dir: Path, counters: Counter
     from ascent.diagnostics import diagnose, write_csv
 
     began = time.perf_counter()
-    stats = diagnose(policy, cfg.env_id, batches=cfg.diagnose_batches, episodes=cfg.diagnose_episodes, gamma=cfg.gamma)
+    stats = diagnose(policy, cfg.env_id, batches=cfg.diagnose_batches, episodes=cfg.diagnose_episodes, gamma=cfg.gamma,
+                     env_kwargs=cfg.env_kwargs, frame_stack=cfg.frame_stack)
     write_csv(run_dir / "diagnostics.csv", counters.steps, stats)
     return time.perf_counter() - began
 

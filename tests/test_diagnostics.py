@@ -93,3 +93,17 @@ def test_policy_without_critic_reports_critic_free_estimators():
     policy = build_policy(cfg, env.obs_dim, env.action)
     names = {s.estimator for s in diagnose(policy, "CartPole-v1", batches=2, episodes=2)}
     assert names == {"full_return", "reward_to_go", "full_return+norm", "reward_to_go+norm"}
+
+
+def test_a_run_is_diagnosed_on_the_env_it_trained_on(tmp_path):
+    # env_kwargs that change the observation (4 actions, so a 6-wide row, where the default's is 8)
+    # and a frame stack: before, diagnosis made the default env and the policy could not read it
+    from ascent.diagnostics import run_diagnosis
+
+    run = ascent.train("ppo", "ascent/MaskedPick-v0", steps=512, out=tmp_path / "r", progress=False,
+                       env_kwargs={"nvec": [4]},
+                       overrides={"num_envs": 2, "num_steps": 128, "frame_stack": 2, "diagnose_every": 1})
+    assert ascent.load(run.run_dir).policy.obs_dim == 2 * (2 + 4)
+    assert (tmp_path / "r" / "diagnostics.csv").exists()  # diagnose_every, inside training
+    stats = run_diagnosis(run.run_dir, step=run.steps, batches=2, episodes=2, out_dir=tmp_path / "d")
+    assert stats and all(torch.isfinite(torch.tensor(s.var_per_episode)) for s in stats)

@@ -279,6 +279,8 @@ def test_sigterm_to_the_whole_process_group_with_env_processes_saves_and_resumes
     # a toy-text grid's state and RNG, its action mask appended to the observation (and passed
     # through the normaliser), on the compiled sampler and step
     ("Taxi-v4", {}),
+    # a frame stack's frames (its deque), as each env had them
+    ("CartPole-v1", {"env_backend": "gymnasium", "frame_stack": 3}),
 ])
 def test_a_run_resumes_with_the_exact_env_state(env_id, sets, tmp_path, capsys):
     pytest.importorskip("mujoco" if env_id.endswith("-v5") and not env_id.startswith("ALE") else "gymnasium")

@@ -29,7 +29,7 @@ _OUTSIDE_THE_GRADIENT = frozenset({
     "env_backend", "gamma", "lr", "hidden_sizes", "activation", "normalize_obs", "scale_rewards", "max_grad_norm",
     "log_std_init", "checkpoint_every", "backend", "workers", "ray_address", "ray_restart_timeout", "tensorboard", "wandb", "wandb_project", "diagnose_every",
     "diagnose_batches", "diagnose_episodes", "torch_threads", "update_threads", "device", "gae_lambda", "share_encoder",
-    "weight_init", "image_encoder", "eval_every", "eval_episodes", "eval_deterministic", "action_masks",
+    "weight_init", "image_encoder", "eval_every", "eval_episodes", "eval_deterministic", "action_masks", "frame_stack",
 })
 _PPO_FIELDS = _OUTSIDE_THE_GRADIENT | {
     # implemented by the kernel

@@ -94,7 +94,7 @@ class _Worker:
         torch.manual_seed(seed)
         self.seed = seed
         self.env = make_env(cfg.env_id, num_envs, backend=cfg.env_backend, vector_mode="sync",
-                            env_kwargs=cfg.env_kwargs, action_masks=cfg.action_masks)
+                            env_kwargs=cfg.env_kwargs, action_masks=cfg.action_masks, frame_stack=cfg.frame_stack)
         self.policy = build_policy(cfg, self.env.obs_dim, self.env.action, self.env.image)
         self.collector = Collector(self.env, self.policy, seed=seed, gamma=cfg.gamma,
                                    scale_rewards=cfg.scale_rewards)

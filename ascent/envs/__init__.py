@@ -69,13 +69,15 @@ def make_env(
     training: bool = True,
     env_workers: int = 1,
     action_masks: bool = True,
+    frame_stack: int = 0,
 ) -> BatchedEnv:
     """A batched env of ``num_envs`` copies of ``env_id`` (``gym.make(env_id, **env_kwargs)``), or of
     what ``factory()`` returns; raises AscentError for bad ids or spaces. ``training=False`` (for
     evaluation) leaves out what only training wants: an Atari game's life-loss terminal and reward
     clipping. ``env_workers`` > 1 steps a sync vector env's envs in that many processes, the
     trainer's among them. ``action_masks`` appends the env's action mask to each observation
-    where it gives one (``ascent.envs.masks``; ``action.masked`` then says so)."""
+    where it gives one (``ascent.envs.masks``; ``action.masked`` then says so). ``frame_stack`` > 1
+    makes each observation the last that many, oldest first (vector observations)."""
     if backend == "torch":
         from ascent.envs.native import make_native
         from ascent.errors import AscentError
@@ -86,9 +88,12 @@ def make_env(
         if env_workers > 1:
             raise AscentError(f"env_backend='torch' steps every env in one batch, in the trainer; env_workers="
                               f"{env_workers} needs env_backend='gymnasium'")
+        if frame_stack:
+            raise AscentError(f"frame_stack={frame_stack} stacks a Gymnasium env's observations; it needs "
+                              "env_backend='gymnasium'")
         return make_native(env_id, num_envs, device=device)
     from ascent.envs.gym_adapter import GymnasiumVecEnv
 
     return GymnasiumVecEnv(env_id, num_envs, vector_mode=vector_mode, device=device, render_mode=render_mode,
                            env_kwargs=env_kwargs, factory=factory, training=training, env_workers=env_workers,
-                           action_masks=action_masks)
+                           action_masks=action_masks, frame_stack=frame_stack)

@@ -237,6 +237,7 @@ class GymnasiumVecEnv:
         training: bool = True,
         env_workers: int = 1,
         action_masks: bool = True,
+        frame_stack: int = 0,
     ) -> None:
         kwargs: dict[str, Any] = {**(env_kwargs or {}), **({"render_mode": render_mode} if render_mode else {})}
         # an env wrapped in atari.GameScore (Atari in training): the learner's episodes are lives,
@@ -277,6 +278,12 @@ class GymnasiumVecEnv:
                 self.obs_dim, flatten = self.obs_dim + (self.action.param_dim if self.image else 0), False
                 self.action = dataclasses.replace(self.action, masked=True)
             self.reports_games = atari.reports_games(probe)
+            if frame_stack and self.image is not None:
+                stacked = factory is None and atari.is_atari(name)
+                raise AscentError(f"frame_stack={frame_stack} stacks vector observations, and {env_id}'s are images"
+                                  + (" (its Atari preprocessing stacks 4 already)" if stacked else "")
+                                  + "; set frame_stack=0")
+            self.obs_dim *= max(frame_stack, 1)  # the frames oldest first, so an action mask stays last
         finally:
             probe.close()
         self.action_mask = mask  # where the env gives its action mask (a key of masks.SOURCES), or None
@@ -286,8 +293,11 @@ class GymnasiumVecEnv:
         def make_flat() -> gym.Env:
             env = make_one()
             if mask is not None:  # flattens the rest of the observation itself
-                return masks.ActionMaskObservation(env, mask, env_id)
-            return gym.wrappers.FlattenObservation(env) if flatten else env
+                env = masks.ActionMaskObservation(env, mask, env_id)
+            elif flatten:
+                env = gym.wrappers.FlattenObservation(env)
+            # (it repeats a reset's observation to fill the stack, and starts again at each episode)
+            return gym.wrappers.FrameStackObservation(env, frame_stack) if frame_stack > 1 else env
 
         trainer = os.getpid()
 

@@ -16,6 +16,11 @@ One-step tasks for the richer spaces, each solved at return 1 and a coin flip's 
 - ``ascent/PixelCue-v0``: a 10x10 uint8 image with one bright 2x2 square; Discrete(2) actions,
   reward 1 for naming the half it is in.
 
+A memory task:
+- ``ascent/Recall-v0``: see a cue (one of 3), then name it one step later, when it is gone;
+  reward 1 for the right name. A policy that sees one observation scores a third; one that sees
+  two (``frame_stack = 2``) can score 1.
+
 With an action mask (``ascent.envs.masks``):
 - ``ascent/MaskedPick-v0``: 8 steps, each allowing a random half of 6 actions (at least one);
   reward 1 for the lowest allowed action, 0 for another allowed one, and an action the mask
@@ -35,7 +40,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["TabularMDP", "Target1D", "Endless", "BitCopy", "DigitMatch", "CueObs", "PixelCue", "MaskedPick",
+__all__ = ["TabularMDP", "Target1D", "Endless", "BitCopy", "DigitMatch", "CueObs", "PixelCue", "MaskedPick", "Recall",
            "exact_objective"]
 
 
@@ -191,6 +196,31 @@ class CueObs(_OneStep):
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         return float(int(action) - self.start == self._cue)
+
+
+class Recall(gym.Env):
+    """The cue one-hot with a 0, then zeros with a 1 (the cue is gone): name the cue then."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (4,), np.float32)
+        self.action_space = gym.spaces.Discrete(3)
+        self._cue, self._t = 0, 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self._cue, self._t = int(self.np_random.integers(3)), 0
+        obs = np.zeros(4, np.float32)
+        obs[self._cue] = 1.0
+        return obs, {}
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self._t += 1
+        gone = np.array([0.0, 0.0, 0.0, 1.0], np.float32)
+        if self._t == 1:
+            return gone, 0.0, False, False, {}
+        return gone, float(int(action) == self._cue), True, False, {}
 
 
 class MaskedPick(gym.Env):

@@ -1,0 +1,79 @@
+"""Frame stacking (``frame_stack = N``) for an env whose one observation does not show the whole
+state: the policy sees the last N observations, oldest first; the stack starts again at every
+episode inside the vector env; evaluation, the agent and its env stack them as training did."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import ascent
+from ascent.envs import make_env
+from ascent.errors import AscentError
+
+SETS = {"num_envs": 4, "num_steps": 128}
+
+
+def test_a_stack_of_two_solves_what_one_observation_cannot(tmp_path: Path) -> None:
+    one = ascent.train("ppo", "ascent/Recall-v0", steps=8192, seed=0, out=tmp_path / "one", progress=False,
+                       overrides=SETS)
+    two = ascent.train("ppo", "ascent/Recall-v0", steps=8192, seed=0, out=tmp_path / "two", progress=False,
+                       overrides={**SETS, "frame_stack": 2})
+    # the cue is gone when it must be named: a third by chance, all of it with the step before in view
+    assert ascent.evaluate(one.run_dir, episodes=30, deterministic=True)["mean_return"] < 0.6
+    assert ascent.evaluate(two.run_dir, episodes=30, deterministic=True)["mean_return"] == 1.0
+    agent = ascent.load(two.run_dir)
+    env = agent.make_env()
+    obs, _ = env.reset(seed=4)
+    cue = int(np.argmax(obs[-1][:3]))
+    obs, *_ = env.step(agent.act(obs, deterministic=True))
+    obs, reward, terminated, *_ = env.step(agent.act(obs, deterministic=True))
+    assert terminated and reward == 1.0, cue
+    with pytest.raises(AscentError, match="stacked observations, which hold their masks"):
+        agent.act(obs, action_mask=np.ones(3))
+
+
+def test_the_stack_starts_again_at_every_episode_inside_the_vector_env() -> None:
+    env = make_env("ascent/Recall-v0", 2, frame_stack=2)
+    try:
+        assert env.obs_dim == 8
+        first = env.reset(seed=0)
+        cue = first[:, 4:]
+        assert torch.equal(first[:, :4], cue)  # a reset's observation fills the stack
+        step = env.step(torch.zeros(2, dtype=torch.long))
+        gone = torch.tensor([0.0, 0.0, 0.0, 1.0])
+        assert torch.equal(step.obs[:, :4], cue) and (step.obs[:, 4:] == gone).all()
+        step = env.step(torch.zeros(2, dtype=torch.long))
+        assert step.terminated.all()
+        assert (step.next_obs == torch.cat([gone, gone])).all()  # the episode's last stack
+        fresh = step.obs  # the next episode's first: its own cue twice, nothing of the last one
+        assert torch.equal(fresh[:, :4], fresh[:, 4:]) and (fresh[:, 3] == 0).all()
+    finally:
+        env.close()
+
+
+def test_masks_stay_the_last_columns_of_a_stack(tmp_path: Path) -> None:
+    run = ascent.train("ppo", "ascent/MaskedPick-v0", steps=8192, seed=0, out=tmp_path / "r", progress=False,
+                       overrides={**SETS, "frame_stack": 2})
+    agent = ascent.load(run.run_dir)
+    assert agent.policy.obs_dim == 2 * (2 + 6) and agent.policy.mask_width == 6
+    assert ascent.evaluate(run.run_dir, episodes=20, deterministic=True)["mean_return"] == 8.0
+    env = agent.make_env()
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (2, 8) and obs[-1][-6:].tolist() == info["action_mask"].tolist()
+
+
+@pytest.mark.parametrize(("env_id", "sets", "words"), [
+    ("ascent/PixelCue-v0", {}, "stacks vector observations, and ascent/PixelCue-v0's are images"),
+    ("MinAtar/Breakout-v1", {}, "are images; set frame_stack=0"),
+    ("CartPole-v1", {"env_backend": "torch"}, "needs env_backend='gymnasium'"),
+])
+def test_a_stack_that_cannot_apply_is_one_clear_error(env_id: str, sets: dict, words: str, tmp_path: Path) -> None:
+    with pytest.raises(AscentError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        ascent.train("ppo", env_id, steps=256, out=tmp_path / "r", progress=False, overrides={"frame_stack": 4, **sets})
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(AscentError, match="frame_stack=-1 must be 0"):
+        ascent.train("ppo", "CartPole-v1", steps=256, out=tmp_path / "r", progress=False, overrides={"frame_stack": -1})
