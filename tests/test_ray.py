@@ -34,10 +34,12 @@ def test_ppo_on_ray_learns_like_local(tmp_path):
     assert ascent.evaluate(run.run_dir, episodes=10)["mean_return"] > 150
 
 
-def test_masked_ppo_on_ray_takes_only_allowed_actions(tmp_path):
-    # the workers' envs append the mask as the learner's do; an action the mask forbids is the env's error
+def test_masked_and_stacked_ppo_on_ray_takes_only_allowed_actions(tmp_path):
+    # the workers' envs append the mask and stack the frames as the learner's do; an action the
+    # mask forbids is the env's error
     run = ascent.train("ppo", "ascent/MaskedPick-v0", seed=0, steps=8192, out=tmp_path / "r", progress=False,
-                       overrides={"backend": "ray", "workers": 2, "num_envs": 4, "num_steps": 128})
+                       overrides={"backend": "ray", "workers": 2, "num_envs": 4, "num_steps": 128, "frame_stack": 2})
+    assert ascent.load(run.run_dir).policy.obs_dim == 2 * (2 + 6)
     assert run.steps >= 8192
     assert ascent.evaluate(run.run_dir, episodes=20, deterministic=True)["mean_return"] == 8.0
 
