@@ -42,6 +42,11 @@ class StepRaises(_Base):
         raise RuntimeError("the simulator lost its connection")
 
 
+class ResetRaises(_Base):
+    def reset(self, *, seed=None, options=None):
+        raise RuntimeError("the simulator is not running")
+
+
 class Endless(_Base):
     """Never terminates, and is registered without a time limit."""
 
@@ -70,7 +75,7 @@ class MaskOnlyAtReset(_Masked):
         return np.zeros(3, np.float32), 1.0, False, False, {}
 
 
-for cls in (WrongShape, WrongDtype, WrongResetShape, StringReward, StepRaises, MaskAllowsNothing, MaskWrongLength,
+for cls in (WrongShape, WrongDtype, WrongResetShape, StringReward, StepRaises, ResetRaises, MaskAllowsNothing, MaskWrongLength,
             MaskOnlyAtReset):
     gym.register(f"{cls.__name__}-v0", entry_point=cls, max_episode_steps=50)
 gym.register("Endless-v0", entry_point=Endless)

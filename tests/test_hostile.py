@@ -151,6 +151,15 @@ def test_a_run_that_fails_before_its_first_update_leaves_no_directory(tmp_path: 
     assert not (tmp_path / "r").exists()
 
 
+def test_an_env_whose_reset_raises_is_named_once_in_one_line(tmp_path: Path) -> None:
+    # a Discrete env's probe is reset too, to see whether its info holds an action mask: that reset
+    # failing must leave the naming to the vector env's own, not become a traceback
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent)}
+    one_line_error(cli("train", "ppo", "hostile_envs:ResetRaises-v0", "--out", str(tmp_path / "r"), env=env),
+                   "ResetRaises-v0", "raised RuntimeError in reset() at step 0", "the simulator is not running")
+    assert not (tmp_path / "r").exists()
+
+
 @pytest.mark.parametrize(("env_id", "words"), [
     ("MaskAllowsNothing-v0", "at step 1 allows no action in a state that is not terminal"),
     ("MaskWrongLength-v0", "has 3 entries, and the action space needs 2"),

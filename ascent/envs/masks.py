@@ -52,7 +52,10 @@ def mask_source(env: gym.Env, may_reset: bool = True) -> str | None:
     if callable(_method(env)):
         return "method"
     if may_reset:
-        _, info = env.reset(seed=0)
+        try:
+            _, info = env.reset(seed=0)
+        except Exception:  # noqa: BLE001 - the vector env's own reset names the env's error in one line
+            return None
         if isinstance(info, dict) and MASK_KEY in info:
             return "info"
     return None
