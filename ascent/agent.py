@@ -130,17 +130,11 @@ class Agent:
         return np.concatenate([flat, masks.check_mask(mask, wrapper.nvec, "given to act()")])
 
     def _mask_wrapper(self) -> Any:
-        """The training env's mask wrapper, for the space of the observation without its mask."""
+        """The training env's mask wrapper (``make_env()``'s, unstacked where ``act`` asks for it),
+        for the space of the observation without its mask."""
         if not hasattr(self, "_masker"):
-            import gymnasium as gym
-
-            from ascent.envs import masks
-            from ascent.envs.gym_adapter import check_env_id
-
-            check_env_id(self.env_id)
-            env = gym.make(self.env_id, **self.config.env_kwargs)
-            self._masker = masks.as_trained(env, self.env_id)
-            env.close()
+            self._masker = self.make_env()
+            self._masker.close()
         return self._masker
 
     def act(self, obs: Any, deterministic: bool = False, action_mask: Any = None) -> np.ndarray:
