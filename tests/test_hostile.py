@@ -472,28 +472,32 @@ def test_sigkill_at_twenty_moments_then_resume_gives_the_uninterrupted_files(tmp
         p.join()
         return first or 0.0, time.perf_counter() - t0
 
+    run(_train, tmp_path / "warm-up")  # a fresh clone's first run also builds the compiled kernels
     full = tmp_path / "full"
     first, end = run(_train, full)
     want = _comparable(full)
     rng = random.Random(20)
-    moments = sorted(rng.uniform(first, end) for _ in range(20))  # every phase, the last writes included
-    interrupted, k = 0, 0
-    while k < len(moments):
-        moment = moments[k]
-        cut = tmp_path / f"cut{k}"
-        k += 1
-        _, ended = run(_train, cut, kill_at=moment)
+    # Twenty kills over every phase (the last writes included), then more in the first half until
+    # ten have landed mid-run. Each moment is drawn from the span the runs take *now*: a busy machine
+    # stretches or shrinks each run differently from the one timed, and the test is about resuming,
+    # not about timing.
+    tries, interrupted = 0, 0
+    while tries < 20 or (interrupted < 10 and tries < 80):
+        share = rng.random() if tries < 20 else rng.random() / 2
+        moment = first + share * (end - first)
+        cut = tmp_path / f"cut{tries}"
+        tries += 1
+        checkpointed, ended = run(_train, cut, kill_at=moment)
+        if checkpointed:
+            first = min(first, checkpointed)
         if ended < moment:  # it finished before its kill: runs go quicker now than the timed one did
-            end = min(end, ended)  # so the moments added below fall within a run as they go now
+            end = max(first, min(end, ended))
         if not (cut / "checkpoint.safetensors").exists():
-            continue  # killed before its first checkpoint (timing): nothing to resume
+            first = max(first, min(moment, end))  # the first checkpoint comes later now than timed
+            continue  # killed before its first checkpoint: nothing to resume
         # the checkpoint's own metadata, not checkpoint.json: that readable copy is written just after
         # it, so a kill between the two leaves the copy one checkpoint behind (or absent, at the first)
         interrupted += not load_tensors(cut / "checkpoint", "checkpoint")[1]["counters"].get("finished")
         run(_resume, cut)
         assert _comparable(cut) == want, f"kill at {moment:.3f} s of {end:.3f} s"
-        if k == len(moments) and interrupted < 10 and len(moments) < 60:
-            # a busy machine stretches each run differently from the one timed: more kills, in the
-            # first half, until ten have landed mid-run (so the test is about resuming, not timing)
-            moments.append(rng.uniform(first, (first + end) / 2))
     assert interrupted >= 10  # ten kills landed mid-run, not after it had finished
