@@ -44,7 +44,8 @@ class Agent:
         import gymnasium as gym
 
         from ascent.envs import atari, masks
-        from ascent.envs.gym_adapter import check_env_id
+        from ascent.envs.frames import stack_frames
+        from ascent.envs.gym_adapter import check_env_id, observation_layout
 
         check_env_id(self.env_id)  # registers MinAtar and ALE ids from their packages
         name = self.env_id.split(":", 1)[-1]
@@ -57,7 +58,7 @@ class Agent:
             env = masks.as_trained(env, self.env_id)
         elif self.meta.get("flatten_obs") and stack > 1:
             env = gym.wrappers.FlattenObservation(env)  # flattened before stacking, as in training
-        return gym.wrappers.FrameStackObservation(env, stack) if stack > 1 else env
+        return stack_frames(env, stack, observation_layout(env.observation_space)[1] if stack > 1 else None)
 
     def _obs(self, obs: Any, action_mask: Any = None) -> tuple[torch.Tensor, bool]:
         if self.config.frame_stack > 1:  # the stacked frames, as make_env() gives them

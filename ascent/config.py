@@ -90,8 +90,9 @@ class Config:
         "image observations: 'cnn' (convolutions sized to the frame), or 'flatten' (the scaled frame straight "
         "to the MLP, as gymnax-blines' MinAtar agents)"))
     frame_stack: int = field(default=0, metadata=_doc(
-        "stack each vector observation with the N - 1 before it (Gymnasium's FrameStackObservation), for an env "
-        "whose one observation does not show the whole state; 0: off (Atari's preprocessing stacks 4 already)"))
+        "stack each observation with the N - 1 before it, oldest first, for an env whose one observation does not "
+        "show the whole state: vectors end to end, images along their channels (as SB3's VecFrameStack); 0: off "
+        "(Atari's preprocessing stacks 4 already)"))
     action_masks: bool = field(default=True, metadata=_doc(
         "use the env's action mask where it gives one (info['action_mask'], an action_masks() method, or a Dict "
         "observation's 'action_mask'): a masked action has probability 0 (Discrete and MultiDiscrete actions)"))

@@ -1,5 +1,5 @@
 """Frame stacking (``frame_stack = N``) for an env whose one observation does not show the whole
-state: the policy sees the last N observations, oldest first; the stack starts again at every
+state: the policy sees the last N observations, oldest first (images along their channels); the stack starts again at every
 episode inside the vector env; evaluation, the agent and its env stack them as training did."""
 
 from __future__ import annotations
@@ -66,9 +66,52 @@ def test_masks_stay_the_last_columns_of_a_stack(tmp_path: Path) -> None:
     assert obs.shape == (2, 8) and obs[-1][-6:].tolist() == info["action_mask"].tolist()
 
 
+@pytest.mark.parametrize("layout", ["HWC", "CHW", "HW"])
+def test_images_stack_along_their_channels_oldest_first(layout: str) -> None:
+    env = make_env("ascent/Recall-v0", 2, frame_stack=2, env_kwargs={"pixels": layout})
+    try:
+        want = {"HWC": [9, 9, 2], "CHW": [2, 9, 9], "HW": [9, 9, 2]}[layout]
+        assert env.image is not None and env.image["shape"] == want and env.obs_dim == 162
+        assert env.image["layout"] == ("CHW" if layout == "CHW" else "HWC")  # (2, 9, 9) is not read as H x W x C
+
+        def frames(obs: torch.Tensor) -> torch.Tensor:  # (envs, frame, 9, 9), oldest frame first
+            x = obs.reshape(-1, *want)
+            return x if layout == "CHW" else x.permute(0, 3, 1, 2)
+
+        first = frames(env.reset(seed=1))
+        cue = torch.zeros(2, 9, 9)
+        for i, c in enumerate(first[:, 0, 0].argmax(-1).div(3, rounding_mode="floor").tolist()):
+            cue[i, :, 3 * c:3 * c + 3] = 255
+        assert torch.equal(first, torch.stack([cue, cue], 1))  # a reset's frame fills the stack
+        step = env.step(torch.zeros(2, dtype=torch.long))
+        assert torch.equal(frames(step.obs), torch.stack([cue, torch.zeros_like(cue)], 1))
+    finally:
+        env.close()
+
+
+def test_a_stack_of_two_frames_solves_the_pixel_recall(tmp_path: Path) -> None:
+    sets = {**SETS, "frame_stack": 2, "env_kwargs": {"pixels": "CHW"}}
+    run = ascent.train("ppo", "ascent/Recall-v0", steps=8192, seed=0, out=tmp_path / "r", progress=False,
+                       overrides=sets)
+    assert ascent.evaluate(run.run_dir, episodes=30, deterministic=True)["mean_return"] == 1.0
+    agent = ascent.load(run.run_dir)
+    env = agent.make_env()
+    obs, _ = env.reset(seed=4)
+    assert obs.shape == (2, 9, 9)  # the frames along C x H x W's channels, as training stacked them
+    cue = int(obs[0, 0].argmax()) // 3
+    obs, *_ = env.step(agent.act(obs, deterministic=True))
+    obs, reward, terminated, *_ = env.step(agent.act(obs, deterministic=True))
+    assert terminated and reward == 1.0, cue
+    minatar = make_env("MinAtar/Breakout-v1", 1, frame_stack=3)  # bool planes stack as pixels do
+    try:
+        assert minatar.image is not None and minatar.image["shape"] == [10, 10, 12]
+    finally:
+        minatar.close()
+
+
 @pytest.mark.parametrize(("env_id", "sets", "words"), [
-    ("ascent/PixelCue-v0", {}, "stacks vector observations, and ascent/PixelCue-v0's are images"),
-    ("MinAtar/Breakout-v1", {}, "are images; set frame_stack=0"),
+    ("ALE/Pong-v5", {}, "ALE/Pong-v5's Atari preprocessing stacks 4 frames already; set frame_stack=0"),
+    ("ascent/MaskedPick-v0", {"env_kwargs": {"pixels": True}}, "images come with an action mask"),
     ("CartPole-v1", {"env_backend": "torch"}, "needs env_backend='gymnasium'"),
 ])
 def test_a_stack_that_cannot_apply_is_one_clear_error(env_id: str, sets: dict, words: str, tmp_path: Path) -> None:

@@ -281,6 +281,8 @@ def test_sigterm_to_the_whole_process_group_with_env_processes_saves_and_resumes
     ("Taxi-v4", {}),
     # a frame stack's frames (its deque), as each env had them
     ("CartPole-v1", {"env_backend": "gymnasium", "frame_stack": 3}),
+    # an image stack: the frames' deque under the wrapper that lays them along the channels
+    ("MinAtar/Breakout-v1", {"frame_stack": 2, "num_steps": 64, "minibatch_size": 64, "epochs": 1}),
 ])
 def test_a_run_resumes_with_the_exact_env_state(env_id, sets, tmp_path, capsys):
     pytest.importorskip("mujoco" if env_id.endswith("-v5") and not env_id.startswith("ALE") else "gymnasium")

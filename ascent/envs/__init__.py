@@ -77,7 +77,7 @@ def make_env(
     clipping. ``env_workers`` > 1 steps a sync vector env's envs in that many processes, the
     trainer's among them. ``action_masks`` appends the env's action mask to each observation
     where it gives one (``ascent.envs.masks``; ``action.masked`` then says so). ``frame_stack`` > 1
-    makes each observation the last that many, oldest first (vector observations)."""
+    makes each observation the last that many, oldest first (images along their channels)."""
     if backend == "torch":
         from ascent.envs.native import make_native
         from ascent.errors import AscentError

@@ -24,6 +24,7 @@ from gymnasium.vector.utils import CloudpickleWrapper
 
 from ascent.distributions import ActionSpec
 from ascent.envs import Step, atari, masks
+from ascent.envs.frames import stack_frames, stacked_image
 from ascent.errors import AscentError, suggest
 from ascent.networks import image_layout
 
@@ -278,11 +279,17 @@ class GymnasiumVecEnv:
                 self.obs_dim, flatten = self.obs_dim + (self.action.param_dim if self.image else 0), False
                 self.action = dataclasses.replace(self.action, masked=True)
             self.reports_games = atari.reports_games(probe)
-            if frame_stack and self.image is not None:
-                stacked = factory is None and atari.is_atari(name)
-                raise AscentError(f"frame_stack={frame_stack} stacks vector observations, and {env_id}'s are images"
-                                  + (" (its Atari preprocessing stacks 4 already)" if stacked else "")
-                                  + "; set frame_stack=0")
+            frame = self.image  # one frame, as stacking reads it
+            if frame_stack and frame is not None:
+                if factory is None and atari.is_atari(name):
+                    raise AscentError(f"frame_stack={frame_stack}: {env_id}'s Atari preprocessing stacks "
+                                      f"{atari.FRAME_STACK} frames already; set frame_stack=0")
+                if mask is not None:
+                    raise AscentError(f"frame_stack={frame_stack} stacks an image's channels, and {env_id}'s images "
+                                      "come with an action mask, which ascent does not stack with them yet; set "
+                                      "frame_stack=0, or action_masks=false")
+                if frame_stack > 1:
+                    self.image = stacked_image(frame, frame_stack)
             self.obs_dim *= max(frame_stack, 1)  # the frames oldest first, so an action mask stays last
         finally:
             probe.close()
@@ -296,8 +303,7 @@ class GymnasiumVecEnv:
                 env = masks.ActionMaskObservation(env, mask, env_id)
             elif flatten:
                 env = gym.wrappers.FlattenObservation(env)
-            # (it repeats a reset's observation to fill the stack, and starts again at each episode)
-            return gym.wrappers.FrameStackObservation(env, frame_stack) if frame_stack > 1 else env
+            return stack_frames(env, frame_stack, frame)
 
         trainer = os.getpid()
 

@@ -19,7 +19,7 @@ One-step tasks for the richer spaces, each solved at return 1 and a coin flip's 
 A memory task:
 - ``ascent/Recall-v0``: see a cue (one of 3), then name it one step later, when it is gone;
   reward 1 for the right name. A policy that sees one observation scores a third; one that sees
-  two (``frame_stack = 2``) can score 1.
+  two (``frame_stack = 2``) can score 1. ``pixels`` makes the observations images.
 
 With an action mask (``ascent.envs.masks``):
 - ``ascent/MaskedPick-v0``: 8 steps, each allowing a random half of 6 actions (at least one);
@@ -199,25 +199,42 @@ class CueObs(_OneStep):
 
 
 class Recall(gym.Env):
-    """The cue one-hot with a 0, then zeros with a 1 (the cue is gone): name the cue then."""
+    """The cue one-hot with a 0, then zeros with a 1 (the cue is gone): name the cue then.
+
+    ``pixels`` ("HWC", "CHW" or "HW") makes each observation a 9 x 9 uint8 image in that layout
+    instead: the cue a bright band in one of three column thirds, then a black frame."""
 
     metadata: dict[str, Any] = {"render_modes": []}
+    _SHAPES = {"HWC": (9, 9, 1), "CHW": (1, 9, 9), "HW": (9, 9)}
 
-    def __init__(self) -> None:
-        self.observation_space = gym.spaces.Box(0.0, 1.0, (4,), np.float32)
+    def __init__(self, pixels: str | None = None) -> None:
+        if pixels is not None and pixels not in self._SHAPES:
+            raise ValueError(f"pixels={pixels!r} must be one of {sorted(self._SHAPES)}")
+        self.pixels = pixels
+        if pixels is None:
+            self.observation_space: gym.spaces.Box = gym.spaces.Box(0.0, 1.0, (4,), np.float32)
+        else:
+            self.observation_space = gym.spaces.Box(0, 255, self._SHAPES[pixels], np.uint8)
         self.action_space = gym.spaces.Discrete(3)
         self._cue, self._t = 0, 0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         self._cue, self._t = int(self.np_random.integers(3)), 0
+        if self.pixels is not None:
+            img = np.zeros((9, 9), np.uint8)
+            img[:, 3 * self._cue:3 * self._cue + 3] = 255
+            return img.reshape(self._SHAPES[self.pixels]), {}
         obs = np.zeros(4, np.float32)
         obs[self._cue] = 1.0
         return obs, {}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
         self._t += 1
-        gone = np.array([0.0, 0.0, 0.0, 1.0], np.float32)
+        if self.pixels is not None:
+            gone = np.zeros(self._SHAPES[self.pixels], np.uint8)
+        else:
+            gone = np.array([0.0, 0.0, 0.0, 1.0], np.float32)
         if self._t == 1:
             return gone, 0.0, False, False, {}
         return gone, float(int(action) == self._cue), True, False, {}
