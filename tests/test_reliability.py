@@ -279,6 +279,8 @@ def test_sigterm_to_the_whole_process_group_with_env_processes_saves_and_resumes
     # a toy-text grid's state and RNG, its action mask appended to the observation (and passed
     # through the normaliser), on the compiled sampler and step
     ("Taxi-v4", {}),
+    # Blackjack's hands (lists of cards) and the shown card's strings, a Tuple observation flattened
+    ("Blackjack-v1", {}),
     # a frame stack's frames (its deque), as each env had them
     ("CartPole-v1", {"env_backend": "gymnasium", "frame_stack": 3}),
     # an image stack: the frames' deque under the wrapper that lays them along the channels

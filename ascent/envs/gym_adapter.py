@@ -907,17 +907,19 @@ class _StateAccess(gym.Wrapper):
 
 
 def _env_state(env: gym.Env) -> dict[str, Any] | None:
-    """The exact state of one of Gymnasium's classic-control, MuJoCo or toy-text grid envs (Taxi,
-    FrozenLake, CliffWalking) or an Atari or MinAtar game, with its wrappers' counters and frames,
+    """The exact state of one of Gymnasium's classic-control, MuJoCo or toy-text envs (Taxi,
+    FrozenLake, CliffWalking, Blackjack) or an Atari or MinAtar game, with its wrappers' counters and frames,
     as JSON; None for any other env, whose state ascent cannot know it has all of."""
     base: Any = env.unwrapped
     module = base.__class__.__module__
     mujoco, ale = module.startswith("gymnasium.envs.mujoco"), module.startswith("ale_py")
     minatar = module.startswith("minatar")
-    # the toy-text grids whose whole state is their fields (Blackjack's hands are lists: not these)
+    # the toy-text envs whose whole state is their fields: the grids', and Blackjack's (its hands are
+    # lists of card values, the dealer's shown card's suit and face strings for its picture)
     grid = module in ("gymnasium.envs.toy_text.taxi", "gymnasium.envs.toy_text.frozen_lake",
                       "gymnasium.envs.toy_text.cliffwalking")
-    if not (module.startswith("gymnasium.envs.classic_control") or mujoco or ale or minatar or grid):
+    cards = module == "gymnasium.envs.toy_text.blackjack"
+    if not (module.startswith("gymnasium.envs.classic_control") or mujoco or ale or minatar or grid or cards):
         return None
     wrappers = []
     e = env
@@ -925,7 +927,8 @@ def _env_state(env: gym.Env) -> dict[str, Any] | None:
         # counters (a time limit's steps, lives), and the frames a preprocessing keeps (a stack, a max-pool buffer)
         wrappers.append({k: _encode(v) for k, v in vars(e).items() if not k.startswith("__") and _wrapper_state(v)})
         e = e.env
-    fields = {k: _encode(v) for k, v in vars(base).items() if isinstance(v, _STATE_TYPES) and not k.startswith("_")}
+    kinds = (*_STATE_TYPES, list, str) if cards else _STATE_TYPES
+    fields = {k: _encode(v) for k, v in vars(base).items() if isinstance(v, kinds) and not k.startswith("_")}
     state = {"wrappers": wrappers, "fields": fields, "rng": base.np_random.bit_generator.state}
     if mujoco:
         state["mujoco"] = _physics_state(base.model, base.data)
