@@ -238,9 +238,9 @@ class Collector:
         # the same normalising and scaling in one compiled call each, where NumPy's cost per call
         # on a few rows is most of a MuJoCo step (None: the code below)
         norm_step = scale_step = None
-        # (not where the last columns are an action mask, which the normaliser passes through)
-        if raw_obs is not None and not norm.passthrough and (moments := norm.numpy_moments()) is not None:
-            norm_step = kernels.obs_norm_stepper(moments, norm.clip, raw_obs, raw_next, obs, next_obs)
+        if raw_obs is not None and (moments := norm.numpy_moments()) is not None:
+            norm_step = kernels.obs_norm_stepper(moments, norm.clip, raw_obs, raw_next, obs, next_obs,
+                                                 passthrough=norm.passthrough)
         if scaler is not None and (state := scaler.numpy_state()) is not None:
             scale_step = kernels.reward_scale_stepper(state[0], state[1], scaler.gamma, scaler.clip, raw_rewards,
                                                       terminated, truncated, rewards)

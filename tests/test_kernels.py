@@ -200,11 +200,13 @@ def test_compiled_gae_equals_the_numpy_reference_to_the_bit() -> None:
     assert kernels.gae(strided, strided, strided, args[3], args[4], 0.99, 0.95) is None
 
 
-@pytest.mark.parametrize(("n", "d"), [(1, 11), (2, 11), (5, 27), (16, 17), (64, 3)])
-def test_compiled_observation_normalising_equals_running_norm_to_the_bit(n: int, d: int) -> None:
+@pytest.mark.parametrize(("n", "d", "passthrough"), [(1, 11, 0), (2, 11, 0), (5, 27, 0), (16, 17, 0), (64, 3, 0),
+                                                    (1, 11, 6), (4, 9, 9), (16, 17, 5)])
+def test_compiled_observation_normalising_equals_running_norm_to_the_bit(n: int, d: int, passthrough: int) -> None:
     """The collector's compiled normalising for n env rows: the same running moments (updated in
     place) and the same normalised rows as ``RunningNorm.update`` then ``normalize``, bit for bit,
-    over steps whose values span orders of magnitude (so a changed summation order would show)."""
+    over steps whose values span orders of magnitude (so a changed summation order would show).
+    The last ``passthrough`` columns (an action mask's 0s and 1s) come out as they went in."""
     import numpy as np
 
     from ascent.networks import RunningNorm
@@ -214,14 +216,17 @@ def test_compiled_observation_normalising_equals_running_norm_to_the_bit(n: int,
     rng = np.random.default_rng(n * 100 + d)
     steps = 40
     raw = (rng.standard_normal((steps + 1, n, d)) * 10.0 ** rng.uniform(-8, 8, (steps + 1, n, d))).astype(np.float32)
-    compiled, reference = RunningNorm((d,), clip=5.0), RunningNorm((d,), clip=5.0)
+    if passthrough:
+        raw[..., d - passthrough:] = rng.integers(0, 2, (steps + 1, n, passthrough))
+    compiled = RunningNorm((d,), clip=5.0, passthrough=passthrough)
+    reference = RunningNorm((d,), clip=5.0, passthrough=passthrough)
     raw_obs = np.empty((n, d), dtype=np.float32)
     raw_next = np.ascontiguousarray(raw[1:])
     obs = np.empty((steps + 1, n, d), dtype=np.float32)
     next_obs = np.empty((steps, n, d), dtype=np.float32)
     moments = compiled.numpy_moments()
     assert moments is not None
-    step = kernels.obs_norm_stepper(moments, compiled.clip, raw_obs, raw_next, obs, next_obs)
+    step = kernels.obs_norm_stepper(moments, compiled.clip, raw_obs, raw_next, obs, next_obs, passthrough=passthrough)
     assert step is not None
     for t in range(steps):
         raw_obs[...] = raw[t]
@@ -229,6 +234,7 @@ def test_compiled_observation_normalising_equals_running_norm_to_the_bit(n: int,
         reference.update(torch.from_numpy(raw[t].copy()))
         assert np.array_equal(obs[t + 1], reference.normalize(torch.from_numpy(raw[t].copy())).numpy())
         assert np.array_equal(next_obs[t], reference.normalize(torch.from_numpy(raw[t + 1].copy())).numpy())
+        assert np.array_equal(obs[t + 1][:, d - passthrough:], raw[t][:, d - passthrough:])
     for name in ("mean", "var", "count"):
         assert torch.equal(getattr(compiled, name), getattr(reference, name)), name
 

@@ -220,11 +220,12 @@ def load() -> tuple[ctypes.CDLL, int | None] | None:
         f = ctypes.c_float
         lib.ascent_rmsprop.argtypes = [ctypes.c_int64, _P, _P, _P, f, f, f, f]
         lib.ascent_rmsprop.restype = None
-        lib.ascent_obs_norm_step.argtypes = [ctypes.c_int, _P, _P, _P, _P, _P, ctypes.c_float, _P, _P]
+        lib.ascent_obs_norm_step.argtypes = [ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, _P, ctypes.c_float, _P, _P]
         lib.ascent_obs_norm_step.restype = None
         lib.ascent_reward_scale_step.argtypes = [_P, _P, _P, _P, ctypes.c_double, ctypes.c_float, _P, _P, _P, _P]
         lib.ascent_reward_scale_step.restype = None
-        lib.ascent_obs_norm_rows.argtypes = [ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, _P, ctypes.c_float, _P, _P]
+        lib.ascent_obs_norm_rows.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, _P, ctypes.c_float,
+                                             _P, _P]
         lib.ascent_obs_norm_rows.restype = None
         lib.ascent_reward_scale_rows.argtypes = [ctypes.c_int, _P, _P, _P, _P, ctypes.c_double, ctypes.c_float, _P, _P,
                                                  _P, _P]
@@ -245,12 +246,13 @@ def _float64_views(*arrays: np.ndarray) -> bool:
 
 
 def obs_norm_stepper(moments: tuple[np.ndarray, np.ndarray, np.ndarray], clip: float, raw_obs: np.ndarray,
-                     raw_next: np.ndarray, obs: np.ndarray, next_obs: np.ndarray) -> Callable[[int], None] | None:
+                     raw_next: np.ndarray, obs: np.ndarray, next_obs: np.ndarray, passthrough: int = 0
+                     ) -> Callable[[int], None] | None:
     """``step(t)``: for the n envs' rows, ``RunningNorm.update`` with ``raw_obs``, then ``obs[t + 1]``
     and ``next_obs[t]`` set to ``raw_obs`` and ``raw_next[t]`` normalised, in one compiled call, equal
     to the bit to RunningNorm's own code. ``moments`` are NumPy views of its (mean, var, count)
-    buffers, updated in place. None where this does not apply (other dtypes or layouts) or no
-    library can be had."""
+    buffers, updated in place; its last ``passthrough`` columns (an action mask's) keep mean 0 and
+    variance 1. None where this does not apply (other dtypes or layouts) or no library can be had."""
     loaded = load()
     mean, var, count = moments
     d, n = mean.size, raw_obs.shape[0] if raw_obs.ndim == 2 else 0
@@ -258,7 +260,7 @@ def obs_norm_stepper(moments: tuple[np.ndarray, np.ndarray, np.ndarray], clip: f
     if (loaded is None or n < 1 or not _float64_views(mean, var, count) or count.size != 1 or var.size != d
             or any(a.dtype != np.float32 or not a.flags.c_contiguous for a in floats)
             or raw_obs.shape != (n, d) or raw_next.shape[1:] != (n, d) or obs.shape[1:] != (n, d)
-            or next_obs.shape[1:] != (n, d)):
+            or next_obs.shape[1:] != (n, d) or not 0 <= passthrough <= d):
         return None
     rows = 4 * n * d
     m, v, c = mean.ctypes.data, var.ctypes.data, count.ctypes.data
@@ -267,7 +269,7 @@ def obs_norm_stepper(moments: tuple[np.ndarray, np.ndarray, np.ndarray], clip: f
     fn = loaded[0].ascent_obs_norm_step if n == 1 else functools.partial(loaded[0].ascent_obs_norm_rows, n)
 
     def step(t: int) -> None:
-        fn(d, src, nxt + t * rows, m, v, c, clip, out + (t + 1) * rows, out_next + t * rows)
+        fn(d, passthrough, src, nxt + t * rows, m, v, c, clip, out + (t + 1) * rows, out_next + t * rows)
 
     return step
 

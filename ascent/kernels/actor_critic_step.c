@@ -690,21 +690,23 @@ static void scale_rewards(int n, double var, float clip, const float *reward, co
 }
 
 /* One env: RunningNorm's update with the row the env continues from (NumPy's one-row path: that
- * row is the batch mean, its variance exactly zero), then both rows normalised. */
-void ascent_obs_norm_step(int d, const float *raw_obs, const float *raw_next, double *mean, double *var,
-                          double *count, float clip, float *out_obs, float *out_next) {
+ * row is the batch mean, its variance exactly zero), then both rows normalised. The last
+ * `passthrough` columns (an action mask's) keep their moments, mean 0 and variance 1, as
+ * RunningNorm resets them after each update, so normalising leaves them as they are. */
+void ascent_obs_norm_step(int d, int passthrough, const float *raw_obs, const float *raw_next, double *mean,
+                          double *var, double *count, float clip, float *out_obs, float *out_next) {
     const double c = *count;
-    for (int j = 0; j < d; j++) merge_moments(mean + j, var + j, c, 1.0, (double)raw_obs[j], 0.0);
+    for (int j = 0; j < d - passthrough; j++) merge_moments(mean + j, var + j, c, 1.0, (double)raw_obs[j], 0.0);
     *count = c + 1.0;
     normalise_rows(1, d, mean, var, clip, raw_obs, raw_next, out_obs, out_next);
 }
 
 /* n > 1 envs: the batch mean and (population) variance in double, each a sum over the rows in
  * row order divided by n, as NumPy reduces axis 0 of a C-contiguous array. */
-void ascent_obs_norm_rows(int n, int d, const float *raw_obs, const float *raw_next, double *mean, double *var,
-                          double *count, float clip, float *out_obs, float *out_next) {
+void ascent_obs_norm_rows(int n, int d, int passthrough, const float *raw_obs, const float *raw_next, double *mean,
+                          double *var, double *count, float clip, float *out_obs, float *out_next) {
     const double c = *count;
-    for (int j = 0; j < d; j++) {
+    for (int j = 0; j < d - passthrough; j++) {
         double sum = 0.0;
         for (int i = 0; i < n; i++) sum += (double)raw_obs[(size_t)i * d + j];
         const double batch_mean = sum / (double)n;
