@@ -11,7 +11,14 @@ from torch import nn
 from torch.distributions import Distribution
 
 from ascent.accel.layout import mlp_layers
-from ascent.distributions import ActionSpec, CategoricalHead, GaussianHead, make_head, masked_logits
+from ascent.distributions import (
+    ActionSpec,
+    CategoricalHead,
+    GaussianHead,
+    MultiCategoricalHead,
+    make_head,
+    masked_logits,
+)
 from ascent.kernels import CategoricalSampleKernel, GaussianSampleKernel, MLPForwardKernel, load
 from ascent.networks import ImageEncoder, RunningNorm, mlp
 
@@ -149,8 +156,8 @@ class ActorCritic(nn.Module):
     def rollout_sampler(self, obs: np.ndarray, actions: np.ndarray, log_probs: np.ndarray
                         ) -> Callable[[int], None] | None:
         """``sample(t)`` that writes ``sample(obs[t])`` into ``actions[t]`` and ``log_probs[t]`` of
-        time-major NumPy buffers (``actions`` int64 [T, N] for a Categorical, float32 [T, N, A] for
-        a Gaussian), drawing what T calls of ``sample`` would: the collector's path for NumPy envs
+        time-major NumPy buffers (``actions`` int64 [T, N] for a Categorical, [T, N, parts] for a
+        MultiDiscrete, float32 [T, N, A] for a Gaussian), drawing what T calls of ``sample`` would: the collector's path for NumPy envs
         (``over_rows`` of the compiled sampler), or None where the compiled sampler does not apply
         (then the collector calls ``sample``)."""
         sampler = self._sample_kernel()
@@ -159,12 +166,15 @@ class ActorCritic(nn.Module):
         return sampler.over_rows(obs, actions, log_probs)
 
     def _sample_kernel(self) -> CategoricalSampleKernel | GaussianSampleKernel | None:
-        """The compiled sampler (``ascent.kernels``) for a Categorical or Gaussian MLP actor, or None."""
+        """The compiled sampler (``ascent.kernels``) for a Categorical, MultiDiscrete or Gaussian MLP actor, or
+        None."""
         if self._sampler is None:
             if self.encoder is not None:  # the kernels read the observations with the actor's MLP alone
                 self._sampler = False
             elif isinstance(self.head, CategoricalHead):
                 self._sampler = _compiled(self.actor, CategoricalSampleKernel, bool(self.mask_width))
+            elif isinstance(self.head, MultiCategoricalHead):
+                self._sampler = _compiled(self.actor, CategoricalSampleKernel, bool(self.mask_width), self.head.nvec)
             elif isinstance(self.head, GaussianHead):
                 self._sampler = _compiled(self.actor, GaussianSampleKernel, self.head.log_std)
             else:

@@ -216,8 +216,9 @@ class Collector:
         env, n, steps = self.env, self.env.num_envs, num_steps
         assert self._obs is not None
         obs = np.empty((steps + 1, n, self.env.obs_dim), dtype=np.float32)  # obs[t + 1]: what step t led to
-        box = self.policy.action.kind == "box"
-        actions = (np.empty((steps, n, self.policy.action.param_dim), dtype=np.float32) if box
+        spec = self.policy.action
+        actions = (np.empty((steps, n, spec.param_dim), dtype=np.float32) if spec.kind == "box"
+                   else np.empty((steps, n, len(spec.nvec)), dtype=np.int64) if spec.kind == "multi_discrete"
                    else np.empty((steps, n), dtype=np.int64))
         log_probs = np.empty((steps, n), dtype=np.float32)
         sample = self.policy.rollout_sampler(obs, actions, log_probs)

@@ -31,19 +31,23 @@ GRAD_RTOL = 1e-4  # per tensor, relative to its largest entry: float32 reassocia
 METRIC_RTOL = 1e-4
 
 
-def _spec(kind: str, n_actions: int) -> ActionSpec:
+def _spec(kind: str, n_actions: int, nvec: tuple[int, ...] = ()) -> ActionSpec:
     if kind == "box":
         return ActionSpec("box", shape=(n_actions,), low=[-1.0] * n_actions, high=[1.0] * n_actions)
+    if kind.endswith("multi"):
+        return ActionSpec("multi_discrete", nvec=nvec, masked=kind == "masked_multi")
     return ActionSpec("discrete", n_actions, masked=kind == "masked")
 
 
-def _randomised_policy(rng: random.Random, obs_dim: int, n_actions: int, kind: str = "discrete") -> ActorCritic:
+def _randomised_policy(rng: random.Random, obs_dim: int, n_actions: int, kind: str = "discrete",
+                       nvec: tuple[int, ...] = ()) -> ActorCritic:
     """``kind`` "masked": a Categorical whose observations carry an action mask after ``obs_dim``
-    columns of their own."""
+    columns of their own; "multi" ("masked_multi"): a MultiDiscrete of ``nvec``, ``n_actions``
+    its sum."""
     depth = rng.randint(1, 3)
     hidden = tuple(rng.choice([8, 16, 33, 64]) for _ in range(depth))
-    obs_dim += n_actions if kind == "masked" else 0
-    policy = ActorCritic(obs_dim, _spec(kind, n_actions), hidden=hidden,
+    obs_dim += n_actions if kind.startswith("masked") else 0
+    policy = ActorCritic(obs_dim, _spec(kind, n_actions, nvec), hidden=hidden,
                          activation=rng.choice(["tanh", "relu"]), log_std_init=rng.uniform(-1.0, 0.5))
     # every weight and bias away from its initial value (zero biases, a tiny output layer), as after
     # some training: a term an accelerator dropped would not vanish here
@@ -70,6 +74,14 @@ def _actions(policy: ActorCritic, n_actions: int, obs: torch.Tensor, g: torch.Ge
     shape = obs.shape[:-1]
     if policy.action.kind == "box":  # beyond the bounds too: the policy's own samples are not clipped
         return 1.5 * torch.randn(*shape, n_actions, generator=g)
+    if policy.action.kind == "multi_discrete":
+        nvec = policy.action.nvec
+        chosen = torch.stack([torch.randint(0, n, shape, generator=g) for n in nvec], -1)
+        if policy.action.masked:  # each part's own mask, its chosen action among those allowed
+            parts = [(torch.rand(*shape, n, generator=g) < 0.5).float().scatter_(-1, chosen[..., k:k + 1], 1.0)
+                     for k, n in enumerate(nvec)]
+            obs[..., -n_actions:] = torch.cat(parts, -1)
+        return chosen
     if not policy.action.masked:
         return torch.randint(0, n_actions, shape, generator=g)
     mask = (torch.rand(*shape, n_actions, generator=g) < 0.5).float()
@@ -124,19 +136,24 @@ def test_the_compiled_steps_are_registered() -> None:
 
 def _differential_case(case: int, algo: str) -> tuple[random.Random, ActorCritic, Any, int]:
     """Case ``case`` of the differential test: (its RNG, a randomised policy, a randomised config,
-    the number of actions), every other case a diagonal Gaussian, every fourth a masked Categorical."""
+    the actor's outputs). Of the first 16, every other case a diagonal Gaussian, every fourth a
+    masked Categorical; from 16 on, MultiDiscrete policies of 2 or 3 parts, every other one masked."""
     rng = random.Random(1000 * case + 7)
     torch.manual_seed(case)
     kind = "box" if case % 2 else "masked" if case % 4 == 2 else "discrete"
-    n_actions = rng.randint(1 if kind == "box" else 2, 5)
-    policy = _randomised_policy(rng, obs_dim=rng.randint(1, 9), n_actions=n_actions, kind=kind)
+    nvec: tuple[int, ...] = ()
+    if case >= 16:
+        kind = "masked_multi" if case % 2 else "multi"
+        nvec = tuple(rng.randint(2, 4) for _ in range(rng.randint(2, 3)))
+    n_actions = sum(nvec) if nvec else rng.randint(1 if kind == "box" else 2, 5)
+    policy = _randomised_policy(rng, obs_dim=rng.randint(1, 9), n_actions=n_actions, kind=kind, nvec=nvec)
     return rng, policy, _randomised_config(rng, algo), n_actions
 
 
 @pytest.mark.parametrize("acc", ACCELERATED, ids=lambda a: a.name)
-@pytest.mark.parametrize("case", range(16))
+@pytest.mark.parametrize("case", range(24))
 def test_every_accelerator_equals_autograd_of_its_loss(acc: Any, case: int) -> None:
-    """The differential test: randomised heads (Categorical, masked Categorical, diagonal Gaussian) and their sizes,
+    """The differential test: randomised heads (Categorical, MultiDiscrete, masked or not, diagonal Gaussian) and their sizes,
     activations, depths, clip, value-clip, entropy and value coefficients, advantage normalisation
     and clip annealing."""
     rng, policy, cfg, n_actions = _differential_case(case, acc.algo)
@@ -169,13 +186,17 @@ def _rollout(T: int, N: int, policy: ActorCritic, n_actions: int, g: torch.Gener
 
 @pytest.mark.parametrize("acc", [a for a in ACCELERATED if hasattr(a, "estimate_and_gradient")],
                          ids=lambda a: a.name)
-@pytest.mark.parametrize("case", range(8))
+@pytest.mark.parametrize("case", range(10))
 def test_fused_estimate_and_gradient_equals_the_algorithm_estimate_and_autograd(acc: Any, case: int) -> None:
     rng = random.Random(case)
     torch.manual_seed(case)
     kind = "box" if case % 2 else "masked" if case % 4 == 2 else "discrete"
     n_actions, obs_dim = rng.randint(2, 4), rng.randint(1, 6)
-    policy = _randomised_policy(rng, obs_dim, n_actions, kind)
+    nvec: tuple[int, ...] = ()
+    if case >= 8:  # MultiDiscrete, unmasked then masked
+        kind, nvec = ("masked_multi" if case % 2 else "multi"), (rng.randint(2, 4), rng.randint(2, 3))
+        n_actions = sum(nvec)
+    policy = _randomised_policy(rng, obs_dim, n_actions, kind, nvec)
     cfg = dataclasses.replace(_randomised_config(rng, acc.algo), gamma=rng.choice([0.9, 0.99]),
                               gae_lambda=rng.choice([0.0, 0.9, 1.0]))
     T, N = rng.randint(1, 7), rng.randint(1, 5)
@@ -212,19 +233,16 @@ def test_reference_gae_is_what_the_estimate_uses() -> None:
 
 def test_what_an_accelerator_does_not_declare_takes_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = PPOConfig()
-    multi = ActorCritic(4, ActionSpec("multi_discrete", nvec=(2, 3)))
-    adam(parameter_order(multi), lr=1e-3)
-    acc, reason = select("ppo", multi, cfg)
-    assert acc is None and "MultiCategoricalHead" in reason
+    bits = ActorCritic(4, ActionSpec("multi_binary", 3))
+    adam(parameter_order(bits), lr=1e-3)
+    acc, reason = select("ppo", bits, cfg)
+    assert acc is None and "BernoulliHead" in reason
     unflat = ActorCritic(4, ActionSpec("discrete", 2))
     torch.optim.Adam(unflat.parameters())
     assert select("ppo", unflat, cfg)[0] is None  # not in a flat buffer
     elu = ActorCritic(4, ActionSpec("discrete", 2), activation="elu")
     adam(parameter_order(elu), lr=1e-3)
     assert select("ppo", elu, cfg)[0] is None
-    masked = ActorCritic(6, ActionSpec("multi_discrete", nvec=(2, 3), masked=True))  # the last 5 columns: masks
-    adam(parameter_order(masked), lr=1e-3)
-    assert select("ppo", masked, cfg)[0] is None
     wide = ActorCritic(4, ActionSpec("discrete", 2)).double()
     adam(parameter_order(wide), lr=1e-3)
     assert select("ppo", wide, cfg)[0] is None  # float64
@@ -396,3 +414,11 @@ def test_an_action_out_of_range_is_refused_by_the_compiled_step() -> None:
     batch.actions[7] = 2
     with pytest.raises(ValueError, match=r"outside \[0, 2\)"):
         acc.gradient(policy, batch, PPOConfig(), 0.0)
+    multi = ActorCritic(4, ActionSpec("multi_discrete", nvec=(2, 3)))
+    adam(parameter_order(multi), lr=1e-3)
+    acc, _ = select("ppo", multi, PPOConfig())
+    assert acc is not None
+    batch = _batch(multi, 5, torch.Generator().manual_seed(0))
+    batch.actions[7, 1] = 3
+    with pytest.raises(ValueError, match=r"component outside \[0, n\) for a MultiDiscrete policy over nvec \[2, 3\]"):
+        acc.gradient(multi, batch, PPOConfig(), 0.0)

@@ -5,12 +5,20 @@ held to autograd of the algorithms' loss() in test_accel.py."""
 from __future__ import annotations
 
 import copy
+from typing import Any
 
+import numpy as np
 import pytest
 import torch
 
 import ascent.kernels as kernels
-from ascent.distributions import ActionSpec, sample_categorical, sample_gaussian
+from ascent.distributions import (
+    ActionSpec,
+    masked_logits,
+    sample_categorical,
+    sample_gaussian,
+    sample_multi_categorical,
+)
 from ascent.policy import ActorCritic
 
 
@@ -48,6 +56,40 @@ def test_kernel_sample_draws_what_sample_categorical_draws(hidden: tuple[int, ..
     assert len(set(actions.tolist())) > 1
 
 
+@pytest.mark.parametrize(("nvec", "masked"), [((2, 3), False), ((3, 2, 4), False), ((3, 3), True)])
+def test_kernel_sample_draws_what_sample_multi_categorical_draws(nvec: tuple[int, ...], masked: bool) -> None:
+    """A MultiDiscrete actor's compiled sample: each part's action picked by the uniforms one
+    torch.rand per part draws, the log-prob the sum over parts; a masked part never picks a masked
+    action."""
+    torch.manual_seed(4)
+    width = sum(nvec)
+    policy = ActorCritic(4 + width * masked, ActionSpec("multi_discrete", nvec=nvec, masked=masked), hidden=(32, 32))
+    _randomise(policy)
+    with torch.no_grad():
+        policy.actor[-1].weight.mul_(10)
+    assert policy._sample_kernel() is not None
+    obs = torch.randn(500, policy.obs_dim)
+    if masked:  # each part allows a random half of its actions, at least its first
+        obs[:, 4:] = (torch.rand(500, width) < 0.5).float()
+        for off in (0, 3):
+            obs[:, 4 + off] = 1.0
+    with torch.no_grad():
+        torch.manual_seed(11)
+        actions, log_probs = policy.sample(obs)
+        torch.manual_seed(11)
+        logits = policy.actor(obs)
+        if masked:
+            logits = masked_logits(logits, obs[:, 4:])
+        want_actions, want_log_probs = sample_multi_categorical(logits, nvec)
+    assert actions.shape == (500, len(nvec)) and torch.equal(actions, want_actions)
+    assert torch.allclose(log_probs, want_log_probs, atol=1e-5)
+    for k in range(len(nvec)):
+        assert len(set(actions[:, k].tolist())) > 1
+    if masked:
+        chosen = obs[:, 4:].gather(1, actions + torch.tensor([0, 3]))
+        assert (chosen == 1.0).all()
+
+
 @pytest.mark.parametrize(("hidden", "activation", "dim"), [((64, 64), "tanh", 3), ((32,), "relu", 1)])
 def test_kernel_sample_draws_what_sample_gaussian_draws(hidden: tuple[int, ...], activation: str, dim: int) -> None:
     torch.manual_seed(4)
@@ -68,16 +110,10 @@ def test_kernel_sample_draws_what_sample_gaussian_draws(hidden: tuple[int, ...],
     assert torch.allclose(log_probs, exact, atol=1e-4)  # and the log-prob is the distribution's
 
 
-def test_gaussian_rollout_sampler_draws_what_per_step_samples_draw() -> None:
-    import numpy as np
-
-    torch.manual_seed(6)
-    spec = ActionSpec("box", shape=(2,), low=[-1.0] * 2, high=[1.0] * 2)
-    policy = ActorCritic(3, spec, hidden=(16,))
-    _randomise(policy)
-    T, N = 6, 4
-    obs = torch.randn(T + 1, N, 3).numpy()
-    actions = np.zeros((T, N, 2), dtype=np.float32)
+def _drawn_both_ways(policy: ActorCritic, T: int, N: int, actions: Any, per_step: Any) -> tuple[Any, ...]:
+    """(obs, the rollout sampler, its log-probs, the actions and log-probs of ``per_step(obs[t])``
+    for each t): the rollout sampler's draws written into ``actions``, both from one generator state."""
+    obs = torch.randn(T + 1, N, policy.obs_dim).numpy()
     log_probs = np.zeros((T, N), dtype=np.float32)
     with torch.no_grad():
         torch.manual_seed(2)
@@ -86,44 +122,60 @@ def test_gaussian_rollout_sampler_draws_what_per_step_samples_draw() -> None:
         for t in range(T):
             sample(t)
         torch.manual_seed(2)
-        want = [policy.sample(torch.from_numpy(obs[t])) for t in range(T)]
-        with pytest.raises(ValueError, match="over_rows takes"):
-            policy.rollout_sampler(obs, actions[..., :1].copy(), log_probs)
-    assert np.array_equal(actions, torch.stack([a for a, _ in want]).numpy())
-    assert np.array_equal(log_probs, torch.stack([lp for _, lp in want]).numpy())
+        want = [per_step(torch.from_numpy(obs[t])) for t in range(T)]
+    return (obs, sample, log_probs, torch.stack([a for a, _ in want]).numpy(),
+            torch.stack([lp for _, lp in want]).numpy())
+
+
+def test_gaussian_rollout_sampler_draws_what_per_step_samples_draw() -> None:
+    torch.manual_seed(6)
+    spec = ActionSpec("box", shape=(2,), low=[-1.0] * 2, high=[1.0] * 2)
+    policy = ActorCritic(3, spec, hidden=(16,))
+    _randomise(policy)
+    actions = np.zeros((6, 4, 2), dtype=np.float32)
+    obs, _, log_probs, want_actions, want_log_probs = _drawn_both_ways(policy, 6, 4, actions, policy.sample)
+    with torch.no_grad(), pytest.raises(ValueError, match="over_rows takes"):
+        policy.rollout_sampler(obs, actions[..., :1].copy(), log_probs)
+    assert np.array_equal(actions, want_actions)
+    assert np.array_equal(log_probs, want_log_probs)
 
 
 def test_rollout_sampler_draws_what_per_step_samples_draw() -> None:
     """``rollout_sampler`` (one torch.rand for the T steps, rows written in place) picks the
     actions and log-probs T calls of ``sample`` pick from the same generator state, bit for bit;
     bad buffers and rows out of range are refused, and it is None with gradients on."""
-    import numpy as np
-
     torch.manual_seed(5)
     policy = ActorCritic(4, ActionSpec("discrete", 3), hidden=(16, 16))
     _randomise(policy)
     T, N = 7, 5
-    obs = torch.randn(T + 1, N, 4).numpy()
     actions = np.zeros((T, N), dtype=np.int64)
-    log_probs = np.zeros((T, N), dtype=np.float32)
+    obs, sample, log_probs, want_actions, want_log_probs = _drawn_both_ways(policy, T, N, actions, policy.sample)
     with torch.no_grad():
-        torch.manual_seed(2)
-        sample = policy.rollout_sampler(obs, actions, log_probs)
-        assert sample is not None
-        for t in range(T):
-            sample(t)
-        torch.manual_seed(2)
-        want = [policy.sample(torch.from_numpy(obs[t])) for t in range(T)]
         with pytest.raises(IndexError):
             sample(T)
         with pytest.raises(ValueError, match="over_rows takes"):
             policy.rollout_sampler(obs[:, :, :3].copy(), actions, log_probs)
         with pytest.raises(ValueError, match="over_rows takes"):
             policy.rollout_sampler(obs, actions.astype(np.int32), log_probs)
-    assert np.array_equal(actions, torch.stack([a for a, _ in want]).numpy())
-    assert np.array_equal(log_probs, torch.stack([lp for _, lp in want]).numpy())
+    assert np.array_equal(actions, want_actions)
+    assert np.array_equal(log_probs, want_log_probs)
     assert len(set(actions.ravel().tolist())) == 3
     assert policy.rollout_sampler(obs, actions, log_probs) is None  # gradients on
+
+
+def test_multi_discrete_rollout_sampler_draws_what_per_step_samples_draw() -> None:
+    """The same for a MultiDiscrete actor: actions [T, N, parts], and the per-step samples of the
+    tensor head (off the kernel) pick the same actions from the same generator state."""
+    torch.manual_seed(6)
+    policy = ActorCritic(4, ActionSpec("multi_discrete", nvec=(3, 2, 4)), hidden=(16,))
+    _randomise(policy)
+    actions = np.zeros((6, 5, 3), dtype=np.int64)
+    obs, _, log_probs, want_actions, want_log_probs = _drawn_both_ways(
+        policy, 6, 5, actions, lambda o: policy.head.sample(policy.actor(o)))
+    with torch.no_grad(), pytest.raises(ValueError, match=r"actions \[T, N, 3\]"):
+        policy.rollout_sampler(obs, actions[..., 0].copy(), log_probs)
+    assert np.array_equal(actions, want_actions)
+    assert np.allclose(log_probs, want_log_probs, atol=1e-5)
 
 
 def test_sample_with_gradients_or_off_the_kernel_takes_the_tensor_path() -> None:
@@ -132,7 +184,7 @@ def test_sample_with_gradients_or_off_the_kernel_takes_the_tensor_path() -> None
     _, log_probs = policy.sample(obs)  # gradients on: the kernel's outputs would have none
     assert log_probs.requires_grad
     assert ActorCritic(4, ActionSpec("discrete", 2), activation="elu")._sample_kernel() is None
-    assert ActorCritic(4, ActionSpec("multi_discrete", nvec=(2, 2)))._sample_kernel() is None
+    assert ActorCritic(4, ActionSpec("multi_binary", 2))._sample_kernel() is None  # no compiled Bernoulli
     with torch.no_grad():
         policy.sample(obs)
     assert policy._sampler
@@ -207,7 +259,6 @@ def test_compiled_observation_normalising_equals_running_norm_to_the_bit(n: int,
     place) and the same normalised rows as ``RunningNorm.update`` then ``normalize``, bit for bit,
     over steps whose values span orders of magnitude (so a changed summation order would show).
     The last ``passthrough`` columns (an action mask's 0s and 1s) come out as they went in."""
-    import numpy as np
 
     from ascent.networks import RunningNorm
 
@@ -244,7 +295,6 @@ def test_compiled_reward_scaling_equals_the_reward_scaler_to_the_bit(n: int) -> 
     """The compiled reward scaling for 1 to 7 envs (episodes ending at random) gives the scaled
     rewards, returns and running moments ``RewardScaler`` gives, bit for bit; 8 or more envs are
     left to the scaler itself (NumPy sums 8 or more returns pairwise)."""
-    import numpy as np
 
     from ascent.envs.wrappers import RewardScaler
 

@@ -62,7 +62,7 @@ class _StepArgs(ctypes.Structure):
         ("rewards", _P), ("terminated", _P), ("dones", _P), ("gamma", ctypes.c_double), ("lam", ctypes.c_double),
         ("out_values", _P), ("out_advantages", _P), ("out_returns", _P),
         ("head", ctypes.c_int32), ("box_actions", _P), ("log_std", _P), ("grad_log_std", _P),
-        ("masked", ctypes.c_int32),
+        ("masked", ctypes.c_int32), ("num_parts", ctypes.c_int32), ("part_sizes", _P),
     ]
 
 
@@ -72,6 +72,7 @@ class _SampleArgs(ctypes.Structure):
         ("sgemm", _P), ("batch", ctypes.c_int32), ("num_linear", ctypes.c_int32), ("activation", ctypes.c_int32),
         ("sizes", _P), ("weights", _P), ("biases", _P), ("obs", _P), ("uniforms", _P),
         ("actions", _P), ("log_probs", _P), ("log_std", _P), ("box_actions", _P), ("masked", ctypes.c_int32),
+        ("num_parts", ctypes.c_int32), ("part_sizes", _P),
     ]
 
 
@@ -323,8 +324,10 @@ class ActorCriticStepKernel:
     pg + vf_coef * value loss - ent_coef * mean entropy for a Categorical policy (or, given
     ``log_std`` = (the head's log-std, its gradient), a diagonal Gaussian whose mean is the actor's
     output), and returns [policy loss, value loss, mean entropy, approx KL, clip fraction] (a
-    float32 tensor). ``masked``: the Categorical's logits are ``masked_logits`` of the actor's output,
-    the mask the observations' last ``num_actions`` columns.
+    float32 tensor). ``parts`` (a MultiDiscrete's nvec): the actor's outputs are that many
+    Categoricals' logits side by side, and each action one index per part. ``masked``: the logits
+    are ``masked_logits`` of the actor's output, the mask the observations' last ``num_actions``
+    columns.
 
     ``weights``/``biases``/``grad_*`` are ``ascent.accel.layout.stacked_views``: float32, CPU, each
     layer's two networks contiguous; the output layers are the actor's and the critic's Linear.
@@ -334,7 +337,7 @@ class ActorCriticStepKernel:
                  grad_biases: list[torch.Tensor], actor_out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
                  critic_out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
                  activation: type[nn.Module], log_std: tuple[torch.Tensor, torch.Tensor] | None = None,
-                 masked: bool = False) -> None:
+                 masked: bool = False, parts: tuple[int, ...] | None = None) -> None:
         loaded = load()
         if loaded is None:
             raise RuntimeError("the compiled kernel is not available (see ascent.kernels.load)")
@@ -359,6 +362,13 @@ class ActorCriticStepKernel:
         if masked and (self.gaussian or args.num_actions > args.obs_dim):
             raise ValueError("an action mask is a Categorical's, in the observations' last num_actions columns")
         args.masked = masked
+        self.parts = tuple(parts) if parts is not None else (args.num_actions,)
+        if log_std is not None and parts is not None:
+            raise ValueError("parts are a MultiDiscrete policy's Categoricals; a Gaussian has none")
+        if sum(self.parts) != args.num_actions or min(self.parts) < 1:
+            raise ValueError(f"parts {self.parts} must be positive and sum to the actor's {args.num_actions} outputs")
+        self._part_sizes = (ctypes.c_int32 * len(self.parts))(*self.parts)
+        args.num_parts, args.part_sizes = len(self.parts), ctypes.cast(self._part_sizes, _P)
         if log_std is not None:
             if log_std[0].shape != (args.num_actions,) or not all(t.is_contiguous() for t in log_std):
                 raise ValueError(f"log_std of shape {tuple(log_std[0].shape)} for {args.num_actions} action dimensions")
@@ -427,16 +437,19 @@ class ActorCriticStepKernel:
         return metrics, out[0], out[1], out[2]
 
     def _actions(self, actions: torch.Tensor, batch: int) -> torch.Tensor:
-        """The actions as the kernel reads them: int64 indices, or float32 [B, A] for a Gaussian."""
+        """The actions as the kernel reads them: int64 indices ([B, parts]), or float32 [B, A] for a
+        Gaussian."""
         if self.gaussian:
             return _as(actions, torch.float32, batch * self._args.num_actions)
-        return _as(actions, torch.int64, batch)
+        return _as(actions, torch.int64, batch * len(self.parts))
 
     def _run(self) -> None:
         status = self._fn(self._ref)
         if status == 2:
-            a = self._args
-            raise ValueError(f"an action outside [0, {a.num_actions}) for a Categorical policy over {a.num_actions} actions")
+            if len(self.parts) == 1:
+                raise ValueError(f"an action outside [0, {self.parts[0]}) for a Categorical policy over {self.parts[0]} "
+                                 "actions")
+            raise ValueError(f"an action component outside [0, n) for a MultiDiscrete policy over nvec {list(self.parts)}")
         if status == 3:
             raise ValueError("obs needs the T*N rollout rows, then N bootstrap rows, then one row per episode end")
         if status != 0:
@@ -529,22 +542,34 @@ class CategoricalSampleKernel(_MLPKernel):
     call instead of a dozen tensor ops, or None when ``bind()`` finds the parameters moved off
     float32 CPU storage; the uniforms come from ``torch.rand``, so torch's generator draws the
     randomness exactly as ``ascent.distributions.sample_categorical`` does. ``masked``: the logits
-    are ``masked_logits`` of the MLP's output, the mask the observations' last columns."""
+    are ``masked_logits`` of the MLP's output, the mask the observations' last columns. ``parts``
+    (a MultiDiscrete's nvec): the outputs are that many Categoricals' logits side by side, each
+    action one index per part ([B, parts]), drawn as ``sample_multi_categorical`` draws them."""
 
-    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module], masked: bool = False) -> None:
+    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module], masked: bool = False,
+                 parts: tuple[int, ...] | None = None) -> None:
         super().__init__(linears, activation, "ascent_categorical_sample")
         self.num_actions = self.out_features
         if masked and self.num_actions > self.obs_dim:
             raise ValueError(f"an action mask of {self.num_actions} columns in {self.obs_dim}-wide observations")
         self._args.masked = masked
+        self.parts = tuple(parts) if parts is not None else None
+        sizes = self.parts or (self.num_actions,)
+        if sum(sizes) != self.num_actions or min(sizes) < 1:
+            raise ValueError(f"parts {sizes} must be positive and sum to the actor's {self.num_actions} outputs")
+        self._part_sizes = (ctypes.c_int32 * len(sizes))(*sizes)
+        self._args.num_parts, self._args.part_sizes = len(sizes), ctypes.cast(self._part_sizes, _P)
+        # an action's shape after the batch: a MultiDiscrete's one index per part
+        self._action_shape: tuple[int, ...] = () if self.parts is None else (len(self.parts),)
 
     def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
         if not self.bind():
             return None
         obs = self._input(obs)  # kept alive until the call returns
         batch = obs.shape[0]
-        uniforms = torch.rand(batch, self.num_actions)
-        actions = torch.empty(batch, dtype=torch.int64)
+        # one block of [batch, n] per part, in the order one torch.rand per part draws them
+        uniforms = torch.rand(batch * self.num_actions)
+        actions = torch.empty(batch, *self._action_shape, dtype=torch.int64)
         log_probs = torch.empty(batch)
         self._draw(batch, obs.data_ptr(), uniforms.data_ptr(), actions.data_ptr(), log_probs.data_ptr())
         return actions, log_probs
@@ -564,7 +589,7 @@ class CategoricalSampleKernel(_MLPKernel):
         step an optimiser between the calls. The T steps' uniforms are drawn here in one
         ``torch.rand`` call, which takes the generator's numbers in the order T calls of
         ``__call__`` would (torch's CPU uniforms are drawn serially)."""
-        rows = self._rows(obs, actions, log_probs, np.dtype(np.int64), ())
+        rows = self._rows(obs, actions, log_probs, np.dtype(np.int64), self._action_shape)
         if rows is None:
             return None
         steps, batch = log_probs.shape

@@ -142,6 +142,12 @@ typedef struct {
     /* masked = 1 (Categorical): the last num_actions columns of each observation are the action
      * mask; a logit whose entry is not above 0.5 is MASKED_LOGIT, as ascent.distributions.masked_logits */
     int32_t masked;
+    /* head = 0: the logits are num_parts Categoricals' side by side, of part_sizes[k] actions each
+     * (summing to num_actions), and actions is [B][num_parts]: a MultiDiscrete policy, whose
+     * log-prob and entropy are the sums over parts (ascent.distributions.MultiCategorical); one
+     * part is a Categorical. */
+    int32_t num_parts;
+    const int32_t *part_sizes;
 } step_args;
 
 #define MASKED_LOGIT -1e8f
@@ -158,10 +164,10 @@ static void mask_logits(int B, int D, int A, const float *obs, float *logits) {
 static void gae_from_values(int T, int N, const float *rewards, const float *values, const float *next_values,
                             const uint8_t *terminated, const uint8_t *dones, double gamma, double lam, float *out);
 
-/* 0: done; 1: out of memory; 2: an action outside [0, num_actions); 3 (estimate = 1): extra is not
+/* 0: done; 1: out of memory; 2: an action outside [0, part size); 3 (estimate = 1): extra is not
  * N plus the number of episode ends. */
 int ascent_actor_critic_step(const step_args *a) {
-    const int B = a->batch, D = a->obs_dim, L = a->num_layers, A = a->num_actions;
+    const int B = a->batch, D = a->obs_dim, L = a->num_layers, A = a->num_actions, K = a->num_parts;
     const int HL = a->widths[L - 1];
     /* rows of the forward pass: the batch, and with estimate = 1 the rows only V is needed on */
     const int R = a->estimate ? B + a->extra : B;
@@ -173,7 +179,7 @@ int ascent_actor_critic_step(const step_args *a) {
     }
     /* activations of every hidden layer, then the head's and the backward pass's scratch */
     float *mem = malloc(sizeof(float) * (hidden_size + (size_t)4 * B * Hmax + (size_t)2 * R * A + 2 * (size_t)R
-                                         + 3 * (size_t)B + (size_t)A));
+                                         + 3 * (size_t)B + (size_t)A + 2 * (size_t)K));
     if (!mem) return 1;
     float **hidden = malloc(sizeof(float *) * L);
     if (!hidden) { free(mem); return 1; }
@@ -188,7 +194,9 @@ int ascent_actor_critic_step(const step_args *a) {
     float *g_value = p; p += B;
     float *adv = p; p += B;
     float *raw_adv = p; p += B;
-    float *inv_std = p;  /* [A], the Gaussian head's 1 / sigma */
+    float *inv_std = p; p += A;  /* [A], the Gaussian head's 1 / sigma */
+    float *part_lse = p; p += K;  /* [K], one sample's log-sum-exp and entropy of each part */
+    float *part_ent = p;
 
     /* forward: z = h W^T + b, h = act(z), for the actor (k = 0) and the critic (k = 1) */
     for (int l = 0; l < L; l++) {
@@ -265,8 +273,7 @@ int ascent_actor_critic_step(const step_args *a) {
     for (int i = 0; i < B; i++) {
         const float *l_i = logits + (size_t)i * A;
         float *g_i = g_logits + (size_t)i * A;
-        float entropy = 0.0f, log_prob = 0.0f, lse = 0.0f;
-        int64_t act = 0;
+        float entropy = 0.0f, log_prob = 0.0f;
         if (gaussian) {
             const float *x_i = a->box_actions + (size_t)i * A;
             for (int j = 0; j < A; j++) {
@@ -276,16 +283,23 @@ int ascent_actor_critic_step(const step_args *a) {
             }
             entropy = gauss_entropy;
         } else {
-            lse = log_sum_exp(l_i, A);
-            act = a->actions[i];
-            if (act < 0 || act >= A) { free(hidden); free(mem); return 2; }
-            for (int j = 0; j < A; j++) {
-                const float logp_j = l_i[j] - lse;
-                const float p_j = expf(logp_j);
-                g_i[j] = p_j;  /* the probabilities, for now */
-                entropy -= p_j * logp_j;
+            for (int k = 0, off = 0; k < K; off += a->part_sizes[k], k++) {
+                const int n = a->part_sizes[k];
+                const float lse = log_sum_exp(l_i + off, n);
+                const int64_t act = a->actions[(size_t)i * K + k];
+                if (act < 0 || act >= n) { free(hidden); free(mem); return 2; }
+                float ent = 0.0f;
+                for (int j = 0; j < n; j++) {
+                    const float logp_j = l_i[off + j] - lse;
+                    const float p_j = expf(logp_j);
+                    g_i[off + j] = p_j;  /* the probabilities, for now */
+                    ent -= p_j * logp_j;
+                }
+                log_prob += l_i[off + act] - lse;
+                entropy += ent;
+                part_lse[k] = lse;
+                part_ent[k] = ent;
             }
-            log_prob = l_i[act] - lse;
         }
         float g_log_prob;
         if (a->policy_loss == 1) {
@@ -313,13 +327,16 @@ int ascent_actor_critic_step(const step_args *a) {
                 g_i[j] = g_log_prob * z * inv_std[j];
             }
         } else {
-            /* d log p_a / d l_j = [j = a] - p_j; d H / d l_j = -p_j (log p_j + H) */
-            for (int j = 0; j < A; j++) {
-                const float p_j = g_i[j];
-                float g = g_log_prob * ((j == act) - p_j);
-                if (g_ent != 0.0f) g += g_ent * -p_j * ((l_i[j] - lse) + entropy);
-                /* a masked logit is a constant: no gradient reaches the network's output there */
-                g_i[j] = a->masked && !(a->obs[(size_t)i * D + (D - A) + j] > 0.5f) ? 0.0f : g;
+            /* per part: d log p_a / d l_j = [j = a] - p_j; d H / d l_j = -p_j (log p_j + H_part) */
+            for (int k = 0, off = 0; k < K; off += a->part_sizes[k], k++) {
+                const int64_t act = a->actions[(size_t)i * K + k];
+                for (int j = 0; j < a->part_sizes[k]; j++) {
+                    const float p_j = g_i[off + j];
+                    float g = g_log_prob * ((j == act) - p_j);
+                    if (g_ent != 0.0f) g += g_ent * -p_j * ((l_i[off + j] - part_lse[k]) + part_ent[k]);
+                    /* a masked logit is a constant: no gradient reaches the network's output there */
+                    g_i[off + j] = a->masked && !(a->obs[(size_t)i * D + (D - A) + off + j] > 0.5f) ? 0.0f : g;
+                }
             }
         }
         /* value loss: squared error, or PPO's pessimistic clipped variant */
@@ -406,6 +423,12 @@ typedef struct {
     const float *log_std;             /* [actions] */
     float *box_actions;               /* out [B][actions] */
     int32_t masked;                   /* ascent_categorical_sample: obs's last columns are the action mask */
+    /* ascent_categorical_sample: the logits are num_parts Categoricals' side by side (a
+     * MultiDiscrete's, part_sizes[k] each), actions [B][num_parts], and the uniforms one [B][size]
+     * block per part, as one torch.rand per part draws them (ascent.distributions
+     * .sample_multi_categorical); the log-prob is the sum over parts. One part: a Categorical. */
+    int32_t num_parts;
+    const int32_t *part_sizes;
 } sample_args;
 
 /* The MLP's forward pass: returns its last layer's output [B][sizes[L]] inside mem, which holds
@@ -503,18 +526,24 @@ int ascent_categorical_sample(const sample_args *a) {
     if (!in) return 1;
     if (a->masked) mask_logits(B, a->sizes[0], A, a->obs, in);
     const float tiny = 1.17549435e-38f; /* torch.finfo(float32).tiny, the uniforms' floor */
+    const int K = a->num_parts;
     for (int i = 0; i < B; i++) {
-        const float *l_i = in + (size_t)i * A, *u_i = a->uniforms + (size_t)i * A;
-        const float lse = log_sum_exp(l_i, A);
-        int best = 0;
-        float best_score = 0.0f;
-        for (int j = 0; j < A; j++) {
-            const float u = u_i[j] < tiny ? tiny : u_i[j];
-            const float score = (l_i[j] - lse) - logf(-logf(u));
-            if (j == 0 || score > best_score) { best = j; best_score = score; }
+        float log_prob = 0.0f;
+        for (int k = 0, off = 0; k < K; off += a->part_sizes[k], k++) {
+            const int n = a->part_sizes[k];
+            const float *l_i = in + (size_t)i * A + off, *u_i = a->uniforms + (size_t)B * off + (size_t)i * n;
+            const float lse = log_sum_exp(l_i, n);
+            int best = 0;
+            float best_score = 0.0f;
+            for (int j = 0; j < n; j++) {
+                const float u = u_i[j] < tiny ? tiny : u_i[j];
+                const float score = (l_i[j] - lse) - logf(-logf(u));
+                if (j == 0 || score > best_score) { best = j; best_score = score; }
+            }
+            a->actions[(size_t)i * K + k] = best;
+            log_prob += l_i[best] - lse;
         }
-        a->actions[i] = best;
-        a->log_probs[i] = l_i[best] - lse;
+        a->log_probs[i] = log_prob;
     }
     free(mem);
     return 0;
