@@ -84,6 +84,7 @@ class Agent:
         import gymnasium as gym
 
         from ascent.envs.gym_adapter import check_env_id
+        from ascent.envs.multi_input import image_first_row
 
         if not hasattr(self, "_space"):
             check_env_id(self.env_id)
@@ -92,9 +93,13 @@ class Agent:
             probe.close()
         if isinstance(obs, np.ndarray) and obs.dtype != object and obs.shape[-1:] == (self.policy.obs_dim,):
             return obs  # already flat
-        if isinstance(obs, list):
-            return np.stack([np.asarray(gym.spaces.flatten(self._space, o)) for o in obs])
-        return gym.spaces.flatten(self._space, obs)
+        key = (self.meta.get("image") or {}).get("key")  # a Dict of an image and vectors: its pixels first
+
+        def flat(o: Any) -> np.ndarray:
+            if key is not None and isinstance(self._space, gym.spaces.Dict):
+                return image_first_row(self._space, key, o)
+            return np.asarray(gym.spaces.flatten(self._space, o))
+        return np.stack([flat(o) for o in obs]) if isinstance(obs, list) else flat(obs)
 
     def _with_mask(self, obs: Any, mask: Any) -> Any:
         """The observation rows with the action mask appended, as the training env gave them."""

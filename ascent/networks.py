@@ -63,9 +63,13 @@ class ImageEncoder(nn.Module):
     as in SB3 and CleanRL; smaller ones, which that stack would shrink to nothing, get two 3x3
     convolutions and 128 units. ``kind="flatten"`` has no parameters: the scaled frame itself,
     flattened, is the feature vector (for frames as small as MinAtar's 10 x 10).
+
+    ``extra`` columns after the pixels (the vectors of a Dict observation beside its image) join
+    the features as they are, after the image's, as SB3's ``CombinedExtractor`` concatenates them.
     """
 
-    def __init__(self, shape: Sequence[int], layout: str = "HWC", scale: float = 255.0, kind: str = "cnn") -> None:
+    def __init__(self, shape: Sequence[int], layout: str = "HWC", scale: float = 255.0, kind: str = "cnn",
+                 extra: int = 0) -> None:
         super().__init__()
         self.scale = float(scale)  # 255 for pixels, 1 for binary planes
         shape = tuple(int(d) for d in shape)
@@ -74,8 +78,9 @@ class ImageEncoder(nn.Module):
         self.layout = layout
         self.shape = shape
         self.kind = kind
+        self.pixels, self.extra = int(math.prod(shape)), int(extra)
         if kind == "flatten":
-            self.features = int(math.prod(shape))
+            self.features = self.pixels + self.extra
             return
         if kind != "cnn":
             raise ValueError(f"image encoder {kind!r}: use 'cnn' or 'flatten'")
@@ -96,8 +101,15 @@ class ImageEncoder(nn.Module):
         with torch.no_grad():
             flat = self.convs(torch.zeros(1, c, h, w)).shape[1]
         self.project = nn.Sequential(_init(nn.Linear(flat, self.features), math.sqrt(2)), relu())
+        self.features += self.extra
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.extra:
+            x = x.reshape(x.shape[0], -1)
+            return torch.cat([self._image(x[:, :self.pixels]), x[:, self.pixels:]], -1)
+        return self._image(x)
+
+    def _image(self, x: torch.Tensor) -> torch.Tensor:
         if self.kind == "flatten":
             return x.reshape(x.shape[0], -1) / self.scale
         x = x.reshape(x.shape[0], *self.shape)

@@ -33,6 +33,7 @@ _TOYS: tuple[tuple[str, str, int | None, dict[str, Any]], ...] = (
     ("ascent/DictCue-v0", "ascent.envs.toy:CueObs", None, {}),
     ("ascent/TupleCue-v0", "ascent.envs.toy:CueObs", None, {"kwargs": {"container": "tuple"}}),
     ("ascent/PixelCue-v0", "ascent.envs.toy:PixelCue", None, {}),
+    ("ascent/CameraCue-v0", "ascent.envs.toy:CameraCue", None, {}),
     ("ascent/MaskedPick-v0", "ascent.envs.toy:MaskedPick", None, {}),
     ("ascent/Recall-v0", "ascent.envs.toy:Recall", None, {}),
     ("ascent/SlowCartPole-v1", "ascent.envs.toy:SlowCartPole", 500, {"reward_threshold": 475.0}),

@@ -19,7 +19,6 @@ ascent's steps/s against MaskablePPO's. Appended to benchmarks/results/masks.md.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 import time
@@ -32,7 +31,7 @@ import torch
 import ascent
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from host import describe as describe_host  # noqa: E402
+from results_file import append, cell, heading, ratio_line  # noqa: E402
 
 ENV = "Taxi-v4"
 
@@ -99,29 +98,15 @@ def main() -> None:
                 results[v].append(r)
                 print(f"seed {seed} {v}: final {r['final']:.2f}, sampled {r['sampled']:.2f}, last-100 {r['last100']:.2f}, "
                       f"{r['seconds']:.1f} s, {r['steps_per_s']:,.0f} steps/s", flush=True)
-    lines = [f"\n## PPO {ENV}, {args.steps:,} steps, {args.seeds} seeds ({time.strftime('%Y-%m-%d %H:%M')}, "
-             f"{describe_host()})\n",
+    lines = [heading(f"PPO {ENV}, {args.steps:,} steps, {args.seeds} seeds"),
              "| variant | final deterministic (median; per seed) | final sampled (median; per seed) "
              "| last-100 training (median) | training s (median) | steps/s (median) |", "|---|---|---|---|---|---|"]
     for v, rs in results.items():
-        per_seed = ", ".join(f"{r['final']:.2f}" for r in rs)
-        sampled = ", ".join(f"{r['sampled']:.2f}" for r in rs)
-        lines.append(f"| {v} | {statistics.median(r['final'] for r in rs):.2f} ({per_seed}) | "
-                     f"{statistics.median(r['sampled'] for r in rs):.2f} ({sampled}) | "
-                     f"{statistics.median(r['last100'] for r in rs):.2f} | "
-                     f"{statistics.median(r['seconds'] for r in rs):.1f} | "
-                     f"{statistics.median(r['steps_per_s'] for r in rs):,.0f} |")
+        lines.append(f"| {v} | {cell(rs, 'final', seeds=True)} | {cell(rs, 'sampled', seeds=True)} | {cell(rs, 'last100')} "
+                     f"| {cell(rs, 'seconds', '{:.1f}')} | {cell(rs, 'steps_per_s', '{:,.0f}')} |")
     if "MaskablePPO" in results:
-        ratios = [a["steps_per_s"] / b["steps_per_s"] for a, b in zip(results["ascent, masked"], results["MaskablePPO"])]
-        lines.append(f"\nascent masked against MaskablePPO, training steps/s: **{statistics.median(ratios):.2f}x** "
-                     f"(per seed {', '.join(f'{r:.2f}' for r in ratios)}).")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    out = Path(__file__).resolve().parent / "results" / "masks.md"
-    if not out.exists():
-        out.write_text("# Action masks (`python benchmarks/masks.py`)\n")
-    with out.open("a") as f:
-        f.write(text)
+        lines.append(ratio_line("ascent masked against MaskablePPO", results["ascent, masked"], results["MaskablePPO"]))
+    append("masks.md", "Action masks (`python benchmarks/masks.py`)", "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

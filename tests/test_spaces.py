@@ -200,7 +200,7 @@ def test_multi_binary_actions_reach_the_env_as_bits():
 
 
 SPACES = ["ascent/BitCopy-v0", "ascent/DigitMatch-v0", "ascent/DictCue-v0", "ascent/TupleCue-v0",
-          "ascent/PixelCue-v0"]
+          "ascent/PixelCue-v0", "ascent/CameraCue-v0"]
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +216,7 @@ def trained(tmp_path_factory):
 
 @pytest.mark.parametrize("env_id", SPACES)
 def test_ppo_learns_each_kind_of_space(trained, env_id):
-    # A coin flip scores 0.5 on BitCopy and PixelCue and 1/3 on the others; solved is 1.
+    # A coin flip scores 0.5 on BitCopy, PixelCue and CameraCue and 1/3 on the others; solved is 1.
     result = ascent.evaluate(trained[env_id].run_dir, episodes=200, seed=123)
     assert result["mean_return"] >= 0.9, result["mean_return"]
 
@@ -240,6 +240,50 @@ def test_loaded_agent_takes_dict_observations_as_the_env_gives_them(trained):
     assert hits == 50
     batch = agent.act([env.reset(seed=i)[0] for i in range(4)], deterministic=True)
     assert batch.shape == (4,)
+
+
+def test_a_dict_of_an_image_and_a_vector_reads_the_image_with_the_cnn(trained, tmp_path):
+    """SB3's MultiInputPolicy layout: the camera through the CNN, the flip bit beside its features;
+    the row the env gives is the pixels then the bit, and the loaded agent and its ONNX export take
+    the env's own dicts (the agent) and those rows (the export) alike."""
+    import onnxruntime as ort
+
+    from ascent.envs.multi_input import image_first_row
+    from ascent.export import export
+
+    vec = make_env("ascent/CameraCue-v0", 2)
+    try:
+        assert vec.obs_dim == 101 and vec.image == {"shape": [10, 10, 1], "layout": "HWC", "scale": 255.0,
+                                                   "key": "camera", "extra": 1}
+        rows = vec.reset(seed=0)
+    finally:
+        vec.close()
+    env = gym.make("ascent/CameraCue-v0")
+    obs, _ = env.reset(seed=0)  # the vector env's first sub-env starts from the same seed
+    assert torch.equal(rows[0], torch.as_tensor(np.concatenate([obs["camera"].reshape(-1), obs["flip"]])))
+    run_dir = trained["ascent/CameraCue-v0"].run_dir
+    agent = ascent.load(run_dir)
+    encoder = agent.policy.actor[0]
+    assert isinstance(encoder, ImageEncoder) and encoder.extra == 1 and encoder.features == 128 + 1
+    dicts = [env.reset(seed=i)[0] for i in range(200)]
+    acts = agent.act(dicts, deterministic=True)
+    flat = np.stack([image_first_row(env.observation_space, "camera", o) for o in dicts])
+    np.testing.assert_array_equal(acts, agent.act(flat, deterministic=True))
+    session = ort.InferenceSession(str(export(run_dir, tmp_path / "p.onnx")))
+    np.testing.assert_array_equal(session.run(None, {"obs": flat})[0].astype(np.int64), acts.astype(np.int64))
+    right = np.array([int(o["camera"].reshape(10, 10)[:, 5:].any()) for o in dicts])
+    assert (acts == right ^ np.array([int(o["flip"][0]) for o in dicts])).mean() >= 0.95
+
+
+def test_an_image_dict_that_cannot_apply_is_one_clear_error(tmp_path):
+    two = gym.spaces.Dict({"left": gym.spaces.Box(0, 255, (8, 8, 3), np.uint8),
+                           "right": gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)})
+    with pytest.raises(ascent.AscentError, match="holds 2 images .*ascent's CNN reads one"):
+        observation_layout(two)
+    with pytest.raises(ascent.AscentError, match="a Dict of both; set frame_stack=0"):
+        ascent.train("ppo", "ascent/CameraCue-v0", steps=64, out=tmp_path / "r", progress=False,
+                     overrides={"frame_stack": 2})
+    assert not (tmp_path / "r").exists()
 
 
 @pytest.mark.parametrize("env_id", ["ascent/DigitMatch-v0", "ascent/BitCopy-v0", "ascent/PixelCue-v0"])

@@ -25,6 +25,7 @@ from gymnasium.vector.utils import CloudpickleWrapper
 from ascent.distributions import ActionSpec
 from ascent.envs import Step, atari, masks
 from ascent.envs.frames import stack_frames, stacked_image
+from ascent.envs.multi_input import ImageFirst, image_key
 from ascent.errors import AscentError, suggest
 from ascent.networks import image_layout
 
@@ -203,12 +204,23 @@ def observation_layout(space: gym.Space) -> tuple[int, dict | None, bool]:
     Box observations are used as they are (reshaped to a vector); Dict, Tuple, Discrete,
     MultiDiscrete and MultiBinary ones are flattened by Gymnasium's ``flatten`` (Discrete parts
     one-hot, Dict keys in sorted order); images (uint8, or bool planes) keep their shape for the CNN
-    encoder.
+    encoder. A Dict of one image and vectors is flattened image first (``ascent.envs.multi_input``):
+    its description then names the image's ``key`` and the ``extra`` columns after the pixels.
     """
     if is_image(space):
         shape = tuple(space.shape or ())
         scale = 255.0 if space.dtype == np.uint8 else 1.0  # what the encoder divides by: pixels, or bits
         return int(np.prod(shape)), {"shape": list(shape), "layout": image_layout(shape), "scale": scale}, False
+    if isinstance(space, gym.spaces.Dict):
+        images = [k for k, s in space.spaces.items() if is_image(s)]
+        if len(images) > 1:
+            raise AscentError(f"observation space {space} holds {len(images)} images ({', '.join(images)}); ascent's "
+                              "CNN reads one: wrap the env to stack them into one image, or to drop all but one")
+        key = image_key(space, is_image)
+        if key is not None and _flattenable(space):
+            pixels, image, _ = observation_layout(space.spaces[key])
+            extra = int(gym.spaces.flatdim(space)) - int(gym.spaces.flatdim(space.spaces[key]))
+            return pixels + extra, {**(image or {}), "key": key, "extra": extra}, True
     if isinstance(space, gym.spaces.Box):
         return int(np.prod(space.shape)), None, False
     if _flattenable(space):
@@ -280,6 +292,9 @@ class GymnasiumVecEnv:
                 self.action = dataclasses.replace(self.action, masked=True)
             self.reports_games = atari.reports_games(probe)
             frame = self.image  # one frame, as stacking reads it
+            if frame_stack and frame is not None and "key" in frame:
+                raise AscentError(f"frame_stack={frame_stack} stacks images or vectors, and {env_id}'s observations are "
+                                  f"a Dict of both; set frame_stack=0 (or stack the frames in the env)")
             if frame_stack and frame is not None:
                 if factory is None and atari.is_atari(name):
                     raise AscentError(f"frame_stack={frame_stack}: {env_id}'s Atari preprocessing stacks "
@@ -301,6 +316,8 @@ class GymnasiumVecEnv:
             env = make_one()
             if mask is not None:  # flattens the rest of the observation itself
                 env = masks.ActionMaskObservation(env, mask, env_id)
+            elif flatten and frame is not None and "key" in frame:
+                env = ImageFirst(env, frame["key"])  # the pixels first, for the CNN, then the vectors
             elif flatten:
                 env = gym.wrappers.FlattenObservation(env)
             return stack_frames(env, frame_stack, frame)

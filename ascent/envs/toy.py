@@ -15,6 +15,8 @@ One-step tasks for the richer spaces, each solved at return 1 and a coin flip's 
   cue and a distracting Box; Discrete(3) actions, reward 1 for naming the cue.
 - ``ascent/PixelCue-v0``: a 10x10 uint8 image with one bright 2x2 square; Discrete(2) actions,
   reward 1 for naming the half it is in.
+- ``ascent/CameraCue-v0``: a Dict of that image (``camera``) and a bit (``flip``): name the half,
+  or the other one where the bit is set (a CNN over the image and the bit beside its features).
 
 A memory task:
 - ``ascent/Recall-v0``: see a cue (one of 3), then name it one step later, when it is gone;
@@ -40,7 +42,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["TabularMDP", "Target1D", "Endless", "BitCopy", "DigitMatch", "CueObs", "PixelCue", "MaskedPick", "Recall",
+__all__ = ["TabularMDP", "Target1D", "Endless", "BitCopy", "DigitMatch", "CueObs", "PixelCue", "CameraCue", "MaskedPick",
+           "Recall",
            "exact_objective"]
 
 
@@ -315,6 +318,26 @@ class PixelCue(_OneStep):
 
     def _score(self, action: Any) -> float:
         return float(int(action) == self._right)
+
+
+class CameraCue(_OneStep):
+    """A Dict of a camera (``PixelCue``'s 10x10 frame) and a ``flip`` bit: name the half the square
+    is in, or the other half where the bit is set. Either entry alone scores a coin flip."""
+
+    def __init__(self) -> None:
+        self._camera = PixelCue()
+        self.observation_space = gym.spaces.Dict({
+            "camera": self._camera.observation_space, "flip": gym.spaces.Box(0.0, 1.0, (1,), np.float32)})
+        self.action_space = gym.spaces.Discrete(2)
+
+    def _draw(self) -> dict[str, np.ndarray]:
+        self._camera._np_random = self.np_random  # one generator for the frame and the bit
+        frame = self._camera._draw()
+        self._flip = int(self.np_random.integers(0, 2))
+        return {"camera": frame, "flip": np.array([self._flip], np.float32)}
+
+    def _score(self, action: Any) -> float:
+        return float(int(action) == self._camera._right ^ self._flip)
 
 
 class SlowCartPole(gym.Wrapper):
