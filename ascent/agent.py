@@ -115,8 +115,6 @@ class Agent:
         return self._masked_row(obs, mask)
 
     def _masked_row(self, obs: Any, mask: Any) -> np.ndarray:
-        import gymnasium as gym
-
         from ascent.envs import masks
 
         spec = self.policy.action
@@ -132,8 +130,7 @@ class Agent:
         if mask is None:
             raise AscentError(f"this {self.algo} agent was trained with action masks: pass the env's mask, "
                               "act(obs, action_mask=info['action_mask']) (or env.action_masks())")
-        flat = np.asarray(gym.spaces.flatten(wrapper.inner, obs), dtype=np.float32)
-        return np.concatenate([flat, masks.check_mask(mask, wrapper.nvec, "given to act()")])
+        return np.concatenate([wrapper.flatten(obs), masks.check_mask(mask, wrapper.nvec, "given to act()")])
 
     def _mask_wrapper(self) -> Any:
         """The training env's mask wrapper (``make_env()``'s, unstacked where ``act`` asks for it),

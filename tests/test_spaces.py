@@ -275,6 +275,28 @@ def test_a_dict_of_an_image_and_a_vector_reads_the_image_with_the_cnn(trained, t
     assert (acts == right ^ np.array([int(o["flip"][0]) for o in dicts])).mean() >= 0.95
 
 
+def test_a_camera_dict_with_an_action_mask_keeps_the_cnn_and_the_mask(tmp_path):
+    """A Dict of a camera, a vector and an ``action_mask``: pixels, vector, then the mask's columns
+    (which the CNN does not read); the loaded agent takes the env's dicts, mask entry included."""
+    sets = {"num_envs": 8, "num_steps": 16, "minibatch_size": 64, "lr": 1e-3, "env_kwargs": {"masked": True}}
+    vec = make_env("ascent/CameraCue-v0", 2, env_kwargs={"masked": True})
+    try:
+        assert vec.obs_dim == 103 and vec.action.masked and vec.image is not None and vec.image["extra"] == 1
+        assert (vec.reset(seed=0)[:, 101:] == 1.0).all()  # the mask after the pixels and the bit
+    finally:
+        vec.close()
+    run = ascent.train("ppo", "ascent/CameraCue-v0", seed=0, steps=4096, out=tmp_path / "r", progress=False,
+                       overrides=sets)
+    agent = ascent.load(run.run_dir)
+    assert isinstance(agent.policy.actor[0], ImageEncoder) and agent.policy.mask_width == 2
+    env = gym.make("ascent/CameraCue-v0", masked=True)
+    hits = 0.0
+    for i in range(100):
+        obs, _ = env.reset(seed=i)
+        hits += float(env.step(agent.act(obs, deterministic=True))[1])
+    assert hits >= 95
+
+
 def test_an_image_dict_that_cannot_apply_is_one_clear_error(tmp_path):
     two = gym.spaces.Dict({"left": gym.spaces.Box(0, 255, (8, 8, 3), np.uint8),
                            "right": gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)})

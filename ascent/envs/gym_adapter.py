@@ -286,8 +286,8 @@ class GymnasiumVecEnv:
             if mask is not None:
                 inner = masks.ActionMaskObservation(probe, mask, env_id)
                 # the pixels as the CNN reads them, then the mask; or one flat vector ending in it
-                self.obs_dim, self.image, flatten = observation_layout(inner.inner if is_image(inner.inner)
-                                                                       else inner.observation_space)
+                self.obs_dim, self.image, flatten = observation_layout(
+                    inner.inner if is_image(inner.inner) or inner.image_key else inner.observation_space)
                 self.obs_dim, flatten = self.obs_dim + (self.action.param_dim if self.image else 0), False
                 self.action = dataclasses.replace(self.action, masked=True)
             self.reports_games = atari.reports_games(probe)

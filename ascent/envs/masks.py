@@ -23,6 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ascent.envs.multi_input import image_first_row, image_first_space, image_key
 from ascent.errors import AscentError
 
 __all__ = ["MASK_KEY", "SOURCES", "mask_source", "ActionMaskObservation", "mask_width", "check_mask", "as_trained"]
@@ -125,7 +126,12 @@ class ActionMaskObservation(gym.Wrapper):
             self._key = next(iter(rest)) if len(rest) == 1 else None
             space = rest[self._key] if self._key is not None else gym.spaces.Dict(rest)
         self.inner = space  # the observation without its mask
-        flat = gym.spaces.flatten_space(space)
+        from ascent.envs.gym_adapter import is_image
+
+        # a Dict of one image and vectors: flattened image first, for the CNN (ascent.envs.multi_input)
+        self.image_key = image_key(space, is_image)
+        flat = (image_first_space(space, self.image_key) if self.image_key and isinstance(space, gym.spaces.Dict)
+                else gym.spaces.flatten_space(space))
         if not isinstance(flat, gym.spaces.Box):
             raise AscentError(f"{env_id}'s observation space {space} does not flatten to a vector")
         width = sum(self.nvec)
@@ -156,8 +162,14 @@ class ActionMaskObservation(gym.Wrapper):
                 raise AscentError(f"env {self.env_id} gave no info['{MASK_KEY}'] at step {self._steps}, where its reset "
                                   "gave one; give the mask in every reset's and step's info")
             mask, rest = info[MASK_KEY], obs
-        flat = check_mask(mask, self.nvec, where, terminal=ended)
-        return np.concatenate([np.asarray(gym.spaces.flatten(self.inner, rest), dtype=np.float32), flat])
+        return np.concatenate([self.flatten(rest), check_mask(mask, self.nvec, where, terminal=ended)])
+
+    def flatten(self, rest: Any) -> np.ndarray:
+        """The observation without its mask as the row's first columns."""
+        if self.image_key is not None:
+            assert isinstance(self.inner, gym.spaces.Dict)
+            return image_first_row(self.inner, self.image_key, rest)
+        return np.asarray(gym.spaces.flatten(self.inner, rest), dtype=np.float32)
 
 
 def as_trained(env: gym.Env, env_id: str) -> ActionMaskObservation:

@@ -14,7 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["image_key", "ImageFirst", "image_first_row"]
+__all__ = ["image_key", "ImageFirst", "image_first_row", "image_first_space"]
 
 
 def image_key(space: gym.Space, is_image: Any) -> str | None:
@@ -38,6 +38,16 @@ def image_first_row(space: gym.spaces.Dict, key: str, obs: dict) -> np.ndarray:
     return np.concatenate([pixels, others])
 
 
+def image_first_space(space: gym.spaces.Dict, key: str) -> gym.spaces.Box:
+    """The float32 Box of ``image_first_row``'s rows."""
+    rest = gym.spaces.flatten_space(_rest(space, key))
+    image = space.spaces[key]
+    assert isinstance(image, gym.spaces.Box) and isinstance(rest, gym.spaces.Box)
+    low = np.concatenate([np.asarray(image.low, np.float32).reshape(-1), rest.low.astype(np.float32)])
+    high = np.concatenate([np.asarray(image.high, np.float32).reshape(-1), rest.high.astype(np.float32)])
+    return gym.spaces.Box(low, high, dtype=np.float32)
+
+
 class ImageFirst(gym.ObservationWrapper):
     """The env's Dict observations as ``image_first_row`` rows."""
 
@@ -46,12 +56,7 @@ class ImageFirst(gym.ObservationWrapper):
         space = env.observation_space
         assert isinstance(space, gym.spaces.Dict)
         self.key, self.dict_space = key, space
-        rest = gym.spaces.flatten_space(_rest(space, key))
-        image = space.spaces[key]
-        assert isinstance(image, gym.spaces.Box) and isinstance(rest, gym.spaces.Box)
-        low = np.concatenate([np.asarray(image.low, np.float32).reshape(-1), rest.low.astype(np.float32)])
-        high = np.concatenate([np.asarray(image.high, np.float32).reshape(-1), rest.high.astype(np.float32)])
-        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self.observation_space = image_first_space(space, key)
 
     def observation(self, observation: Any) -> np.ndarray:
         return image_first_row(self.dict_space, self.key, observation)

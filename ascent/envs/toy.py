@@ -322,19 +322,28 @@ class PixelCue(_OneStep):
 
 class CameraCue(_OneStep):
     """A Dict of a camera (``PixelCue``'s 10x10 frame) and a ``flip`` bit: name the half the square
-    is in, or the other half where the bit is set. Either entry alone scores a coin flip."""
+    is in, or the other half where the bit is set. Either entry alone scores a coin flip.
+    ``masked`` adds an ``action_mask`` entry that allows both actions (the plumbing of a masked
+    robot's observation, not a constraint)."""
 
-    def __init__(self) -> None:
+    def __init__(self, masked: bool = False) -> None:
         self._camera = PixelCue()
-        self.observation_space = gym.spaces.Dict({
-            "camera": self._camera.observation_space, "flip": gym.spaces.Box(0.0, 1.0, (1,), np.float32)})
+        spaces: dict[str, gym.Space] = {"camera": self._camera.observation_space,
+                                        "flip": gym.spaces.Box(0.0, 1.0, (1,), np.float32)}
+        if masked:
+            spaces["action_mask"] = gym.spaces.MultiBinary(2)
+        self.masked = masked
+        self.observation_space = gym.spaces.Dict(spaces)
         self.action_space = gym.spaces.Discrete(2)
 
     def _draw(self) -> dict[str, np.ndarray]:
         self._camera._np_random = self.np_random  # one generator for the frame and the bit
         frame = self._camera._draw()
         self._flip = int(self.np_random.integers(0, 2))
-        return {"camera": frame, "flip": np.array([self._flip], np.float32)}
+        obs = {"camera": frame, "flip": np.array([self._flip], np.float32)}
+        if self.masked:
+            obs["action_mask"] = np.ones(2, np.int8)
+        return obs
 
     def _score(self, action: Any) -> float:
         return float(int(action) == self._camera._right ^ self._flip)
