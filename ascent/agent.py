@@ -184,12 +184,9 @@ def load(run_dir: str | Path) -> Agent:
                                                      if k not in ("algo", "env_id")}, preset=None)
     try:
         action = ActionSpec.from_dict(meta["action"])
-        policy = ActorCritic(
-            meta["obs_dim"], action, hidden=cfg.hidden_sizes, activation=cfg.activation,
-            critic=getattr(cfg, "baseline", "value") != "none", log_std_init=cfg.log_std_init,
-            normalize_obs=cfg.normalize_obs, image=meta.get("image"), share_encoder=cfg.share_encoder,
-            image_encoder=cfg.image_encoder,
-        )
+        from ascent.build import build_policy
+
+        policy = build_policy(cfg, meta["obs_dim"], action, meta.get("image"))
         policy.load_state_dict(tensors)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise AscentError(f"model in {path} is inconsistent with its metadata ({str(e).splitlines()[0]})") from None

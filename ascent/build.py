@@ -56,6 +56,7 @@ def build_policy(cfg: Config, obs_dim: int, action: Any, image: dict | None = No
         share_encoder=cfg.share_encoder,
         weight_init=cfg.weight_init,
         image_encoder=cfg.image_encoder,
+        critic_hidden=cfg.critic_hidden_sizes or None,
     )
 
 

@@ -79,6 +79,9 @@ class Config:
     gamma: float = field(default=0.99, metadata=_doc("discount factor"))
     lr: float = field(default=3e-4, metadata=_doc("learning rate (Adam unless the algorithm says)"))
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64], metadata=_doc("MLP widths"))
+    critic_hidden_sizes: list[int] = field(default_factory=list, metadata=_doc(
+        "the critic's MLP widths where they differ from the actor's (SB3's net_arch=dict(pi=[...], vf=[...])); "
+        "[]: hidden_sizes for both"))
     activation: str = field(default="tanh", metadata=_doc("'tanh', 'relu' or 'elu'"))
     normalize_obs: bool = field(default=False, metadata=_doc("running mean/std observation normalisation"))
     weight_init: str = field(default="orthogonal", metadata=_doc(
@@ -158,6 +161,8 @@ class Config:
             (self.image_encoder in ("cnn", "flatten"), f"image_encoder={self.image_encoder!r}: use 'cnn' or 'flatten'"),
             (all(h >= 1 for h in self.hidden_sizes),  # []: the heads straight on the inputs (or a CNN's features)
              f"hidden_sizes={self.hidden_sizes} must be a list of positive widths"),
+            (all(h >= 1 for h in self.critic_hidden_sizes),
+             f"critic_hidden_sizes={self.critic_hidden_sizes} must be a list of positive widths ([]: hidden_sizes)"),
             (self.ent_coef >= 0, f"ent_coef={self.ent_coef} must be >= 0"),
             (self.vf_coef >= 0, f"vf_coef={self.vf_coef} must be >= 0"),
             (self.max_grad_norm >= 0, f"max_grad_norm={self.max_grad_norm} must be >= 0 (0 turns it off)"),
@@ -354,10 +359,15 @@ def check_sizes(cfg: Config, obs_dim: int, action_dim: int, memory: int | None =
     """Refuse, before anything is allocated, a rollout or network whose buffers cannot fit in memory."""
     memory = _memory_bytes() if memory is None else memory
     gib = 2**30
-    widths = [obs_dim, *cfg.hidden_sizes]
-    per_net = sum(a * b + b for a, b in zip(widths, widths[1:])) + widths[-1] * max(action_dim, 1) + max(action_dim, 1)
+
+    def parameters(hidden: list[int], out: int) -> int:
+        widths = [obs_dim, *hidden]
+        return sum(a * b + b for a, b in zip(widths, widths[1:])) + widths[-1] * out + out
+
+    actor = parameters(cfg.hidden_sizes, max(action_dim, 1))
+    critic = parameters(cfg.critic_hidden_sizes, 1) if cfg.critic_hidden_sizes else actor
     # weights, gradients, two optimiser moments and a copy, for actor and critic, in float32
-    network = 2 * per_net * 4 * 5
+    network = (actor + critic) * 4 * 5
     if network > memory:
         raise AscentError(f"bad config: hidden_sizes={cfg.hidden_sizes} needs ~{network / gib:,.1f} GiB for the "
                           f"networks and their optimiser state, more than the {memory / gib:,.1f} GiB available; "

@@ -58,6 +58,7 @@ class ActorCritic(nn.Module):
         share_encoder: bool = False,
         weight_init: str = "orthogonal",
         image_encoder: str = "cnn",
+        critic_hidden: Sequence[int] | None = None,
     ) -> None:
         super().__init__()
         self._image_encoder = image_encoder
@@ -79,7 +80,8 @@ class ActorCritic(nn.Module):
         self.encoder = self._encoder() if share_encoder else None
         self.actor = self._net(hidden, action.param_dim, activation, 0.01)
         self.head = make_head(action, log_std_init)
-        self.critic = self._net(hidden, 1, activation, 1.0) if critic else None
+        # (SB3's net_arch=dict(pi=..., vf=...): the critic's own widths where given)
+        self.critic = self._net(hidden if critic_hidden is None else critic_hidden, 1, activation, 1.0) if critic else None
         # the compiled actor sample and critic forward (ascent.kernels); False: none can be had,
         # None: not looked up yet
         self._sampler: CategoricalSampleKernel | GaussianSampleKernel | bool | None = None

@@ -422,3 +422,28 @@ def test_an_action_out_of_range_is_refused_by_the_compiled_step() -> None:
     batch.actions[7, 1] = 3
     with pytest.raises(ValueError, match=r"component outside \[0, n\) for a MultiDiscrete policy over nvec \[2, 3\]"):
         acc.gradient(multi, batch, PPOConfig(), 0.0)
+
+
+def test_a_critic_of_its_own_widths_trains_on_autograd_and_loads(tmp_path: Any) -> None:
+    """``critic_hidden_sizes`` (SB3's net_arch=dict(pi=..., vf=...)): the critic gets its own
+    widths, the compiled PPO step (equal widths only) steps aside and says why, TRPO's compiled
+    critic step takes it, and the loaded agent is built with the same shapes."""
+    import ascent
+
+    sets = {"critic_hidden_sizes": [96, 16], "num_envs": 2, "num_steps": 256}
+    for algo in ("ppo", "trpo"):
+        result = train(algo, "CartPole-v1", steps=1024, out=tmp_path / algo, overrides=sets, progress=False,
+                       preset=None)
+        record = json.loads((result.run_dir / "run.json").read_text())["gradient"]
+        if kernels.load() is not None and algo == "ppo":
+            assert record["path"] == "autograd" and "equal hidden layers" in record["accelerator"]
+        elif kernels.load() is not None:
+            assert record["path"].startswith("compiled value step")
+        agent = ascent.load(result.run_dir)
+        assert agent.policy.critic is not None
+        shapes = [tuple(m.weight.shape) for m in agent.policy.critic if isinstance(m, torch.nn.Linear)]
+        assert shapes == [(96, 4), (16, 96), (1, 16)]
+        assert [tuple(m.weight.shape) for m in agent.policy.actor if isinstance(m, torch.nn.Linear)][0] == (64, 4)
+    with pytest.raises(ascent.AscentError, match=r"critic_hidden_sizes=\[0\] must be a list of positive widths"):
+        train("ppo", "CartPole-v1", steps=64, out=tmp_path / "bad", overrides={"critic_hidden_sizes": [0]}, progress=False)
+    assert not (tmp_path / "bad").exists()

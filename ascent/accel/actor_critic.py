@@ -26,7 +26,7 @@ from ascent.rollout import Rollout, value_observations
 # split and stepped, and the network's shape (which supports() checks on the policy itself).
 _OUTSIDE_THE_GRADIENT = frozenset({
     "env_id", "env_kwargs", "seed", "total_steps", "total_episodes", "target_return", "num_envs", "num_steps", "vector_mode", "env_workers",
-    "env_backend", "gamma", "lr", "hidden_sizes", "activation", "normalize_obs", "scale_rewards", "max_grad_norm",
+    "env_backend", "gamma", "lr", "hidden_sizes", "critic_hidden_sizes", "activation", "normalize_obs", "scale_rewards", "max_grad_norm",
     "log_std_init", "checkpoint_every", "backend", "workers", "ray_address", "ray_restart_timeout", "tensorboard", "wandb", "wandb_project", "diagnose_every",
     "diagnose_batches", "diagnose_episodes", "torch_threads", "update_threads", "device", "gae_lambda", "share_encoder",
     "weight_init", "image_encoder", "eval_every", "eval_episodes", "eval_deterministic", "action_masks", "frame_stack",
