@@ -424,8 +424,9 @@ def _coerce(cls: type[Config], key: str, value: Any) -> Any:
     types = _field_types(cls)
     if key not in types:
         if SB3_NAMES.get(key) in types:
+            critic = " and a critic of its own widths critic_hidden_sizes (SB3's vf)" if key == "net_arch" else ""
             raise AscentError(f"unknown config key {key!r} for {cls.algo}: ascent calls it {SB3_NAMES[key]} "
-                              f"(--set {SB3_NAMES[key]}=...)")
+                              f"(--set {SB3_NAMES[key]}=...){critic}")
         raise AscentError(f"unknown config key {key!r} for {cls.algo}{suggest(key, types)}")
     kind = types[key]
     numeric = kind in (int, float) or float in typing.get_args(kind)

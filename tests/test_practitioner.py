@@ -74,7 +74,8 @@ def test_target_none_trains_to_the_budget_and_a_threshold_stop_says_so(tmp_path:
 
 @pytest.mark.parametrize("sb3, ours", [("learning_rate", "lr"), ("n_steps", "num_steps"),
                                        ("batch_size", "minibatch_size"), ("n_epochs", "epochs"),
-                                       ("n_envs", "num_envs")])
+                                       ("n_envs", "num_envs"),
+                                       ("net_arch", r"hidden_sizes .* critic of its own widths critic_hidden_sizes")])
 def test_sb3_names_are_mapped_in_the_error(sb3: str, ours: str) -> None:
     with pytest.raises(AscentError, match=f"ascent calls it {ours}"):
         ascent.make_config("ppo", "CartPole-v1", {sb3: "1"})
