@@ -250,6 +250,19 @@ def _train(algo: str, env_id: str | None, seed: int | None, steps: int | None, e
     if factory is not None and cfg.backend == "ray":
         raise AscentError("an env factory runs in this process only; register the env (gymnasium.register) "
                           "and pass its id to train on Ray")
+    if (envs := getattr(factory, "num_envs", None)) is not None:
+        # the user's vector env is stepped as it is: its number of envs, in this process, unstacked
+        # (over a preset's settings; a setting given for this run that says otherwise is an error)
+        fits = {"num_envs": envs, "vector_mode": "sync", "env_workers": 1, "frame_stack": 0}
+        given = [f"{k}={getattr(cfg, k)!r}" for k, v in fits.items() if k in (overrides or {}) and getattr(cfg, k) != v]
+        if given:
+            raise AscentError(f"{', '.join(given)}: the factory makes its own vector env of {envs} envs, stepped as it "
+                              "is; leave these out")
+        cfg = dataclasses.replace(cfg, **fits)
+        try:
+            cfg.validate()
+        except AscentError as e:  # a preset's settings for another number of envs
+            raise AscentError(f"{e} (num_envs={envs}: the vector env's own; preset=None trains on the defaults)") from None
     env = make_env(cfg.env_id, 1 if cfg.backend == "ray" else cfg.num_envs, backend=cfg.env_backend,
                    vector_mode=cfg.vector_mode, device=dev, env_kwargs=cfg.env_kwargs, factory=factory,
                    env_workers=cfg.env_workers, action_masks=cfg.action_masks, frame_stack=cfg.frame_stack)
@@ -300,6 +313,10 @@ def _env_source(env: Any, env_kwargs: dict[str, Any] | None) -> tuple[str | None
         name = getattr(env, "__qualname__", type(env).__name__)
         probe = factory()
         spec_id = getattr(getattr(probe, "spec", None), "id", None)
+        if isinstance(probe, gym.vector.VectorEnv):  # the user's own vector env, stepped as it is
+            from ascent.envs.user_vector import VectorFactory
+
+            factory = VectorFactory(factory, probe.num_envs)
         if hasattr(probe, "close"):
             probe.close()
         where = f"{getattr(env, '__module__', '?')}.{name}"

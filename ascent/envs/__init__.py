@@ -93,7 +93,18 @@ def make_env(
                               "env_backend='gymnasium'")
         return make_native(env_id, num_envs, device=device)
     from ascent.envs.gym_adapter import GymnasiumVecEnv
+    from ascent.envs.user_vector import UserVectorEnv, VectorFactory
 
+    if isinstance(factory, VectorFactory):  # the user's own vector env
+        from ascent.errors import AscentError
+
+        apart = [f"{name}={value!r}" for name, value, default in (
+            ("vector_mode", vector_mode, "sync"), ("env_workers", env_workers, 1), ("frame_stack", frame_stack, 0))
+            if value != default]
+        if apart:
+            raise AscentError(f"{', '.join(apart)}: these shape the vector envs ascent makes; a vector env of your "
+                              "own is stepped as it is: leave them at their defaults")
+        return UserVectorEnv(factory(), env_id, device=device)
     return GymnasiumVecEnv(env_id, num_envs, vector_mode=vector_mode, device=device, render_mode=render_mode,
                            env_kwargs=env_kwargs, factory=factory, training=training, env_workers=env_workers,
                            action_masks=action_masks, frame_stack=frame_stack)
