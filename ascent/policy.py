@@ -13,13 +13,14 @@ from torch.distributions import Distribution
 from ascent.accel.layout import mlp_layers
 from ascent.distributions import (
     ActionSpec,
+    BernoulliHead,
     CategoricalHead,
     GaussianHead,
     MultiCategoricalHead,
     make_head,
     masked_logits,
 )
-from ascent.kernels import CategoricalSampleKernel, GaussianSampleKernel, MLPForwardKernel, load
+from ascent.kernels import BernoulliSampleKernel, CategoricalSampleKernel, GaussianSampleKernel, MLPForwardKernel, load
 from ascent.networks import ImageEncoder, RunningNorm, mlp
 
 __all__ = ["ActorCritic"]
@@ -84,7 +85,7 @@ class ActorCritic(nn.Module):
         self.critic = self._net(hidden if critic_hidden is None else critic_hidden, 1, activation, 1.0) if critic else None
         # the compiled actor sample and critic forward (ascent.kernels); False: none can be had,
         # None: not looked up yet
-        self._sampler: CategoricalSampleKernel | GaussianSampleKernel | bool | None = None
+        self._sampler: CategoricalSampleKernel | GaussianSampleKernel | BernoulliSampleKernel | bool | None = None
         self._valuer: MLPForwardKernel | bool | None = None
 
     def _encoder(self) -> ImageEncoder:
@@ -167,7 +168,7 @@ class ActorCritic(nn.Module):
             return None
         return sampler.over_rows(obs, actions, log_probs)
 
-    def _sample_kernel(self) -> CategoricalSampleKernel | GaussianSampleKernel | None:
+    def _sample_kernel(self) -> CategoricalSampleKernel | GaussianSampleKernel | BernoulliSampleKernel | None:
         """The compiled sampler (``ascent.kernels``) for a Categorical, MultiDiscrete or Gaussian MLP actor, or
         None."""
         if self._sampler is None:
@@ -179,9 +180,12 @@ class ActorCritic(nn.Module):
                 self._sampler = _compiled(self.actor, CategoricalSampleKernel, bool(self.mask_width), self.head.nvec)
             elif isinstance(self.head, GaussianHead):
                 self._sampler = _compiled(self.actor, GaussianSampleKernel, self.head.log_std)
+            elif isinstance(self.head, BernoulliHead):
+                self._sampler = _compiled(self.actor, BernoulliSampleKernel)
             else:
                 self._sampler = False
-        return self._sampler if isinstance(self._sampler, (CategoricalSampleKernel, GaussianSampleKernel)) else None
+        samplers = (CategoricalSampleKernel, GaussianSampleKernel, BernoulliSampleKernel)
+        return self._sampler if isinstance(self._sampler, samplers) else None
 
     def _value_kernel(self) -> MLPForwardKernel | None:
         """The compiled critic forward (``ascent.kernels``) for an MLP critic, or None."""
@@ -224,7 +228,7 @@ class ActorCritic(nn.Module):
         return dist.mode if deterministic else dist.sample()
 
 
-_K = TypeVar("_K", CategoricalSampleKernel, GaussianSampleKernel, MLPForwardKernel)
+_K = TypeVar("_K", CategoricalSampleKernel, GaussianSampleKernel, BernoulliSampleKernel, MLPForwardKernel)
 
 
 def _compiled(net: nn.Sequential, kernel: type[_K], *extra: Any) -> _K | bool:

@@ -217,7 +217,7 @@ class Collector:
         assert self._obs is not None
         obs = np.empty((steps + 1, n, self.env.obs_dim), dtype=np.float32)  # obs[t + 1]: what step t led to
         spec = self.policy.action
-        actions = (np.empty((steps, n, spec.param_dim), dtype=np.float32) if spec.kind == "box"
+        actions = (np.empty((steps, n, spec.param_dim), dtype=np.float32) if spec.kind in ("box", "multi_binary")
                    else np.empty((steps, n, len(spec.nvec)), dtype=np.int64) if spec.kind == "multi_discrete"
                    else np.empty((steps, n), dtype=np.int64))
         log_probs = np.empty((steps, n), dtype=np.float32)

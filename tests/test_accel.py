@@ -20,7 +20,7 @@ from ascent.accel import Gradient, parameter_order, registered, select
 from ascent.algos import ALGORITHMS, a2c, ppo
 from ascent.algos.common import Batch, adam, explained_variance
 from ascent.config import A2CConfig, PPOConfig, TRPOConfig, make_config
-from ascent.distributions import ActionSpec
+from ascent.distributions import ActionSpec, CategoricalHead
 from ascent.policy import ActorCritic
 from ascent.returns import gae as reference_gae
 from ascent.rollout import Rollout, add_values
@@ -36,6 +36,8 @@ def _spec(kind: str, n_actions: int, nvec: tuple[int, ...] = ()) -> ActionSpec:
         return ActionSpec("box", shape=(n_actions,), low=[-1.0] * n_actions, high=[1.0] * n_actions)
     if kind.endswith("multi"):
         return ActionSpec("multi_discrete", nvec=nvec, masked=kind == "masked_multi")
+    if kind == "bits":
+        return ActionSpec("multi_binary", n_actions)
     return ActionSpec("discrete", n_actions, masked=kind == "masked")
 
 
@@ -74,6 +76,8 @@ def _actions(policy: ActorCritic, n_actions: int, obs: torch.Tensor, g: torch.Ge
     shape = obs.shape[:-1]
     if policy.action.kind == "box":  # beyond the bounds too: the policy's own samples are not clipped
         return 1.5 * torch.randn(*shape, n_actions, generator=g)
+    if policy.action.kind == "multi_binary":  # bits as the sampler gives them, float 0 / 1
+        return (torch.rand(*shape, n_actions, generator=g) < 0.5).float()
     if policy.action.kind == "multi_discrete":
         nvec = policy.action.nvec
         chosen = torch.stack([torch.randint(0, n, shape, generator=g) for n in nvec], -1)
@@ -137,23 +141,26 @@ def test_the_compiled_steps_are_registered() -> None:
 def _differential_case(case: int, algo: str) -> tuple[random.Random, ActorCritic, Any, int]:
     """Case ``case`` of the differential test: (its RNG, a randomised policy, a randomised config,
     the actor's outputs). Of the first 16, every other case a diagonal Gaussian, every fourth a
-    masked Categorical; from 16 on, MultiDiscrete policies of 2 or 3 parts, every other one masked."""
+    masked Categorical; from 16 to 23, MultiDiscrete policies of 2 or 3 parts, every other one
+    masked; from 24 on, MultiBinary ones of 1 to 6 bits."""
     rng = random.Random(1000 * case + 7)
     torch.manual_seed(case)
     kind = "box" if case % 2 else "masked" if case % 4 == 2 else "discrete"
     nvec: tuple[int, ...] = ()
-    if case >= 16:
+    if 16 <= case < 24:
         kind = "masked_multi" if case % 2 else "multi"
         nvec = tuple(rng.randint(2, 4) for _ in range(rng.randint(2, 3)))
-    n_actions = sum(nvec) if nvec else rng.randint(1 if kind == "box" else 2, 5)
+    if case >= 24:
+        kind = "bits"
+    n_actions = sum(nvec) if nvec else rng.randint(1, 6) if kind == "bits" else rng.randint(1 if kind == "box" else 2, 5)
     policy = _randomised_policy(rng, obs_dim=rng.randint(1, 9), n_actions=n_actions, kind=kind, nvec=nvec)
     return rng, policy, _randomised_config(rng, algo), n_actions
 
 
 @pytest.mark.parametrize("acc", ACCELERATED, ids=lambda a: a.name)
-@pytest.mark.parametrize("case", range(24))
+@pytest.mark.parametrize("case", range(28))
 def test_every_accelerator_equals_autograd_of_its_loss(acc: Any, case: int) -> None:
-    """The differential test: randomised heads (Categorical, MultiDiscrete, masked or not, diagonal Gaussian) and their sizes,
+    """The differential test: randomised heads (Categorical, MultiDiscrete, masked or not, MultiBinary, diagonal Gaussian) and their sizes,
     activations, depths, clip, value-clip, entropy and value coefficients, advantage normalisation
     and clip annealing."""
     rng, policy, cfg, n_actions = _differential_case(case, acc.algo)
@@ -186,16 +193,18 @@ def _rollout(T: int, N: int, policy: ActorCritic, n_actions: int, g: torch.Gener
 
 @pytest.mark.parametrize("acc", [a for a in ACCELERATED if hasattr(a, "estimate_and_gradient")],
                          ids=lambda a: a.name)
-@pytest.mark.parametrize("case", range(10))
+@pytest.mark.parametrize("case", range(12))
 def test_fused_estimate_and_gradient_equals_the_algorithm_estimate_and_autograd(acc: Any, case: int) -> None:
     rng = random.Random(case)
     torch.manual_seed(case)
     kind = "box" if case % 2 else "masked" if case % 4 == 2 else "discrete"
     n_actions, obs_dim = rng.randint(2, 4), rng.randint(1, 6)
     nvec: tuple[int, ...] = ()
-    if case >= 8:  # MultiDiscrete, unmasked then masked
+    if case in (8, 9):  # MultiDiscrete, unmasked then masked
         kind, nvec = ("masked_multi" if case % 2 else "multi"), (rng.randint(2, 4), rng.randint(2, 3))
         n_actions = sum(nvec)
+    elif case >= 10:  # MultiBinary
+        kind = "bits"
     policy = _randomised_policy(rng, obs_dim, n_actions, kind, nvec)
     cfg = dataclasses.replace(_randomised_config(rng, acc.algo), gamma=rng.choice([0.9, 0.99]),
                               gae_lambda=rng.choice([0.0, 0.9, 1.0]))
@@ -233,10 +242,14 @@ def test_reference_gae_is_what_the_estimate_uses() -> None:
 
 def test_what_an_accelerator_does_not_declare_takes_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = PPOConfig()
-    bits = ActorCritic(4, ActionSpec("multi_binary", 3))
-    adam(parameter_order(bits), lr=1e-3)
-    acc, reason = select("ppo", bits, cfg)
-    assert acc is None and "BernoulliHead" in reason
+    class OwnHead(CategoricalHead):  # a head of the user's: the kernels know only their own
+        pass
+
+    own = ActorCritic(4, ActionSpec("discrete", 2))
+    own.head = OwnHead()
+    adam(parameter_order(own), lr=1e-3)
+    acc, reason = select("ppo", own, cfg)
+    assert acc is None and "OwnHead" in reason
     unflat = ActorCritic(4, ActionSpec("discrete", 2))
     torch.optim.Adam(unflat.parameters())
     assert select("ppo", unflat, cfg)[0] is None  # not in a flat buffer

@@ -15,6 +15,7 @@ import ascent.kernels as kernels
 from ascent.distributions import (
     ActionSpec,
     masked_logits,
+    sample_bernoulli,
     sample_categorical,
     sample_gaussian,
     sample_multi_categorical,
@@ -163,6 +164,29 @@ def test_rollout_sampler_draws_what_per_step_samples_draw() -> None:
     assert policy.rollout_sampler(obs, actions, log_probs) is None  # gradients on
 
 
+@pytest.mark.parametrize("bits", [1, 5])
+def test_kernel_sample_draws_what_sample_bernoulli_draws(bits: int) -> None:
+    torch.manual_seed(8)
+    policy = ActorCritic(3, ActionSpec("multi_binary", bits), hidden=(32,))
+    _randomise(policy)
+    with torch.no_grad():
+        policy.actor[-1].weight.mul_(5)
+    assert policy._sample_kernel() is not None
+    obs = torch.randn(400, 3)
+    with torch.no_grad():
+        torch.manual_seed(12)
+        actions, log_probs = policy.sample(obs)
+        torch.manual_seed(12)
+        want_actions, want_log_probs = sample_bernoulli(policy.actor(obs))
+    assert actions.shape == (400, bits) and torch.equal(actions, want_actions)
+    assert torch.allclose(log_probs, want_log_probs, atol=1e-5)
+    assert 0 < float(actions.mean()) < 1
+    actions_buffer = np.zeros((6, 5, bits), dtype=np.float32)
+    _, _, buffered_log_probs, want_rows, want_row_log_probs = _drawn_both_ways(policy, 6, 5, actions_buffer,
+                                                                               policy.sample)
+    assert np.array_equal(actions_buffer, want_rows) and np.array_equal(buffered_log_probs, want_row_log_probs)
+
+
 def test_multi_discrete_rollout_sampler_draws_what_per_step_samples_draw() -> None:
     """The same for a MultiDiscrete actor: actions [T, N, parts], and the per-step samples of the
     tensor head (off the kernel) pick the same actions from the same generator state."""
@@ -184,7 +208,6 @@ def test_sample_with_gradients_or_off_the_kernel_takes_the_tensor_path() -> None
     _, log_probs = policy.sample(obs)  # gradients on: the kernel's outputs would have none
     assert log_probs.requires_grad
     assert ActorCritic(4, ActionSpec("discrete", 2), activation="elu")._sample_kernel() is None
-    assert ActorCritic(4, ActionSpec("multi_binary", 2))._sample_kernel() is None  # no compiled Bernoulli
     with torch.no_grad():
         policy.sample(obs)
     assert policy._sampler

@@ -2,7 +2,7 @@
 
 It computes, in one C call over a minibatch, what autograd of ``ascent.algos.ppo.loss`` and
 ``ascent.algos.a2c.loss`` computes for a Categorical or MultiDiscrete policy (with or without an action
-mask), or a diagonal Gaussian with a state-independent log-std (``GaussianHead``), whose actor and critic are ``mlp()``s
+mask), a MultiBinary one (a Bernoulli per bit), or a diagonal Gaussian with a state-independent log-std (``GaussianHead``), whose actor and critic are ``mlp()``s
 with the same hidden layers (tanh or ReLU), float32 on the CPU, held in one flat optimiser buffer
 in ``parameter_order``. For A2C it also fuses the estimate: V(s) and GAE from the same forward
 pass (``estimate_and_gradient``).
@@ -17,7 +17,7 @@ import torch
 
 from ascent.accel import Metrics, register
 from ascent.accel.layout import StackedViews, stacked_views
-from ascent.distributions import CategoricalHead, GaussianHead, MultiCategoricalHead
+from ascent.distributions import BernoulliHead, CategoricalHead, GaussianHead, MultiCategoricalHead
 from ascent.kernels import ActorCriticStepKernel, load
 from ascent.optim import storage_key
 from ascent.rollout import Rollout, value_observations
@@ -53,8 +53,8 @@ class CompiledActorCriticStep:
             Any, tuple[list[torch.nn.Parameter], StackedViews, ActorCriticStepKernel]] = weakref.WeakKeyDictionary()
 
     def supports(self, policy: Any, cfg: Any) -> str | None:
-        if type(policy.head) not in (CategoricalHead, MultiCategoricalHead, GaussianHead):
-            return f"covers Categorical, MultiDiscrete and Gaussian heads, not {type(policy.head).__name__}"
+        if type(policy.head) not in (CategoricalHead, MultiCategoricalHead, BernoulliHead, GaussianHead):
+            return f"covers Categorical, MultiDiscrete, MultiBinary and Gaussian heads, not {type(policy.head).__name__}"
         if load() is None:
             return "no compiled library (no C compiler, or ASCENT_KERNELS=0)"
         if self._kernel(policy) is None:
@@ -82,7 +82,8 @@ class CompiledActorCriticStep:
         kernel = ActorCriticStepKernel(views.weights, views.biases, views.grad_weights, views.grad_biases,
                                        views.actor_out, views.critic_out, views.activation, log_std,
                                        masked=policy.action.masked,
-                                       parts=policy.head.nvec if isinstance(policy.head, MultiCategoricalHead) else None)
+                                       parts=policy.head.nvec if isinstance(policy.head, MultiCategoricalHead) else None,
+                                       bernoulli=isinstance(policy.head, BernoulliHead))
         self._kernels[policy] = (params, StackedViews(**{**vars(views), "key": storage_key(params)}), kernel)
         return kernel
 

@@ -30,7 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "GaussianSampleKernel", "MLPForwardKernel", "ValueStepKernel", "gae",
+__all__ = ["load", "ActorCriticStepKernel", "CategoricalSampleKernel", "GaussianSampleKernel", "BernoulliSampleKernel",
+           "MLPForwardKernel", "ValueStepKernel", "gae",
            "cartpole_step", "obs_norm_stepper", "reward_scale_stepper", "library"]
 
 _SOURCE = Path(__file__).with_name("actor_critic_step.c")
@@ -205,6 +206,8 @@ def load() -> tuple[ctypes.CDLL, int | None] | None:
         lib.ascent_categorical_sample.restype = ctypes.c_int
         lib.ascent_gaussian_sample.argtypes = [ctypes.POINTER(_SampleArgs)]
         lib.ascent_gaussian_sample.restype = ctypes.c_int
+        lib.ascent_bernoulli_sample.argtypes = [ctypes.POINTER(_SampleArgs)]
+        lib.ascent_bernoulli_sample.restype = ctypes.c_int
         lib.ascent_mlp_forward.argtypes = [ctypes.POINTER(_SampleArgs), _P]
         lib.ascent_mlp_forward.restype = ctypes.c_int
         lib.ascent_value_step.argtypes = [ctypes.POINTER(_SampleArgs), _P, _P, _P, _P]
@@ -324,7 +327,8 @@ class ActorCriticStepKernel:
     pg + vf_coef * value loss - ent_coef * mean entropy for a Categorical policy (or, given
     ``log_std`` = (the head's log-std, its gradient), a diagonal Gaussian whose mean is the actor's
     output), and returns [policy loss, value loss, mean entropy, approx KL, clip fraction] (a
-    float32 tensor). ``parts`` (a MultiDiscrete's nvec): the actor's outputs are that many
+    float32 tensor). ``bernoulli``: one Bernoulli per output (MultiBinary), whose actions are the
+    bits as float 0 / 1. ``parts`` (a MultiDiscrete's nvec): the actor's outputs are that many
     Categoricals' logits side by side, and each action one index per part. ``masked``: the logits
     are ``masked_logits`` of the actor's output, the mask the observations' last ``num_actions``
     columns.
@@ -337,7 +341,7 @@ class ActorCriticStepKernel:
                  grad_biases: list[torch.Tensor], actor_out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
                  critic_out: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
                  activation: type[nn.Module], log_std: tuple[torch.Tensor, torch.Tensor] | None = None,
-                 masked: bool = False, parts: tuple[int, ...] | None = None) -> None:
+                 masked: bool = False, parts: tuple[int, ...] | None = None, bernoulli: bool = False) -> None:
         loaded = load()
         if loaded is None:
             raise RuntimeError("the compiled kernel is not available (see ascent.kernels.load)")
@@ -359,6 +363,10 @@ class ActorCriticStepKernel:
         (args.actor_w, args.actor_b, args.grad_actor_w, args.grad_actor_b) = (t.data_ptr() for t in actor_out)
         (args.critic_w, args.critic_b, args.grad_critic_w, args.grad_critic_b) = (t.data_ptr() for t in critic_out)
         self.gaussian = log_std is not None
+        if bernoulli and (self.gaussian or parts is not None or masked):
+            raise ValueError("a Bernoulli head is its own: no log_std, parts or action mask")
+        self.bits = bernoulli  # the actions are float rows, as a Gaussian's
+        args.head = 2 if bernoulli else 0
         if masked and (self.gaussian or args.num_actions > args.obs_dim):
             raise ValueError("an action mask is a Categorical's, in the observations' last num_actions columns")
         args.masked = masked
@@ -438,8 +446,8 @@ class ActorCriticStepKernel:
 
     def _actions(self, actions: torch.Tensor, batch: int) -> torch.Tensor:
         """The actions as the kernel reads them: int64 indices ([B, parts]), or float32 [B, A] for a
-        Gaussian."""
-        if self.gaussian:
+        Gaussian (or MultiBinary's bits)."""
+        if self.gaussian or self.bits:
             return _as(actions, torch.float32, batch * self._args.num_actions)
         return _as(actions, torch.int64, batch * len(self.parts))
 
@@ -603,14 +611,44 @@ class CategoricalSampleKernel(_MLPKernel):
         return sample
 
 
-class GaussianSampleKernel(_MLPKernel):
+class _FloatActionSampleKernel(_MLPKernel):
+    """A compiled sampler whose actions are float rows ``[B, A]``: a Gaussian's, or MultiBinary's
+    bits. ``_random`` is what the tensor sampler draws for them (``torch.randn`` or ``torch.rand``),
+    drawn here the same way, so torch's generator decides every action as it does there."""
+
+    _random: Callable[..., torch.Tensor]
+
+    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module], entry: str) -> None:
+        super().__init__(linears, activation, entry)
+        self.action_dim = self.out_features
+
+    def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        if not self.bind():
+            return None
+        obs = self._input(obs)
+        batch = obs.shape[0]
+        drawn = self._random(batch, self.action_dim)
+        actions = torch.empty(batch, self.action_dim)
+        log_probs = torch.empty(batch)
+        self._draw(batch, obs.data_ptr(), drawn.data_ptr(), actions.data_ptr(), log_probs.data_ptr())
+        return actions, log_probs
+
+    def _draw(self, batch: int, obs: int, drawn: int, actions: int, log_probs: int) -> None:
+        a = self._args
+        a.batch, a.obs, a.uniforms, a.box_actions, a.log_probs = batch, obs, drawn, actions, log_probs
+        if self._fn(self._ref) != 0:
+            raise MemoryError("the sampling kernel could not allocate its scratch memory")
+
+
+class GaussianSampleKernel(_FloatActionSampleKernel):
     """``__call__(obs)`` -> (action, log pi(action|s)) of an MLP actor whose output is the mean of a
     diagonal Gaussian with the state-independent ``log_std``, in one call; the noise comes from
     ``torch.randn``, drawn as ``ascent.distributions.sample_gaussian`` draws it."""
 
+    _random = staticmethod(torch.randn)
+
     def __init__(self, linears: list[nn.Linear], activation: type[nn.Module], log_std: nn.Parameter) -> None:
         super().__init__(linears, activation, "ascent_gaussian_sample")
-        self.action_dim = self.out_features
         self._log_std = log_std
         if log_std.shape != (self.action_dim,):
             raise ValueError(f"log_std of shape {tuple(log_std.shape)} for a {self.action_dim}-dimensional mean")
@@ -621,23 +659,6 @@ class GaussianSampleKernel(_MLPKernel):
             return False
         self._args.log_std = ls.data_ptr()
         return True
-
-    def __call__(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        if not self.bind():
-            return None
-        obs = self._input(obs)
-        batch = obs.shape[0]
-        noise = torch.randn(batch, self.action_dim)
-        actions = torch.empty(batch, self.action_dim)
-        log_probs = torch.empty(batch)
-        self._draw(batch, obs.data_ptr(), noise.data_ptr(), actions.data_ptr(), log_probs.data_ptr())
-        return actions, log_probs
-
-    def _draw(self, batch: int, obs: int, noise: int, actions: int, log_probs: int) -> None:
-        a = self._args
-        a.batch, a.obs, a.uniforms, a.box_actions, a.log_probs = batch, obs, noise, actions, log_probs
-        if self._fn(self._ref) != 0:
-            raise MemoryError("the sampling kernel could not allocate its scratch memory")
 
     def over_rows(self, obs: np.ndarray, actions: np.ndarray, log_probs: np.ndarray) -> Callable[[int], None] | None:
         """``sample(t)``: ``__call__(obs[t])`` written into ``actions[t]`` ([T, N, A] float32) and
@@ -653,6 +674,34 @@ class GaussianSampleKernel(_MLPKernel):
             obs_at, actions_at, log_probs_at = rows(t)
             noise = randn(batch, dim)
             draw(batch, obs_at, noise.data_ptr(), actions_at, log_probs_at)
+
+        return sample
+
+
+class BernoulliSampleKernel(_FloatActionSampleKernel):
+    """``__call__(obs)`` -> (bits as float 0 / 1 [B, A], log pi(bits|s)) of an MLP actor whose outputs
+    are one Bernoulli's logit per bit, in one call; the uniforms come from ``torch.rand``, drawn as
+    ``ascent.distributions.sample_bernoulli`` draws them."""
+
+    _random = staticmethod(torch.rand)
+
+    def __init__(self, linears: list[nn.Linear], activation: type[nn.Module]) -> None:
+        super().__init__(linears, activation, "ascent_bernoulli_sample")
+
+    def over_rows(self, obs: np.ndarray, actions: np.ndarray, log_probs: np.ndarray) -> Callable[[int], None] | None:
+        """``sample(t)``: ``__call__(obs[t])`` written into ``actions[t]`` ([T, N, A] float32) and
+        ``log_probs[t]``, as ``CategoricalSampleKernel.over_rows``, the T steps' uniforms in one
+        ``torch.rand`` (drawn serially, as T calls would draw them)."""
+        rows = self._rows(obs, actions, log_probs, np.dtype(np.float32), (self.action_dim,))
+        if rows is None:
+            return None
+        steps, batch = log_probs.shape
+        uniforms = torch.rand(steps, batch, self.action_dim)
+        draw, uniforms_at, uniforms_row = self._draw, uniforms.data_ptr(), batch * self.action_dim * 4
+
+        def sample(t: int, _keep_alive: torch.Tensor = uniforms) -> None:
+            obs_at, actions_at, log_probs_at = rows(t)
+            draw(batch, obs_at, uniforms_at + t * uniforms_row, actions_at, log_probs_at)
 
         return sample
 

@@ -135,7 +135,8 @@ typedef struct {
     float *out_values, *out_advantages, *out_returns; /* [B] each */
     /* head = 1: a diagonal Gaussian N(mean, exp(log_std)^2) over num_actions dimensions, the mean
      * the actor's output and log_std one state-independent vector; box_actions [B][A] replace
-     * actions. head = 0: Categorical logits. */
+     * actions. head = 2: one Bernoulli per bit (MultiBinary), the actor's outputs their logits and
+     * box_actions [B][A] the bits as 0.0 / 1.0. head = 0: Categorical logits. */
     int32_t head;
     const float *box_actions, *log_std;
     float *grad_log_std;
@@ -260,7 +261,7 @@ int ascent_actor_critic_step(const step_args *a) {
     /* the head and losses, per sample: the closed forms of ascent/distributions.py and losses.py */
     double sum_pg = 0.0, sum_vf = 0.0, sum_ent = 0.0, sum_kl = 0.0, sum_clipped = 0.0;
     const float inv_b = 1.0f / (float)B, g_ent = -a->ent_coef / (float)B;
-    const int gaussian = a->head == 1;
+    const int gaussian = a->head == 1, bernoulli = a->head == 2;
     /* Gaussian: 1/sigma = exp(-log_std) as the tensor code takes it, and the entropy, the same
      * for every state: sum_j (1/2 + log(2 pi)/2 + log_std_j) */
     float gauss_entropy = 0.0f;
@@ -282,6 +283,17 @@ int ascent_actor_critic_step(const step_args *a) {
                 log_prob += -0.5f * z * z - a->log_std[j] - half_log_2pi;
             }
             entropy = gauss_entropy;
+        } else if (bernoulli) {
+            /* one Bernoulli(sigmoid(l_j)) per bit: log p = -softplus(-l) - (1 - b) l, and
+             * H = softplus(l) - l sigmoid(l), as binary_cross_entropy_with_logits gives them */
+            const float *x_i = a->box_actions + (size_t)i * A;
+            for (int j = 0; j < A; j++) {
+                const float l = l_i[j], tail = log1pf(expf(-fabsf(l)));
+                const float p = 1.0f / (1.0f + expf(-l));
+                log_prob += -((l < 0.0f ? -l : 0.0f) + tail) - (1.0f - x_i[j]) * l;
+                entropy += ((l > 0.0f ? l : 0.0f) + tail) - l * p;
+                g_i[j] = p;  /* the probabilities, for now */
+            }
         } else {
             for (int k = 0, off = 0; k < K; off += a->part_sizes[k], k++) {
                 const int n = a->part_sizes[k];
@@ -325,6 +337,15 @@ int ascent_actor_critic_step(const step_args *a) {
                 const float z = g_i[j];
                 a->grad_log_std[j] += g_log_prob * (z * z - 1.0f);
                 g_i[j] = g_log_prob * z * inv_std[j];
+            }
+        } else if (bernoulli) {
+            /* d log p / d l_j = b_j - p_j; d H / d l_j = -l_j p_j (1 - p_j) */
+            const float *x_i = a->box_actions + (size_t)i * A;
+            for (int j = 0; j < A; j++) {
+                const float p = g_i[j];
+                float g = g_log_prob * (x_i[j] - p);
+                if (g_ent != 0.0f) g += g_ent * -l_i[j] * p * (1.0f - p);
+                g_i[j] = g;
             }
         } else {
             /* per part: d log p_a / d l_j = [j = a] - p_j; d H / d l_j = -p_j (log p_j + H_part) */
@@ -542,6 +563,29 @@ int ascent_categorical_sample(const sample_args *a) {
             }
             a->actions[(size_t)i * K + k] = best;
             log_prob += l_i[best] - lse;
+        }
+        a->log_probs[i] = log_prob;
+    }
+    free(mem);
+    return 0;
+}
+
+/* One Bernoulli per bit from the actor MLP's logits and uniforms torch drew, as
+ * ascent.distributions.sample_bernoulli: bit = [u < sigmoid(l)], log p summed over bits, the bits
+ * into box_actions [B][A] as 0.0 / 1.0. */
+int ascent_bernoulli_sample(const sample_args *a) {
+    const int B = a->batch, A = a->sizes[a->num_linear];
+    float *mem = malloc(sizeof(float) * mlp_scratch(a));
+    const float *logits = mlp_forward(a, mem);
+    if (!logits) return 1;
+    for (int i = 0; i < B; i++) {
+        const float *l_i = logits + (size_t)i * A, *u_i = a->uniforms + (size_t)i * A;
+        float *x_i = a->box_actions + (size_t)i * A;
+        float log_prob = 0.0f;
+        for (int j = 0; j < A; j++) {
+            const float l = l_i[j];
+            x_i[j] = u_i[j] < 1.0f / (1.0f + expf(-l)) ? 1.0f : 0.0f;
+            log_prob += -((l < 0.0f ? -l : 0.0f) + log1pf(expf(-fabsf(l)))) - (1.0f - x_i[j]) * l;
         }
         a->log_probs[i] = log_prob;
     }
