@@ -227,6 +227,21 @@ def test_reinforce_learns_from_pixels(tmp_path):
     assert ascent.evaluate(run.run_dir, episodes=200, seed=1)["mean_return"] >= 0.9
 
 
+def test_trpo_learns_from_pixels(tmp_path):
+    """TRPO's natural gradient over a CNN: its gradients come out channels-last (the encoder's input
+    layout), which the flat parameter vector must read in the parameters' own order."""
+    from ascent.algos.trpo import flat
+
+    conv = torch.nn.Conv2d(2, 3, 3)
+    x = torch.randn(4, 2, 6, 6).contiguous(memory_format=torch.channels_last)
+    (grad,) = torch.autograd.grad(conv(x).square().sum(), [conv.weight])
+    assert not grad.is_contiguous()
+    assert torch.equal(flat([grad, conv.bias]), torch.cat([grad.contiguous().view(-1), conv.bias.view(-1)]))
+    run = ascent.train("trpo", "ascent/PixelCue-v0", seed=0, steps=4096, out=tmp_path / "r", progress=False,
+                       overrides={"num_envs": 8, "num_steps": 64})
+    assert ascent.evaluate(run.run_dir, episodes=200, seed=1)["mean_return"] >= 0.85
+
+
 def test_loaded_agent_takes_dict_observations_as_the_env_gives_them(trained):
     agent = ascent.load(trained["ascent/DictCue-v0"].run_dir)
     env = gym.make("ascent/DictCue-v0")

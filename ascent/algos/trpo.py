@@ -10,11 +10,11 @@ an accelerator) computes for TRPO.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torch.distributions import Distribution, kl_divergence
-from torch.nn.utils import parameters_to_vector, vector_to_parameters
+from torch.nn.utils import vector_to_parameters
 
 from ascent.accel import Gradient, Metrics
 from ascent.algos.common import Batch, adam, explained_variance, gae_batch, minibatches
@@ -24,6 +24,13 @@ from ascent.policy import ActorCritic
 from ascent.rollout import Rollout
 
 Config = TRPOConfig
+
+
+def flat(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
+    """The tensors end to end, each in its logical (row-major) order, as ``vector_to_parameters``
+    writes them back: a CNN's gradients come out channels-last, which ``parameters_to_vector``
+    cannot view flat."""
+    return torch.cat([t.reshape(-1) for t in tensors])
 
 
 def conjugate_gradient(
@@ -53,10 +60,10 @@ def fisher_vector_product(mean_kl: torch.Tensor, params: list[torch.nn.Parameter
     gradient and value vanish at the old parameters) with respect to ``params``, flattened."""
     # grad KL as a differentiable function of the parameters, built once: each product
     # F v = d(grad KL . v)/d theta is then one backward pass through this graph
-    kl_grad = parameters_to_vector(torch.autograd.grad(mean_kl, params, create_graph=True))
+    kl_grad = flat(torch.autograd.grad(mean_kl, params, create_graph=True))
 
     def product(v: torch.Tensor) -> torch.Tensor:
-        return parameters_to_vector(torch.autograd.grad(kl_grad @ v, params, retain_graph=True)).detach() + damping * v
+        return flat(torch.autograd.grad(kl_grad @ v, params, retain_graph=True)).detach() + damping * v
 
     return product
 
@@ -97,13 +104,13 @@ def update(
     with torch.no_grad():
         old_dist = policy.dist(batch.obs)
     surrogate_loss, mean_kl = loss(policy, batch, old_dist)
-    g = parameters_to_vector(torch.autograd.grad(-surrogate_loss, params, retain_graph=True))
+    g = flat(torch.autograd.grad(-surrogate_loss, params, retain_graph=True))
     fisher_vector = fisher_vector_product(mean_kl, params, cfg.cg_damping)
     direction = conjugate_gradient(fisher_vector, g, cfg.cg_iters)
     quad = direction @ fisher_vector(direction)
     step_size = torch.sqrt(2.0 * cfg.max_kl / quad.clamp_min(1e-12))
     full_step = step_size * direction
-    old_params = parameters_to_vector(params).detach().clone()
+    old_params = flat(params).detach().clone()
     old_surr = -surrogate_loss.item()
 
     accepted, kl_after, improvement, fraction = False, 0.0, 0.0, 1.0
