@@ -120,9 +120,11 @@ class Agent:
         spec = self.policy.action
         if mask is not None and not isinstance(obs, (dict, tuple)):
             row = np.asarray(obs, dtype=np.float32).reshape(-1)
+            nvec = spec.nvec if spec.kind == "multi_discrete" else (spec.n,)
             if row.size == self.policy.obs_dim - self.policy.mask_width:  # a vector, as the env flattened it
-                nvec = spec.nvec if spec.kind == "multi_discrete" else (spec.n,)
                 return np.concatenate([row, masks.check_mask(mask, nvec, "given to act()")])
+            if row.size == self.policy.obs_dim:  # make_env()'s row, which ends in its mask: the mask given replaces it
+                return np.concatenate([row[:-self.policy.mask_width], masks.check_mask(mask, nvec, "given to act()")])
         wrapper = self._mask_wrapper()
         if mask is None and isinstance(obs, dict) and masks.MASK_KEY in obs:
             mask = obs[masks.MASK_KEY]

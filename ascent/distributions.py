@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from torch.distributions import Bernoulli, Categorical, Distribution, Independent, Normal
+from torch.distributions import Bernoulli, Categorical, Distribution, Independent, Normal, kl_divergence, register_kl
 
 __all__ = ["ActionSpec", "make_head", "masked_logits", "MASKED_LOGIT", "CategoricalHead", "GaussianHead",
            "MultiCategoricalHead", "BernoulliHead", "MultiCategorical", "categorical", "diagonal_gaussian", "multi_categorical", "independent_bernoulli",
@@ -123,6 +123,12 @@ class MultiCategorical(Distribution):
     @property
     def mode(self) -> torch.Tensor:
         return torch.stack([p.logits.argmax(-1) for p in self.parts], -1)
+
+
+@register_kl(MultiCategorical, MultiCategorical)
+def _kl_multi_categorical(p: MultiCategorical, q: MultiCategorical) -> torch.Tensor:
+    """KL of independent components: the sum of theirs (TRPO's trust region over a MultiDiscrete policy)."""
+    return torch.stack([kl_divergence(a, b) for a, b in zip(p.parts, q.parts)], -1).sum(-1)
 
 
 def multi_categorical(logits: torch.Tensor, nvec: tuple[int, ...]) -> Distribution:

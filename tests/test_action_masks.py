@@ -182,6 +182,10 @@ def test_a_masked_agent_acts_on_the_envs_observation_and_mask(masked_run: Path) 
         agent.act(obs, action_mask=np.zeros(6))
     with pytest.raises(AscentError, match="has 4 entries, and the action space needs 6"):
         agent.act(obs, action_mask=np.ones(4))
+    row, _ = agent.make_env().reset(seed=0)  # the row ends in the env's own mask: a mask given replaces it
+    only = np.zeros(6)
+    only[5] = 1.0
+    assert agent.act(row, deterministic=True, action_mask=only) == 5
 
 
 def test_a_masked_export_applies_the_mask(masked_run: Path, tmp_path: Path) -> None:

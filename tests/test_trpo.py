@@ -145,3 +145,21 @@ def test_a_per_dimension_radius_is_max_kl_and_damping_times_the_action_dims():
     m = ALGORITHMS["trpo"].update(policy, ALGORITHMS["trpo"].make_optimizers(policy, cfg), batch, cfg, 0.0)
     assert m["policy/step_fraction"] == 1.0  # the full step, so the comparison is of the step itself
     torch.testing.assert_close(parameters_to_vector(params).detach() - theta0, expected, rtol=1e-5, atol=1e-9)
+
+
+def test_a_multidiscrete_policys_kl_is_the_sum_over_its_parts_and_trpo_learns_one(tmp_path):
+    """TRPO's trust region over independent components: KL(p || q) = sum_k KL(p_k || q_k)."""
+    from torch.distributions import Categorical, kl_divergence
+
+    import ascent
+    from ascent.distributions import multi_categorical
+
+    torch.manual_seed(0)
+    p_logits, q_logits = torch.randn(5, 7), torch.randn(5, 7)
+    got = kl_divergence(multi_categorical(p_logits, (3, 4)), multi_categorical(q_logits, (3, 4)))
+    want = sum(kl_divergence(Categorical(logits=a), Categorical(logits=b))
+               for a, b in zip(p_logits.split([3, 4], -1), q_logits.split([3, 4], -1)))
+    assert torch.allclose(got, want)
+    run = ascent.train("trpo", "ascent/DigitMatch-v0", seed=0, steps=4096, out=tmp_path / "r", progress=False,
+                       overrides={"num_envs": 8, "num_steps": 64})
+    assert ascent.evaluate(run.run_dir, episodes=100, seed=1, deterministic=True)["mean_return"] == 1.0
