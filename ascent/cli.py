@@ -117,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--episodes", type=int, help="episodes per batch (RUN_DIR and ALGO ENV_ID forms; default 8)")
     d.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config field (ALGO ENV_ID form), or warmup_steps / model_path (text:TASK form)")
+    d.add_argument("--env-kwargs", action="append", default=[], metavar="KEY=VALUE",
+                   help="argument to gym.make (ALGO ENV_ID form; a run directory keeps its own)")
     d.add_argument("--out", help="directory for diagnostics.csv/.png (default: the run directory)")
 
     sw = sub.add_parser("sweep", help="a grid of configs over K seeds; one run directory per trial, a report")
@@ -450,9 +452,9 @@ def _diagnose(args: argparse.Namespace) -> int:
 
     text = len(args.target) == 1 and args.target[0].startswith("text:")
     form = "text:TASK" if text else "RUN_DIR" if len(args.target) == 1 else "ALGO ENV_ID"
-    ignored = {"text:TASK": ("steps", "points", "episodes"), "RUN_DIR": ("seed", "steps", "points", "set"),
-               "ALGO ENV_ID": ()}[form]
-    given = [f"--{name}" for name in ignored if getattr(args, name) not in (None, [])]
+    ignored = {"text:TASK": ("steps", "points", "episodes", "env_kwargs"),
+               "RUN_DIR": ("seed", "steps", "points", "set", "env_kwargs"), "ALGO ENV_ID": ()}[form]
+    given = [f"--{name.replace('_', '-')}" for name in ignored if getattr(args, name) not in (None, [])]
     if given:
         raise AscentError(f"{', '.join(given)}: not for the {form} form of diagnose, which would ignore it")
     args.seed = 0 if args.seed is None else args.seed
@@ -497,7 +499,8 @@ def _diagnose(args: argparse.Namespace) -> int:
             stop = args.steps * k // args.points
             if k == 1:
                 result = ascent.train(algo, env_id, seed=args.seed, steps=args.steps, target=float("inf"), out=run,
-                                      overrides=_parse_sets(args.set), progress=False, stop_at_steps=stop)
+                                      overrides=_parse_sets(args.set), env_kwargs=_env_kwargs(args) or None,
+                                      progress=False, stop_at_steps=stop)
             else:
                 result = ascent.train(algo, resume=run, progress=False, stop_at_steps=stop)
             stats = run_diagnosis(run, step=result.steps, batches=args.batches, episodes=args.episodes, out_dir=out)

@@ -86,6 +86,18 @@ def test_diagnose_cli_on_a_run_dir(tmp_path, cli_env):
     assert (out / "diagnostics.csv").exists() and (out / "diagnostics.png").exists()
 
 
+def test_diagnose_cli_trains_with_env_kwargs_and_refuses_them_for_a_run_dir(tmp_path, cli_env):
+    out = tmp_path / "d"
+    p = subprocess.run([ascent_bin(), "diagnose", "ppo", "ascent/MaskedPick-v0", "--steps", "512", "--points", "1",
+                        "--batches", "2", "--episodes", "2", "--env-kwargs", "nvec=[4]", "--set", "num_envs=2",
+                        "--set", "num_steps=128", "--out", str(out)], capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 0, p.stderr
+    assert "nvec = [4]" in (out / "run" / "config.toml").read_text()
+    p = subprocess.run([ascent_bin(), "diagnose", str(out / "run"), "--env-kwargs", "nvec=[4]"],
+                       capture_output=True, text=True, env=cli_env)
+    assert p.returncode == 2 and "--env-kwargs: not for the RUN_DIR form" in p.stderr and "Traceback" not in p.stderr
+
+
 def test_policy_without_critic_reports_critic_free_estimators():
     torch.manual_seed(0)
     cfg = make_config("reinforce", "CartPole-v1", {"baseline": "none"}, preset=None)
