@@ -93,11 +93,11 @@ class Agent:
             probe.close()
         if isinstance(obs, np.ndarray) and obs.dtype != object and obs.shape[-1:] == (self.policy.obs_dim,):
             return obs  # already flat
-        key = (self.meta.get("image") or {}).get("key")  # a Dict of an image and vectors: its pixels first
+        keys = (self.meta.get("image") or {}).get("keys")  # a Dict of images and vectors: their pixels first
 
         def flat(o: Any) -> np.ndarray:
-            if key is not None and isinstance(self._space, gym.spaces.Dict):
-                return image_first_row(self._space, key, o)
+            if keys is not None and isinstance(self._space, gym.spaces.Dict):
+                return image_first_row(self._space, keys, o)
             return np.asarray(gym.spaces.flatten(self._space, o))
         return np.stack([flat(o) for o in obs]) if isinstance(obs, list) else flat(obs)
 

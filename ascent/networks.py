@@ -64,12 +64,14 @@ class ImageEncoder(nn.Module):
     convolutions and 128 units. ``kind="flatten"`` has no parameters: the scaled frame itself,
     flattened, is the feature vector (for frames as small as MinAtar's 10 x 10).
 
-    ``extra`` columns after the pixels (the vectors of a Dict observation beside its image) join
-    the features as they are, after the image's, as SB3's ``CombinedExtractor`` concatenates them.
+    A Dict observation's row (``ascent.envs.multi_input``): ``more`` describes the images after
+    this one (``{"shape", "layout", "scale"}`` each), every one read by an encoder of its own, and
+    ``extra`` columns after the pixels (the Dict's vectors) join the features as they are, after
+    the images', as SB3's ``CombinedExtractor`` concatenates them.
     """
 
     def __init__(self, shape: Sequence[int], layout: str = "HWC", scale: float = 255.0, kind: str = "cnn",
-                 extra: int = 0) -> None:
+                 extra: int = 0, more: Sequence[dict] = ()) -> None:
         super().__init__()
         self.scale = float(scale)  # 255 for pixels, 1 for binary planes
         shape = tuple(int(d) for d in shape)
@@ -81,6 +83,7 @@ class ImageEncoder(nn.Module):
         self.pixels, self.extra = int(math.prod(shape)), int(extra)
         if kind == "flatten":
             self.features = self.pixels + self.extra
+            self._more(more)
             return
         if kind != "cnn":
             raise ValueError(f"image encoder {kind!r}: use 'cnn' or 'flatten'")
@@ -102,11 +105,23 @@ class ImageEncoder(nn.Module):
             flat = self.convs(torch.zeros(1, c, h, w)).shape[1]
         self.project = nn.Sequential(_init(nn.Linear(flat, self.features), math.sqrt(2)), relu())
         self.features += self.extra
+        self._more(more)
+
+    def _more(self, more: Sequence[dict]) -> None:
+        """The other images' encoders, and where each image's pixels end in the row."""
+        encoders = [ImageEncoder(m["shape"], m.get("layout", "HWC"), m.get("scale", 255.0), self.kind) for m in more]
+        self.others = nn.ModuleList(encoders)
+        self.features += sum(e.features for e in encoders)
+        self.ends = [self.pixels]
+        for e in encoders:
+            self.ends.append(self.ends[-1] + e.pixels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.extra:
+        if self.extra or len(self.others):
             x = x.reshape(x.shape[0], -1)
-            return torch.cat([self._image(x[:, :self.pixels]), x[:, self.pixels:]], -1)
+            parts = [self._image(x[:, :self.pixels])]
+            parts += [e(x[:, a:b]) for e, a, b in zip(self.others, self.ends, self.ends[1:])]
+            return torch.cat([*parts, x[:, self.ends[-1]:]], -1)
         return self._image(x)
 
     def _image(self, x: torch.Tensor) -> torch.Tensor:

@@ -91,7 +91,7 @@ class ActorCritic(nn.Module):
     def _encoder(self) -> ImageEncoder:
         assert self.image is not None
         return ImageEncoder(self.image["shape"], self.image["layout"], self.image.get("scale", 255.0),
-                            self._image_encoder, self.image.get("extra", 0))
+                            self._image_encoder, self.image.get("extra", 0), self.image.get("more", ()))
 
     def _net(self, hidden: Sequence[int], out_dim: int, activation: str, out_gain: float) -> nn.Sequential:
         if self.encoder is not None:

@@ -21,6 +21,7 @@ ENVS = [
     ("ascent/TupleCue-v0", {}),
     ("ascent/PixelCue-v0", {}),  # an image, the CNN
     ("ascent/CameraCue-v0", {"env_kwargs": {"masked": True}}),  # a camera, a vector and a mask in one Dict
+    ("ascent/CameraCue-v0", {"env_kwargs": {"cameras": 2}}),  # two cameras, a CNN each
     ("ascent/MaskedPick-v0", {"env_kwargs": {"nvec": (3, 3)}}),  # a masked MultiDiscrete
     ("ascent/MaskedPick-v0", {"env_kwargs": {"pixels": True, "mask_in": "observation"}}),  # masked pixels
     ("ascent/MaskedPick-v0", {"normalize_obs": True, "env_kwargs": {"mask_in": "method"}}),

@@ -269,7 +269,7 @@ def test_a_dict_of_an_image_and_a_vector_reads_the_image_with_the_cnn(trained, t
     vec = make_env("ascent/CameraCue-v0", 2)
     try:
         assert vec.obs_dim == 101 and vec.image == {"shape": [10, 10, 1], "layout": "HWC", "scale": 255.0,
-                                                   "key": "camera", "extra": 1}
+                                                   "keys": ["camera"], "more": [], "extra": 1}
         rows = vec.reset(seed=0)
     finally:
         vec.close()
@@ -282,7 +282,7 @@ def test_a_dict_of_an_image_and_a_vector_reads_the_image_with_the_cnn(trained, t
     assert isinstance(encoder, ImageEncoder) and encoder.extra == 1 and encoder.features == 128 + 1
     dicts = [env.reset(seed=i)[0] for i in range(200)]
     acts = agent.act(dicts, deterministic=True)
-    flat = np.stack([image_first_row(env.observation_space, "camera", o) for o in dicts])
+    flat = np.stack([image_first_row(env.observation_space, ["camera"], o) for o in dicts])
     np.testing.assert_array_equal(acts, agent.act(flat, deterministic=True))
     session = ort.InferenceSession(str(export(run_dir, tmp_path / "p.onnx")))
     np.testing.assert_array_equal(session.run(None, {"obs": flat})[0].astype(np.int64), acts.astype(np.int64))
@@ -312,11 +312,32 @@ def test_a_camera_dict_with_an_action_mask_keeps_the_cnn_and_the_mask(tmp_path):
     assert hits >= 95
 
 
+def test_two_cameras_each_get_a_cnn_and_the_policy_reads_both(tmp_path):
+    """Two image entries (a head and a wrist camera): each through a CNN of its own, the rows the
+    pixels of each in the Dict's key order, then the bit; the task needs both cameras and the bit."""
+    space = gym.spaces.Dict({"left": gym.spaces.Box(0, 255, (8, 8, 3), np.uint8),
+                             "right": gym.spaces.Box(0, 255, (3, 12, 12), np.uint8)})
+    width, image, _ = observation_layout(space)
+    assert width == 8 * 8 * 3 + 3 * 12 * 12 and image is not None and image["keys"] == ["left", "right"]
+    assert image["more"] == [{"shape": [3, 12, 12], "layout": "CHW", "scale": 255.0}] and image["extra"] == 0
+    vec = make_env("ascent/CameraCue-v0", 1, env_kwargs={"cameras": 2})
+    try:
+        row = vec.reset(seed=0)[0]
+    finally:
+        vec.close()
+    obs, _ = gym.make("ascent/CameraCue-v0", cameras=2).reset(seed=0)
+    want = np.concatenate([obs["camera"].reshape(-1), obs["camera_2"].reshape(-1), obs["flip"]])
+    assert torch.equal(row, torch.as_tensor(want))
+    run = ascent.train("ppo", "ascent/CameraCue-v0", seed=0, steps=8192, out=tmp_path / "r", progress=False,
+                       overrides={"num_envs": 8, "num_steps": 32, "minibatch_size": 64, "lr": 5e-4,
+                                  "env_kwargs": {"cameras": 2}})
+    encoder = ascent.load(run.run_dir).policy.actor[0]
+    assert isinstance(encoder, ImageEncoder) and len(encoder.others) == 1 and encoder.features == 128 + 128 + 1
+    # (0.96-0.99 over seeds 0-3; either camera left out scores at most 0.75)
+    assert ascent.evaluate(run.run_dir, episodes=200, seed=123, deterministic=True)["mean_return"] >= 0.9
+
+
 def test_an_image_dict_that_cannot_apply_is_one_clear_error(tmp_path):
-    two = gym.spaces.Dict({"left": gym.spaces.Box(0, 255, (8, 8, 3), np.uint8),
-                           "right": gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)})
-    with pytest.raises(ascent.AscentError, match="holds 2 images .*ascent's CNN reads one"):
-        observation_layout(two)
     with pytest.raises(ascent.AscentError, match="a Dict of both; set frame_stack=0"):
         ascent.train("ppo", "ascent/CameraCue-v0", steps=64, out=tmp_path / "r", progress=False,
                      overrides={"frame_stack": 2})

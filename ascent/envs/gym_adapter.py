@@ -25,7 +25,7 @@ from gymnasium.vector.utils import CloudpickleWrapper
 from ascent.distributions import ActionSpec
 from ascent.envs import Step, atari, masks
 from ascent.envs.frames import stack_frames, stacked_image
-from ascent.envs.multi_input import ImageFirst, image_key
+from ascent.envs.multi_input import ImageFirst, image_keys
 from ascent.errors import AscentError, suggest
 from ascent.networks import image_layout
 
@@ -204,23 +204,21 @@ def observation_layout(space: gym.Space) -> tuple[int, dict | None, bool]:
     Box observations are used as they are (reshaped to a vector); Dict, Tuple, Discrete,
     MultiDiscrete and MultiBinary ones are flattened by Gymnasium's ``flatten`` (Discrete parts
     one-hot, Dict keys in sorted order); images (uint8, or bool planes) keep their shape for the CNN
-    encoder. A Dict of one image and vectors is flattened image first (``ascent.envs.multi_input``):
-    its description then names the image's ``key`` and the ``extra`` columns after the pixels.
+    encoder. A Dict of images and vectors is flattened images first (``ascent.envs.multi_input``):
+    its description is the first image's, with the image entries' ``keys``, the other images'
+    descriptions (``more``) and the ``extra`` columns after the pixels.
     """
     if is_image(space):
         shape = tuple(space.shape or ())
         scale = 255.0 if space.dtype == np.uint8 else 1.0  # what the encoder divides by: pixels, or bits
         return int(np.prod(shape)), {"shape": list(shape), "layout": image_layout(shape), "scale": scale}, False
-    if isinstance(space, gym.spaces.Dict):
-        images = [k for k, s in space.spaces.items() if is_image(s)]
-        if len(images) > 1:
-            raise AscentError(f"observation space {space} holds {len(images)} images ({', '.join(images)}); ascent's "
-                              "CNN reads one: wrap the env to stack them into one image, or to drop all but one")
-        key = image_key(space, is_image)
-        if key is not None and _flattenable(space):
-            pixels, image, _ = observation_layout(space.spaces[key])
-            extra = int(gym.spaces.flatdim(space)) - int(gym.spaces.flatdim(space.spaces[key]))
-            return pixels + extra, {**(image or {}), "key": key, "extra": extra}, True
+    keys = image_keys(space, is_image)
+    if keys is not None and _flattenable(space):
+        assert isinstance(space, gym.spaces.Dict)
+        images = [observation_layout(space.spaces[k])[1] or {} for k in keys]
+        pixels = sum(int(np.prod(space.spaces[k].shape or ())) for k in keys)
+        extra = int(gym.spaces.flatdim(space)) - sum(int(gym.spaces.flatdim(space.spaces[k])) for k in keys)
+        return pixels + extra, {**images[0], "keys": list(keys), "more": images[1:], "extra": extra}, True
     if isinstance(space, gym.spaces.Box):
         return int(np.prod(space.shape)), None, False
     if _flattenable(space):
@@ -287,12 +285,12 @@ class GymnasiumVecEnv:
                 inner = masks.ActionMaskObservation(probe, mask, env_id)
                 # the pixels as the CNN reads them, then the mask; or one flat vector ending in it
                 self.obs_dim, self.image, flatten = observation_layout(
-                    inner.inner if is_image(inner.inner) or inner.image_key else inner.observation_space)
+                    inner.inner if is_image(inner.inner) or inner.image_keys else inner.observation_space)
                 self.obs_dim, flatten = self.obs_dim + (self.action.param_dim if self.image else 0), False
                 self.action = dataclasses.replace(self.action, masked=True)
             self.reports_games = atari.reports_games(probe)
             frame = self.image  # one frame, as stacking reads it
-            if frame_stack and frame is not None and "key" in frame:
+            if frame_stack and frame is not None and "keys" in frame:
                 raise AscentError(f"frame_stack={frame_stack} stacks images or vectors, and {env_id}'s observations are "
                                   f"a Dict of both; set frame_stack=0 (or stack the frames in the env)")
             if frame_stack and frame is not None:
@@ -316,8 +314,8 @@ class GymnasiumVecEnv:
             env = make_one()
             if mask is not None:  # flattens the rest of the observation itself
                 env = masks.ActionMaskObservation(env, mask, env_id)
-            elif flatten and frame is not None and "key" in frame:
-                env = ImageFirst(env, frame["key"])  # the pixels first, for the CNN, then the vectors
+            elif flatten and frame is not None and "keys" in frame:
+                env = ImageFirst(env, frame["keys"])  # the pixels first, for the CNNs, then the vectors
             elif flatten:
                 env = gym.wrappers.FlattenObservation(env)
             return stack_frames(env, frame_stack, frame)

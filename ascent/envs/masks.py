@@ -23,7 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ascent.envs.multi_input import image_first_row, image_first_space, image_key
+from ascent.envs.multi_input import image_first_row, image_first_space, image_keys
 from ascent.errors import AscentError
 
 __all__ = ["MASK_KEY", "SOURCES", "mask_source", "ActionMaskObservation", "mask_width", "check_mask", "as_trained"]
@@ -128,9 +128,9 @@ class ActionMaskObservation(gym.Wrapper):
         self.inner = space  # the observation without its mask
         from ascent.envs.gym_adapter import is_image
 
-        # a Dict of one image and vectors: flattened image first, for the CNN (ascent.envs.multi_input)
-        self.image_key = image_key(space, is_image)
-        flat = (image_first_space(space, self.image_key) if self.image_key and isinstance(space, gym.spaces.Dict)
+        # a Dict of images and vectors: flattened images first, for the CNNs (ascent.envs.multi_input)
+        self.image_keys = image_keys(space, is_image)
+        flat = (image_first_space(space, self.image_keys) if self.image_keys and isinstance(space, gym.spaces.Dict)
                 else gym.spaces.flatten_space(space))
         if not isinstance(flat, gym.spaces.Box):
             raise AscentError(f"{env_id}'s observation space {space} does not flatten to a vector")
@@ -166,9 +166,9 @@ class ActionMaskObservation(gym.Wrapper):
 
     def flatten(self, rest: Any) -> np.ndarray:
         """The observation without its mask as the row's first columns."""
-        if self.image_key is not None:
+        if self.image_keys is not None:
             assert isinstance(self.inner, gym.spaces.Dict)
-            return image_first_row(self.inner, self.image_key, rest)
+            return image_first_row(self.inner, self.image_keys, rest)
         return np.asarray(gym.spaces.flatten(self.inner, rest), dtype=np.float32)
 
 

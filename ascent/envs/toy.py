@@ -323,13 +323,20 @@ class PixelCue(_OneStep):
 class CameraCue(_OneStep):
     """A Dict of a camera (``PixelCue``'s 10x10 frame) and a ``flip`` bit: name the half the square
     is in, or the other half where the bit is set. Either entry alone scores a coin flip.
+    ``cameras=2`` adds a second camera (``camera_2``) with a square of its own, and the answer is
+    then the half of the square in the camera the bit points at (``camera`` at 0, ``camera_2`` at 1):
+    without either camera a policy scores at most 0.75.
     ``masked`` adds an ``action_mask`` entry that allows both actions (the plumbing of a masked
     robot's observation, not a constraint)."""
 
-    def __init__(self, masked: bool = False) -> None:
-        self._camera = PixelCue()
-        spaces: dict[str, gym.Space] = {"camera": self._camera.observation_space,
+    def __init__(self, masked: bool = False, cameras: int = 1) -> None:
+        if cameras not in (1, 2):
+            raise ValueError(f"cameras={cameras} must be 1 or 2")
+        self._cameras = [PixelCue() for _ in range(cameras)]
+        spaces: dict[str, gym.Space] = {"camera": self._cameras[0].observation_space,
                                         "flip": gym.spaces.Box(0.0, 1.0, (1,), np.float32)}
+        if cameras == 2:
+            spaces["camera_2"] = self._cameras[1].observation_space
         if masked:
             spaces["action_mask"] = gym.spaces.MultiBinary(2)
         self.masked = masked
@@ -337,16 +344,20 @@ class CameraCue(_OneStep):
         self.action_space = gym.spaces.Discrete(2)
 
     def _draw(self) -> dict[str, np.ndarray]:
-        self._camera._np_random = self.np_random  # one generator for the frame and the bit
-        frame = self._camera._draw()
+        obs: dict[str, np.ndarray] = {}
+        for i, camera in enumerate(self._cameras):
+            camera._np_random = self.np_random  # one generator for the frames and the bit
+            obs["camera" if i == 0 else f"camera_{i + 1}"] = camera._draw()
         self._flip = int(self.np_random.integers(0, 2))
-        obs = {"camera": frame, "flip": np.array([self._flip], np.float32)}
+        obs["flip"] = np.array([self._flip], np.float32)
         if self.masked:
             obs["action_mask"] = np.ones(2, np.int8)
         return obs
 
     def _score(self, action: Any) -> float:
-        return float(int(action) == self._camera._right ^ self._flip)
+        if len(self._cameras) == 2:
+            return float(int(action) == self._cameras[self._flip]._right)
+        return float(int(action) == self._cameras[0]._right ^ self._flip)
 
 
 class SlowCartPole(gym.Wrapper):
