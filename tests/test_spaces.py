@@ -320,6 +320,9 @@ def test_two_cameras_each_get_a_cnn_and_the_policy_reads_both(tmp_path):
     width, image, _ = observation_layout(space)
     assert width == 8 * 8 * 3 + 3 * 12 * 12 and image is not None and image["keys"] == ["left", "right"]
     assert image["more"] == [{"shape": [3, 12, 12], "layout": "CHW", "scale": 255.0}] and image["extra"] == 0
+    # a Dict of one image alone (Gymnasium's AddRenderObservation's {"pixels": ...}) is an image too
+    width, image, _ = observation_layout(gym.spaces.Dict({"pixels": gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)}))
+    assert width == 192 and image is not None and image["keys"] == ["pixels"] and image["extra"] == 0
     vec = make_env("ascent/CameraCue-v0", 1, env_kwargs={"cameras": 2})
     try:
         row = vec.reset(seed=0)[0]
