@@ -44,8 +44,7 @@ class Agent:
         import gymnasium as gym
 
         from ascent.envs import atari, masks
-        from ascent.envs.frames import stack_frames
-        from ascent.envs.gym_adapter import check_env_id, observation_layout
+        from ascent.envs.gym_adapter import check_env_id, is_image, observation_layout, policy_env
 
         check_env_id(self.env_id)  # registers MinAtar and ALE ids from their packages
         name = self.env_id.split(":", 1)[-1]
@@ -54,11 +53,12 @@ class Agent:
             return atari.make(name, False, **kwargs)
         env = gym.make(self.env_id, **kwargs)
         stack = self.config.frame_stack
-        if self.policy.action.masked:
-            env = masks.as_trained(env, self.env_id)
-        elif self.meta.get("flatten_obs") and stack > 1:
-            env = gym.wrappers.FlattenObservation(env)  # flattened before stacking, as in training
-        return stack_frames(env, stack, observation_layout(env.observation_space)[1] if stack > 1 else None)
+        mask = masks.trained_source(env, self.env_id) if self.policy.action.masked else None
+        space = env.observation_space
+        # one frame, as training stacked it (an image's, where the mask comes beside it; else the
+        # vector's, None); a Dict flattened only where it is stacked, so act() takes it as it comes
+        frame = (observation_layout(space)[1] if stack > 1 and (mask is None or is_image(space)) else None)
+        return policy_env(env, self.env_id, mask, bool(self.meta.get("flatten_obs")) and stack > 1, frame, stack)
 
     def _obs(self, obs: Any, action_mask: Any = None) -> tuple[torch.Tensor, bool]:
         if self.config.frame_stack > 1:  # the stacked frames, as make_env() gives them

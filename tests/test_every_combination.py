@@ -26,6 +26,7 @@ ENVS = [
     ("ascent/MaskedPick-v0", {"env_kwargs": {"pixels": True, "mask_in": "observation"}}),  # masked pixels
     ("ascent/MaskedPick-v0", {"normalize_obs": True, "env_kwargs": {"mask_in": "method"}}),
     ("ascent/Recall-v0", {"frame_stack": 2, "env_kwargs": {"pixels": "CHW"}}),  # an image stack
+    ("ascent/MaskedPick-v0", {"frame_stack": 2, "env_kwargs": {"pixels": True}}),  # an image stack, then its mask
     ("ascent/Target1D-v0", {"normalize_obs": True}),  # Box actions
 ]
 

@@ -109,9 +109,33 @@ def test_a_stack_of_two_frames_solves_the_pixel_recall(tmp_path: Path) -> None:
         minatar.close()
 
 
+@pytest.mark.parametrize("mask_in", ["info", "method"])
+def test_an_image_stack_keeps_the_newest_mask_after_the_stacked_pixels(mask_in: str, tmp_path: Path) -> None:
+    kw = {"pixels": True, "mask_in": mask_in}
+    env = make_env("ascent/MaskedPick-v0", 2, env_kwargs=kw, frame_stack=3)
+    try:
+        assert env.obs_dim == 3 * 100 + 6 and env.image is not None and env.image["shape"] == [10, 10, 3]
+        first = env.reset(seed=0)
+        step = env.step(torch.zeros(2, dtype=torch.long) + first[:, -6:].argmax(1))  # an allowed action each
+        pixels = step.obs[:, :300].reshape(2, 10, 10, 3)
+        assert torch.equal(pixels[..., 1], first[:, :300].reshape(2, 10, 10, 3)[..., 2])  # the frames shift by one
+    finally:
+        env.close()
+    run = ascent.train("ppo", "ascent/MaskedPick-v0", steps=4096, seed=0, out=tmp_path / "r", progress=False,
+                       env_kwargs=kw, overrides={**SETS, "frame_stack": 3})
+    assert ascent.evaluate(run.run_dir, episodes=10, deterministic=True)["mean_return"] >= 7.0  # uniform: ~2.6
+    agent = ascent.load(run.run_dir)
+    played = agent.make_env()
+    obs, info = played.reset(seed=1)
+    mask = info["action_mask"] if mask_in == "info" else played.get_wrapper_attr("action_masks")()
+    assert obs.shape == (306,) and obs[-6:].tolist() == np.asarray(mask, dtype=np.float32).tolist()
+    assert mask[agent.act(obs, deterministic=True)] == 1
+
+
 @pytest.mark.parametrize(("env_id", "sets", "words"), [
     ("ALE/Pong-v5", {}, "ALE/Pong-v5's Atari preprocessing stacks 4 frames already; set frame_stack=0"),
-    ("ascent/MaskedPick-v0", {"env_kwargs": {"pixels": True}}, "images come with an action mask"),
+    ("ascent/MaskedPick-v0", {"env_kwargs": {"pixels": True, "mask_in": "observation"}},
+     "comes in a Dict beside its action mask, which ascent does not stack"),
     ("CartPole-v1", {"env_backend": "torch"}, "needs env_backend='gymnasium'"),
 ])
 def test_a_stack_that_cannot_apply_is_one_clear_error(env_id: str, sets: dict, words: str, tmp_path: Path) -> None:

@@ -229,6 +229,24 @@ def observation_layout(space: gym.Space) -> tuple[int, dict | None, bool]:
     )
 
 
+def policy_env(env: gym.Env, env_id: str, mask: str | None, flatten: bool, frame: dict[str, Any] | None,
+               frame_stack: int) -> gym.Env:
+    """One env with its observations as the policy reads them: the action mask appended where it
+    gives one (``mask``, a ``masks.mask_source`` answer), Dict and Tuple observations flattened
+    (images first, ``frame["keys"]``), and the last ``frame_stack`` observations stacked (an
+    image's along its channels, ``frame`` being one frame's description; under the mask, so the
+    newest mask alone follows the stacked pixels)."""
+    if mask is not None and frame is not None and frame_stack > 1:
+        return masks.ActionMaskObservation(stack_frames(env, frame_stack, frame), mask, env_id)
+    if mask is not None:  # flattens the rest of the observation itself
+        env = masks.ActionMaskObservation(env, mask, env_id)
+    elif flatten and frame is not None and "keys" in frame:
+        env = ImageFirst(env, frame["keys"])  # the pixels first, for the CNNs, then the vectors
+    elif flatten:
+        env = gym.wrappers.FlattenObservation(env)
+    return stack_frames(env, frame_stack, frame)
+
+
 # Attributes of an unwrapped classic-control env that, with its RNG, make up its whole state.
 _STATE_TYPES = (np.ndarray, float, int, bool, np.floating, np.integer, type(None), tuple)
 
@@ -297,13 +315,16 @@ class GymnasiumVecEnv:
                 if factory is None and atari.is_atari(name):
                     raise AscentError(f"frame_stack={frame_stack}: {env_id}'s Atari preprocessing stacks "
                                       f"{atari.FRAME_STACK} frames already; set frame_stack=0")
-                if mask is not None:
-                    raise AscentError(f"frame_stack={frame_stack} stacks an image's channels, and {env_id}'s images "
-                                      "come with an action mask, which ascent does not stack with them yet; set "
-                                      "frame_stack=0, or action_masks=false")
+                if mask == "observation":
+                    raise AscentError(f"frame_stack={frame_stack} stacks an image's channels, and {env_id}'s image "
+                                      "comes in a Dict beside its action mask, which ascent does not stack; set "
+                                      "frame_stack=0, or give the mask in info['action_mask']")
                 if frame_stack > 1:
                     self.image = stacked_image(frame, frame_stack)
-            self.obs_dim *= max(frame_stack, 1)  # the frames oldest first, so an action mask stays last
+            if mask is not None and frame is not None:  # the stacked pixels, then the newest mask
+                self.obs_dim += (max(frame_stack, 1) - 1) * (self.obs_dim - self.action.param_dim)
+            else:
+                self.obs_dim *= max(frame_stack, 1)  # the frames oldest first, so an action mask stays last
         finally:
             probe.close()
         self.action_mask = mask  # where the env gives its action mask (a key of masks.SOURCES), or None
@@ -311,14 +332,7 @@ class GymnasiumVecEnv:
         self.max_episode_steps = None if spec is None else spec.max_episode_steps
 
         def make_flat() -> gym.Env:
-            env = make_one()
-            if mask is not None:  # flattens the rest of the observation itself
-                env = masks.ActionMaskObservation(env, mask, env_id)
-            elif flatten and frame is not None and "keys" in frame:
-                env = ImageFirst(env, frame["keys"])  # the pixels first, for the CNNs, then the vectors
-            elif flatten:
-                env = gym.wrappers.FlattenObservation(env)
-            return stack_frames(env, frame_stack, frame)
+            return policy_env(make_one(), env_id, mask, flatten, frame, frame_stack)
 
         trainer = os.getpid()
 

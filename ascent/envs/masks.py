@@ -26,7 +26,7 @@ import numpy as np
 from ascent.envs.multi_input import image_first_row, image_first_space, image_keys
 from ascent.errors import AscentError
 
-__all__ = ["MASK_KEY", "SOURCES", "mask_source", "ActionMaskObservation", "mask_width", "check_mask", "as_trained"]
+__all__ = ["MASK_KEY", "SOURCES", "mask_source", "ActionMaskObservation", "mask_width", "check_mask", "trained_source"]
 
 MASK_KEY = "action_mask"
 # how each of ``mask_source``'s answers reads to a user
@@ -172,11 +172,11 @@ class ActionMaskObservation(gym.Wrapper):
         return np.asarray(gym.spaces.flatten(self.inner, rest), dtype=np.float32)
 
 
-def as_trained(env: gym.Env, env_id: str) -> ActionMaskObservation:
-    """``env`` as a policy trained with its action mask saw it (an evaluation's or a recording's
-    single env); AscentError where the env no longer gives a mask."""
+def trained_source(env: gym.Env, env_id: str) -> str:
+    """Where ``env`` gives the action mask a policy was trained with (``mask_source``'s answer);
+    AscentError where it no longer gives one."""
     source = mask_source(env)
     if source is None:
         raise AscentError(f"{env_id} no longer gives the action mask this agent was trained with (info['{MASK_KEY}'], "
                           "an action_masks() method or a Dict observation's entry)")
-    return ActionMaskObservation(env, source, env_id)
+    return source
