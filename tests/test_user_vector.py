@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from gymnasium.vector import AutoresetMode
@@ -47,6 +48,18 @@ def test_a_truncated_episode_bootstraps_from_its_final_observation() -> None:
     finally:
         env.close()
         single.close()
+
+
+def test_a_run_on_an_unregistered_vector_env_says_how_to_evaluate_it(tmp_path: Path) -> None:
+    def mine() -> gym.vector.VectorEnv:  # no spec: the run records it as factory:mine
+        return gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 2, autoreset_mode=AutoresetMode.SAME_STEP)
+
+    run = ascent.train("ppo", env=mine, steps=1024, out=tmp_path / "r", progress=False, preset=None,
+                       overrides={"num_steps": 256})
+    with pytest.raises(ascent.AscentError, match=r"factory:.*mine was made by a Python factory.*gymnasium.register"):
+        ascent.evaluate(run.run_dir, episodes=2)
+    agent = ascent.load(run.run_dir)  # the policy itself loads, and acts on the user's own env
+    assert agent.act(np.zeros(4, np.float32)) in (0, 1)
 
 
 def test_a_resumed_run_on_a_users_vector_env_starts_fresh_episodes(tmp_path: Path, capsys: pytest.CaptureFixture[str]

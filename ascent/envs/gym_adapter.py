@@ -92,6 +92,10 @@ def _register_namespace(env_id: str) -> None:
 def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     """The registered spec, importing ``module:`` first; AscentError with suggestions otherwise."""
     name = env_id
+    if env_id.startswith("factory:"):  # what train() records for a Python factory's unregistered env
+        raise AscentError(f"{env_id} was made by a Python factory, which ascent cannot make again from its name: "
+                          "register the env (gymnasium.register) and train by its id, or act on your own env with "
+                          "ascent.load(RUN).act(obs)")
     try:
         if ":" in env_id:
             module, name = env_id.split(":", 1)
