@@ -183,6 +183,9 @@ def _train(algo: str, env_id: str | None, seed: int | None, steps: int | None, e
            seeds: int | list[int] | None, env: Any, env_kwargs: dict[str, Any] | None,
            on_update: Callable[[UpdateEvent], bool | None] | None, curves: bool) -> Any:
     env_id, factory, note = _env_source(env_id if env is None else env, env_kwargs)
+    if (envs := getattr(factory, "num_envs", None)) is not None and resume is None:
+        # a vector env of the user's decides the number of envs, before the config is checked
+        overrides = {"num_envs": envs, **(overrides or {})}
     if env_kwargs:
         overrides = {**(overrides or {}), "env_kwargs": dict(env_kwargs)}
     if resume is not None:  # a single run's or every seed's

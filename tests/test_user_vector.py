@@ -50,6 +50,27 @@ def test_a_truncated_episode_bootstraps_from_its_final_observation() -> None:
         single.close()
 
 
+@pytest.mark.parametrize("env_id", ["ascent/DictCue-v0", "ascent/CameraCue-v0"])
+def test_a_users_vector_env_of_dict_observations_is_flattened_as_ascents_own(env_id: str, tmp_path: Path) -> None:
+    """Row by row as ascent's own envs flatten them (a Dict's image first, for the CNN), the final
+    observation of an ending episode too; and it learns."""
+    def make() -> gym.vector.VectorEnv:
+        return gym.make_vec(env_id, num_envs=4, vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})
+
+    theirs, ours = UserVectorEnv(make(), env_id), make_env(env_id, 4)
+    try:
+        assert (theirs.obs_dim, theirs.image) == (ours.obs_dim, ours.image)
+        assert torch.equal(theirs.reset(seed=3), ours.reset(seed=3))
+        a, b = theirs.step(torch.ones(4, dtype=torch.long)), ours.step(torch.ones(4, dtype=torch.long))
+        assert bool(a.terminated.all()) and torch.equal(a.next_obs, b.next_obs) and torch.equal(a.obs, b.obs)
+    finally:
+        theirs.close()
+        ours.close()
+    run = ascent.train("ppo", env=make, steps=4096, seed=0, out=tmp_path / "r", progress=False,
+                       overrides={"num_steps": 32, "minibatch_size": 64, "lr": 1e-3})
+    assert ascent.evaluate(run.run_dir, episodes=100, seed=5)["mean_return"] >= 0.9
+
+
 def test_a_run_on_an_unregistered_vector_env_says_how_to_evaluate_it(tmp_path: Path) -> None:
     def mine() -> gym.vector.VectorEnv:  # no spec: the run records it as factory:mine
         return gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 2, autoreset_mode=AutoresetMode.SAME_STEP)
@@ -73,8 +94,6 @@ def test_a_resumed_run_on_a_users_vector_env_starts_fresh_episodes(tmp_path: Pat
 
 @pytest.mark.parametrize(("make", "sets", "words"), [
     (lambda: _cartpoles(mode=AutoresetMode.NEXT_STEP), {}, "autoresets in NEXT_STEP mode; .*SAME_STEP"),
-    (lambda: gym.make_vec("ascent/DictCue-v0", num_envs=2, vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP}),
-     {}, "gives Dict observations; .*FlattenObservation"),
     (_cartpoles, {"num_envs": 8}, "num_envs=8: the factory makes its own vector env of 4 envs"),
     (_cartpoles, {"vector_mode": "async"}, "vector_mode='async': the factory makes its own vector env"),
 ])

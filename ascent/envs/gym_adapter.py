@@ -429,7 +429,6 @@ class GymnasiumVecEnv:
             except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
                 raise AscentError(f"env {self.env_id} failed at step {self._steps + 1}: {type(e).__name__}: "
                                   f"{str(e).splitlines()[0] if str(e) else ''}") from None
-            next_raw = raw
             if self.reports_games:
                 # a game ends on a step that also ends the learner's episode: in SAME_STEP mode that
                 # step's own info is the vector env's final_info (its info is the reset's)
@@ -437,15 +436,13 @@ class GymnasiumVecEnv:
                 if "_game_score" in final:
                     self._games += [(float(final["game_score"][i]), int(final["game_length"][i]))
                                     for i in np.flatnonzero(final["_game_score"])]
-            if "_final_obs" in info:
-                mask = info["_final_obs"]
-                if mask.any():
-                    next_raw = np.array(raw, dtype=np.float32, copy=True)
-                    for i in np.flatnonzero(mask):
-                        next_raw[i] = info["final_obs"][i]
+            obs = self._rows(raw)
+            next_obs = obs
+            if "_final_obs" in info and info["_final_obs"].any():
+                next_obs = obs.copy()
+                for i in np.flatnonzero(info["_final_obs"]):
+                    next_obs[i] = self._row(info["final_obs"][i])
             self._steps += 1
-            obs = np.asarray(raw, dtype=np.float32).reshape(n, -1)
-            next_obs = np.asarray(next_raw, dtype=np.float32).reshape(n, -1)
             reward = np.asarray(reward, dtype=np.float32)
             self._check_finite(next_obs, reward)
         return Step(
@@ -456,6 +453,14 @@ class GymnasiumVecEnv:
             truncated=self._tensor(np.asarray(truncated, dtype=bool)),
             games=self.pop_games() if self.reports_games else None,
         )
+
+    def _rows(self, raw: Any) -> np.ndarray:
+        """The vector env's batch of observations as float32 rows [N, obs_dim]."""
+        return np.asarray(raw, dtype=np.float32).reshape(self.num_envs, -1)
+
+    def _row(self, one: Any) -> np.ndarray:
+        """One env's observation (an ending episode's final one) as its float32 row."""
+        return np.asarray(one, dtype=np.float32).reshape(-1)
 
     def pop_games(self) -> list[tuple[float, int]]:
         """(score, length) of the games that ended since the last call, in order (``reports_games``)."""

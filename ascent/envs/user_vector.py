@@ -5,8 +5,10 @@ where ``make_vector_env()`` returns a ``gymnasium.vector.VectorEnv`` (its own ba
 ascent steps it as it steps the vector envs it makes itself (``GymnasiumVecEnv``'s per-step
 path): the env must autoreset in the same step (``AutoresetMode.SAME_STEP``), which gives the
 final observation of an ending episode in ``info["final_obs"]`` so that truncation bootstraps
-from it, and its observations must be a Box (vectors or images). Its state is its own, so a
-resume starts fresh episodes, and the number of envs is the vector env's.
+from it. Its observations may be of any space ascent takes: Box ones as they are, Dict, Tuple and
+Discrete ones flattened row by row as ascent's own envs flatten them (a Dict's images first, for
+the CNNs). Its state is its own, so a resume starts fresh episodes, and the number of envs is the
+vector env's.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import torch
 from gymnasium.vector import AutoresetMode
 
 from ascent.envs.gym_adapter import GymnasiumVecEnv, _Shard, action_spec, observation_layout
+from ascent.envs.multi_input import image_first_row
 from ascent.errors import AscentError
 
 __all__ = ["VectorFactory", "UserVectorEnv"]
@@ -48,14 +51,20 @@ class UserVectorEnv(GymnasiumVecEnv):
         self.reports_games, self._games = False, []
         self.action = action_spec(vec.single_action_space)
         self.action_mask = None  # a user's vector env gives no mask ascent reads
-        self.obs_dim, self.image, _ = observation_layout(vec.single_observation_space)
+        space = vec.single_observation_space
+        self.obs_dim, self.image, flatten = observation_layout(space)
+        keys = (self.image or {}).get("keys")
+        # one env's observation as its flat row, as ascent's own envs' wrappers give it
+        self._flat: Callable[[Any], np.ndarray] | None = (
+            None if not flatten else (lambda o: image_first_row(space, keys, o)) if keys is not None
+            else (lambda o: np.asarray(gym.spaces.flatten(space, o), dtype=np.float32)))
         spec = getattr(vec, "spec", None)
         self.reward_threshold = getattr(spec, "reward_threshold", None)
         self.max_episode_steps = getattr(spec, "max_episode_steps", None)
         self._workers, self._own_count = [], self.num_envs
         self._own = _Shard(vec, 0, env_id, False)
-        self.vector_mode, self.env_workers, self.writes_arrays, self.flatten_obs = "user", 1, False, False
-        self._obs_shape = (self.num_envs, *vec.single_observation_space.shape)
+        self.vector_mode, self.env_workers, self.writes_arrays, self.flatten_obs = "user", 1, False, flatten
+        self._obs_shape = (self.num_envs, self.obs_dim)
         if self.action.kind == "box":
             self._low = np.asarray(self.action.low, dtype=np.float32).reshape(self.action.shape)
             self._high = np.asarray(self.action.high, dtype=np.float32).reshape(self.action.shape)
@@ -69,11 +78,27 @@ class UserVectorEnv(GymnasiumVecEnv):
                               "final observation of an ending episode in the same step: make it with "
                               "autoreset_mode=gymnasium.vector.AutoresetMode.SAME_STEP (gym.make_vec(..., "
                               "vector_kwargs={'autoreset_mode': AutoresetMode.SAME_STEP}))")
-        space = vec.single_observation_space
-        if not isinstance(space, gym.spaces.Box):
-            raise AscentError(f"{env_id}'s vector env gives {type(space).__name__} observations; a vector env of your own "
-                              "must give Box ones (vectors or images): flatten them in its sub-envs "
-                              "(gymnasium.wrappers.FlattenObservation)")
+
+    def reset(self, seed: int | list[int] | None = None) -> torch.Tensor:
+        try:
+            raw, _ = self.vec.reset(seed=seed)
+        except AscentError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the user's env: one line, not its traceback
+            raise AscentError(f"env {self.env_id} failed at reset: {type(e).__name__}: "
+                              f"{str(e).splitlines()[0] if str(e) else ''}") from None
+        rows = self._rows(raw)
+        self._check_finite(rows, None)
+        return self._tensor(rows)
+
+    def _rows(self, raw: Any) -> np.ndarray:
+        if self._flat is None:
+            return super()._rows(raw)
+        # the batch, env by env, as the single space's observations
+        return np.stack([self._flat(o) for o in gym.vector.utils.iterate(self.vec.observation_space, raw)])
+
+    def _row(self, one: Any) -> np.ndarray:
+        return super()._row(one) if self._flat is None else self._flat(one)
 
     def get_state(self) -> dict[str, Any] | None:
         return None  # the user's simulator: ascent cannot know it has all of its state
