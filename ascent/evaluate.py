@@ -25,25 +25,28 @@ def _check_episodes(episodes: Any, verb: str) -> None:
 def run_episodes(
     policy: ActorCritic, env_id: str, episodes: int, *, seed: int = 10_000, deterministic: bool = False,
     num_envs: int | None = None, backend: str = "gymnasium", env_kwargs: dict | None = None, frame_stack: int = 0,
+    factory: Any = None,
 ) -> list[float]:
     """Returns of exactly ``episodes`` episodes: each env's first episode, in rounds of envs.
 
     Counting only each env's first episode avoids the bias towards short episodes that taking
     whichever episodes finish first would have. ``seed`` seeds the envs and, for sampled
     actions, a random stream of the evaluation's own: the same policy and seed give the same
-    returns in any process, and the caller's random state is left as it was."""
+    returns in any process, and the caller's random state is left as it was. ``factory`` makes the
+    env instead of ``env_id`` (one env, or a vector env of its own size)."""
     _check_episodes(episodes, "evaluate")
     device = next(policy.parameters()).device
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(seed)
-        return _returns(policy, env_id, episodes, seed, deterministic, num_envs, backend, env_kwargs, frame_stack)
+        return _returns(policy, env_id, episodes, seed, deterministic, num_envs, backend, env_kwargs, frame_stack,
+                        factory)
 
 
 def _returns(policy: ActorCritic, env_id: str, episodes: int, seed: int, deterministic: bool, num_envs: int | None,
-             backend: str, env_kwargs: dict | None, frame_stack: int) -> list[float]:
-    per_round = min(num_envs or 32, episodes)
-    env = make_env(env_id, per_round, backend=backend, env_kwargs=env_kwargs, training=False,
-                   action_masks=policy.action.masked, frame_stack=frame_stack)
+             backend: str, env_kwargs: dict | None, frame_stack: int, factory: Any) -> list[float]:
+    env = make_env(env_id, min(num_envs or 32, episodes), backend=backend, env_kwargs=env_kwargs, training=False,
+                   action_masks=policy.action.masked, frame_stack=frame_stack, factory=factory)
+    per_round = env.num_envs  # (a vector env of the user's has its own)
     returns: list[float] = []
     try:
         obs = env.reset(seed=seed)
@@ -70,13 +73,23 @@ def _returns(policy: ActorCritic, env_id: str, episodes: int, seed: int, determi
     return returns
 
 
-def evaluate(agent_or_run: Any, episodes: int = 20, deterministic: bool = False, seed: int = 10_000) -> dict[str, Any]:
-    """``{"mean_return", "std_return", "episodes", "returns"}`` for a run directory or loaded Agent."""
+def evaluate(agent_or_run: Any, episodes: int = 20, deterministic: bool = False, seed: int = 10_000,
+             env: Any = None) -> dict[str, Any]:
+    """``{"mean_return", "std_return", "episodes", "returns"}`` for a run directory or loaded Agent.
+    ``env`` is a factory to evaluate on instead of the run's env id (one that a Python factory made
+    and ascent cannot make again by name): a function returning a ``gym.Env``, or a ``VectorEnv``."""
     from ascent.agent import Agent, load
 
     agent = agent_or_run if isinstance(agent_or_run, Agent) else load(agent_or_run)
+    factory = None
+    if env is not None:
+        if not callable(env):
+            raise AscentError(f"env= takes a factory (env=lambda: gym.make(...)), not {type(env).__name__}")
+        from ascent.envs.user_vector import probed_factory
+
+        factory = probed_factory(env)[0]
     returns = run_episodes(agent.policy, agent.env_id, episodes, seed=seed, deterministic=deterministic,
-                           env_kwargs=agent.config.env_kwargs, frame_stack=agent.config.frame_stack)
+                           env_kwargs=agent.config.env_kwargs, frame_stack=agent.config.frame_stack, factory=factory)
     return {
         "env_id": agent.env_id,
         "mean_return": float(np.mean(returns)),

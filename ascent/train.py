@@ -314,14 +314,9 @@ def _env_source(env: Any, env_kwargs: dict[str, Any] | None) -> tuple[str | None
         kwargs = env_kwargs or {}
         factory = (lambda: env(**kwargs)) if kwargs else env
         name = getattr(env, "__qualname__", type(env).__name__)
-        probe = factory()
-        spec_id = getattr(getattr(probe, "spec", None), "id", None)
-        if isinstance(probe, gym.vector.VectorEnv):  # the user's own vector env, stepped as it is
-            from ascent.envs.user_vector import VectorFactory
+        from ascent.envs.user_vector import probed_factory
 
-            factory = VectorFactory(factory, probe.num_envs)
-        if hasattr(probe, "close"):
-            probe.close()
+        factory, spec_id = probed_factory(factory)  # (the user's own vector env is stepped as it is)
         where = f"{getattr(env, '__module__', '?')}.{name}"
         return (spec_id or f"factory:{name}"), factory, (
             f"{FACTORY_NOTE[2:]} {where}, which this file cannot record: rerun or resume it\n"

@@ -81,6 +81,12 @@ def test_a_run_on_an_unregistered_vector_env_says_how_to_evaluate_it(tmp_path: P
         ascent.evaluate(run.run_dir, episodes=2)
     agent = ascent.load(run.run_dir)  # the policy itself loads, and acts on the user's own env
     assert agent.act(np.zeros(4, np.float32)) in (0, 1)
+    # evaluated on the factory itself: a vector env's own number of envs, or one env's copies
+    on_vector = ascent.evaluate(run.run_dir, episodes=5, env=mine, deterministic=True)
+    on_single = ascent.evaluate(run.run_dir, episodes=5, env=lambda: gym.make("CartPole-v1"), deterministic=True)
+    assert on_vector["episodes"] == on_single["episodes"] == 5
+    with pytest.raises(ascent.AscentError, match="env= takes a factory"):
+        ascent.evaluate(run.run_dir, episodes=2, env=gym.make("CartPole-v1"))
 
 
 def test_a_resumed_run_on_a_users_vector_env_starts_fresh_episodes(tmp_path: Path, capsys: pytest.CaptureFixture[str]

@@ -94,8 +94,8 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     name = env_id
     if env_id.startswith("factory:"):  # what train() records for a Python factory's unregistered env
         raise AscentError(f"{env_id} was made by a Python factory, which ascent cannot make again from its name: "
-                          "register the env (gymnasium.register) and train by its id, or act on your own env with "
-                          "ascent.load(RUN).act(obs)")
+                          "evaluate it with ascent.evaluate(RUN, env=factory), or register the env "
+                          "(gymnasium.register) and train by its id")
     try:
         if ":" in env_id:
             module, name = env_id.split(":", 1)

@@ -24,7 +24,7 @@ from ascent.envs.gym_adapter import GymnasiumVecEnv, _Shard, action_spec, observ
 from ascent.envs.multi_input import image_first_row
 from ascent.errors import AscentError
 
-__all__ = ["VectorFactory", "UserVectorEnv"]
+__all__ = ["VectorFactory", "UserVectorEnv", "probed_factory"]
 
 
 class VectorFactory:
@@ -35,6 +35,17 @@ class VectorFactory:
 
     def __call__(self) -> Any:
         return self.make()
+
+
+def probed_factory(make: Callable[[], Any]) -> tuple[Callable[[], Any], str | None]:
+    """(``make`` as ascent calls it, the id of the spec what it makes has, if any), from one probe,
+    closed again: a ``VectorFactory`` where it makes a vector env, else ``make`` itself."""
+    probe = make()
+    spec_id = getattr(getattr(probe, "spec", None), "id", None)
+    factory = VectorFactory(make, probe.num_envs) if isinstance(probe, gym.vector.VectorEnv) else make
+    if hasattr(probe, "close"):
+        probe.close()
+    return factory, spec_id
 
 
 class UserVectorEnv(GymnasiumVecEnv):
