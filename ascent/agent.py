@@ -84,7 +84,7 @@ class Agent:
         import gymnasium as gym
 
         from ascent.envs.gym_adapter import check_env_id
-        from ascent.envs.multi_input import image_first_row
+        from ascent.envs.multi_input import flatten_row
 
         if not hasattr(self, "_space"):
             check_env_id(self.env_id)
@@ -94,12 +94,9 @@ class Agent:
         if isinstance(obs, np.ndarray) and obs.dtype != object and obs.shape[-1:] == (self.policy.obs_dim,):
             return obs  # already flat
         keys = (self.meta.get("image") or {}).get("keys")  # a Dict of images and vectors: their pixels first
-
-        def flat(o: Any) -> np.ndarray:
-            if keys is not None and isinstance(self._space, gym.spaces.Dict):
-                return image_first_row(self._space, keys, o)
-            return np.asarray(gym.spaces.flatten(self._space, o))
-        return np.stack([flat(o) for o in obs]) if isinstance(obs, list) else flat(obs)
+        if isinstance(obs, list):
+            return np.stack([flatten_row(self._space, keys, o) for o in obs])
+        return flatten_row(self._space, keys, obs)
 
     def _with_mask(self, obs: Any, mask: Any) -> Any:
         """The observation rows with the action mask appended, as the training env gave them."""

@@ -25,7 +25,7 @@ from gymnasium.vector.utils import CloudpickleWrapper
 from ascent.distributions import ActionSpec
 from ascent.envs import Step, atari, masks
 from ascent.envs.frames import stack_frames, stacked_image
-from ascent.envs.multi_input import ImageFirst, image_keys
+from ascent.envs.multi_input import ImageFirst, image_keys, is_image
 from ascent.errors import AscentError, suggest
 from ascent.networks import image_layout
 
@@ -194,14 +194,6 @@ def _flattenable(space: gym.Space) -> bool:
     return isinstance(space, _FLATTENABLE)
 
 
-def is_image(space: gym.Space) -> bool:
-    """A uint8 Box of 2 or 3 dimensions (H x W, H x W x C or C x H x W), as SB3 treats images, or a
-    bool Box of 3 (binary feature planes, as MinAtar's 10 x 10 x C frames)."""
-    if not isinstance(space, gym.spaces.Box):
-        return False
-    return (space.dtype == np.uint8 and len(space.shape) in (2, 3)) or (space.dtype == np.bool_ and len(space.shape) == 3)
-
-
 def observation_layout(space: gym.Space) -> tuple[int, dict | None, bool]:
     """(flat observation width, image description or None, whether each obs must be flattened).
 
@@ -216,7 +208,7 @@ def observation_layout(space: gym.Space) -> tuple[int, dict | None, bool]:
         shape = tuple(space.shape or ())
         scale = 255.0 if space.dtype == np.uint8 else 1.0  # what the encoder divides by: pixels, or bits
         return int(np.prod(shape)), {"shape": list(shape), "layout": image_layout(shape), "scale": scale}, False
-    keys = image_keys(space, is_image)
+    keys = image_keys(space)
     if keys is not None and _flattenable(space):
         assert isinstance(space, gym.spaces.Dict)
         images = [observation_layout(space.spaces[k])[1] or {} for k in keys]

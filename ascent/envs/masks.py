@@ -23,7 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ascent.envs.multi_input import image_first_row, image_first_space, image_keys
+from ascent.envs.multi_input import flatten_row, image_first_space, image_keys
 from ascent.errors import AscentError
 
 __all__ = ["MASK_KEY", "SOURCES", "mask_source", "ActionMaskObservation", "mask_width", "check_mask", "trained_source"]
@@ -126,10 +126,8 @@ class ActionMaskObservation(gym.Wrapper):
             self._key = next(iter(rest)) if len(rest) == 1 else None
             space = rest[self._key] if self._key is not None else gym.spaces.Dict(rest)
         self.inner = space  # the observation without its mask
-        from ascent.envs.gym_adapter import is_image
-
         # a Dict of images and vectors: flattened images first, for the CNNs (ascent.envs.multi_input)
-        self.image_keys = image_keys(space, is_image)
+        self.image_keys = image_keys(space)
         flat = (image_first_space(space, self.image_keys) if self.image_keys and isinstance(space, gym.spaces.Dict)
                 else gym.spaces.flatten_space(space))
         if not isinstance(flat, gym.spaces.Box):
@@ -166,10 +164,7 @@ class ActionMaskObservation(gym.Wrapper):
 
     def flatten(self, rest: Any) -> np.ndarray:
         """The observation without its mask as the row's first columns."""
-        if self.image_keys is not None:
-            assert isinstance(self.inner, gym.spaces.Dict)
-            return image_first_row(self.inner, self.image_keys, rest)
-        return np.asarray(gym.spaces.flatten(self.inner, rest), dtype=np.float32)
+        return flatten_row(self.inner, self.image_keys, rest)
 
 
 def trained_source(env: gym.Env, env_id: str) -> str:

@@ -16,12 +16,20 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["image_keys", "ImageFirst", "image_first_row", "image_first_space"]
+__all__ = ["is_image", "image_keys", "ImageFirst", "image_first_row", "image_first_space", "flatten_row"]
 
 
-def image_keys(space: gym.Space, is_image: Any) -> tuple[str, ...] | None:
+def is_image(space: gym.Space) -> bool:
+    """A uint8 Box of 2 or 3 dimensions (H x W, H x W x C or C x H x W), as SB3 treats images, or a
+    bool Box of 3 (binary feature planes, as MinAtar's 10 x 10 x C frames)."""
+    if not isinstance(space, gym.spaces.Box):
+        return False
+    return (space.dtype == np.uint8 and len(space.shape) in (2, 3)) or (space.dtype == np.bool_ and len(space.shape) == 3)
+
+
+def image_keys(space: gym.Space) -> tuple[str, ...] | None:
     """The keys of a Dict space's image entries, in its order, where it has any (its other entries
-    vectors of any flattenable space); None for any other space. ``is_image`` tells an image space."""
+    vectors of any flattenable space); None for any other space."""
     if not isinstance(space, gym.spaces.Dict):
         return None
     images = tuple(k for k, s in space.spaces.items() if is_image(s))
@@ -55,6 +63,14 @@ def image_first_space(space: gym.spaces.Dict, keys: Sequence[str]) -> gym.spaces
         bounds.append((flat.low.astype(np.float32), flat.high.astype(np.float32)))
     return gym.spaces.Box(np.concatenate([lo for lo, _ in bounds]), np.concatenate([hi for _, hi in bounds]),
                           dtype=np.float32)
+
+
+def flatten_row(space: gym.Space, keys: Sequence[str] | None, obs: Any) -> np.ndarray:
+    """One observation of ``space`` as its flat float32 row: a Dict's images first where ``keys``
+    names them (``image_first_row``), else Gymnasium's ``flatten``."""
+    if keys and isinstance(space, gym.spaces.Dict):
+        return image_first_row(space, keys, obs)
+    return np.asarray(gym.spaces.flatten(space, obs), dtype=np.float32)
 
 
 class ImageFirst(gym.ObservationWrapper):

@@ -21,7 +21,7 @@ import torch
 from gymnasium.vector import AutoresetMode
 
 from ascent.envs.gym_adapter import GymnasiumVecEnv, _Shard, action_spec, observation_layout
-from ascent.envs.multi_input import image_first_row
+from ascent.envs.multi_input import flatten_row
 from ascent.errors import AscentError
 
 __all__ = ["VectorFactory", "UserVectorEnv", "probed_factory"]
@@ -64,11 +64,7 @@ class UserVectorEnv(GymnasiumVecEnv):
         self.action_mask = None  # a user's vector env gives no mask ascent reads
         space = vec.single_observation_space
         self.obs_dim, self.image, flatten = observation_layout(space)
-        keys = (self.image or {}).get("keys")
-        # one env's observation as its flat row, as ascent's own envs' wrappers give it
-        self._flat: Callable[[Any], np.ndarray] | None = (
-            None if not flatten else (lambda o: image_first_row(space, keys, o)) if keys is not None
-            else (lambda o: np.asarray(gym.spaces.flatten(space, o), dtype=np.float32)))
+        self._keys = (self.image or {}).get("keys")  # a Dict's images, flattened first (flatten_row)
         spec = getattr(vec, "spec", None)
         self.reward_threshold = getattr(spec, "reward_threshold", None)
         self.max_episode_steps = getattr(spec, "max_episode_steps", None)
@@ -103,13 +99,14 @@ class UserVectorEnv(GymnasiumVecEnv):
         return self._tensor(rows)
 
     def _rows(self, raw: Any) -> np.ndarray:
-        if self._flat is None:
+        if not self.flatten_obs:
             return super()._rows(raw)
         # the batch, env by env, as the single space's observations
-        return np.stack([self._flat(o) for o in gym.vector.utils.iterate(self.vec.observation_space, raw)])
+        return np.stack([self._row(o) for o in gym.vector.utils.iterate(self.vec.observation_space, raw)])
 
     def _row(self, one: Any) -> np.ndarray:
-        return super()._row(one) if self._flat is None else self._flat(one)
+        # one env's observation as its flat row, as ascent's own envs' wrappers give it
+        return flatten_row(self.vec.single_observation_space, self._keys, one) if self.flatten_obs else super()._row(one)
 
     def get_state(self) -> dict[str, Any] | None:
         return None  # the user's simulator: ascent cannot know it has all of its state

@@ -318,6 +318,13 @@ def _as(t: torch.Tensor, dtype: torch.dtype, numel: int) -> torch.Tensor:
     return t
 
 
+def _part_sizes(parts: tuple[int, ...], outputs: int) -> ctypes.Array:
+    """A Categorical's (or a MultiDiscrete's) part sizes as the C side reads them (``part_sizes``)."""
+    if sum(parts) != outputs or min(parts) < 1:
+        raise ValueError(f"parts {parts} must be positive and sum to the actor's {outputs} outputs")
+    return (ctypes.c_int32 * len(parts))(*parts)
+
+
 def _addresses(tensors: list[torch.Tensor]) -> ctypes.Array:
     return (_P * len(tensors))(*[t.data_ptr() for t in tensors])
 
@@ -373,9 +380,7 @@ class ActorCriticStepKernel:
         self.parts = tuple(parts) if parts is not None else (args.num_actions,)
         if log_std is not None and parts is not None:
             raise ValueError("parts are a MultiDiscrete policy's Categoricals; a Gaussian has none")
-        if sum(self.parts) != args.num_actions or min(self.parts) < 1:
-            raise ValueError(f"parts {self.parts} must be positive and sum to the actor's {args.num_actions} outputs")
-        self._part_sizes = (ctypes.c_int32 * len(self.parts))(*self.parts)
+        self._part_sizes = _part_sizes(self.parts, args.num_actions)
         args.num_parts, args.part_sizes = len(self.parts), ctypes.cast(self._part_sizes, _P)
         if log_std is not None:
             if log_std[0].shape != (args.num_actions,) or not all(t.is_contiguous() for t in log_std):
@@ -563,9 +568,7 @@ class CategoricalSampleKernel(_MLPKernel):
         self._args.masked = masked
         self.parts = tuple(parts) if parts is not None else None
         sizes = self.parts or (self.num_actions,)
-        if sum(sizes) != self.num_actions or min(sizes) < 1:
-            raise ValueError(f"parts {sizes} must be positive and sum to the actor's {self.num_actions} outputs")
-        self._part_sizes = (ctypes.c_int32 * len(sizes))(*sizes)
+        self._part_sizes = _part_sizes(sizes, self.num_actions)
         self._args.num_parts, self._args.part_sizes = len(sizes), ctypes.cast(self._part_sizes, _P)
         # an action's shape after the batch: a MultiDiscrete's one index per part
         self._action_shape: tuple[int, ...] = () if self.parts is None else (len(self.parts),)
